@@ -1,0 +1,443 @@
+"""Scenarios: frozen, validated configuration loaded from TOML.
+
+A scenario holds the world (bounds and obstacles), the vehicles and their start formation, the
+mission goal, the radio model, the planner's parameters and the simulator's. Loading refuses
+unknown keys and wrong types; every error is one line naming the file, the field, the value and
+what was expected. Built-in scenarios ship inside this package (``onboard/scenarios/*.toml``);
+``load_scenario("paper")`` finds one by name, a path works too.
+
+Coordinates: x north, y east [m] (local NED, altitude held).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import sys
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, fields
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from onboard.errors import ConfigError
+from onboard.world import Obstacle
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+
+# ---------------------------------------------------------------- sections
+
+
+@dataclass(frozen=True)
+class WorldConfig:
+    bottom_left: tuple[float, float] = (-10.0, -10.0)
+    top_right: tuple[float, float] = (10.0, 10.0)
+
+
+@dataclass(frozen=True)
+class ObstacleConfig:
+    center: tuple[float, float]
+    size: tuple[float, float]
+    name: str = ""
+    rotation_deg: float = 0.0
+    velocity: tuple[float, float] = (0.0, 0.0)
+    blocks_radio: bool = False
+
+
+@dataclass(frozen=True)
+class FormationConfig:
+    center: tuple[float, float] = (0.0, 0.0)
+    radius_m: float = 2.0
+    # explicit offsets from the centre, one per vehicle; empty means a circle of radius_m
+    offsets: tuple[tuple[float, float], ...] = ()
+
+
+@dataclass(frozen=True)
+class VehiclesConfig:
+    count: int = 4
+    radius_m: float = 0.3
+    max_speed_mps: float = 2.0
+    max_accel_mps2: float = 2.0
+    altitude_m: float = 5.0
+    formation: FormationConfig = field(default_factory=FormationConfig)
+
+
+@dataclass(frozen=True)
+class GoalConfig:
+    center: tuple[float, float] = (10.0, 0.0)
+    arrival_tolerance_m: float = 0.5
+    arrival_speed_mps: float = 0.3
+
+
+@dataclass(frozen=True)
+class RadioConfig:
+    emulate: bool = True  # link filter on in simulation; off on real radios
+    range_m: float = 20.0
+    loss_probability: float = 0.0
+    latency_s: float = 0.0
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    ts_s: float = 0.2  # planning step and control period [s]
+    horizon: int = 20  # N
+    admm_iterations: int = 2  # m per control update
+    init_iterations: int = 5  # n of Algorithm 2 before the loop
+    rho: float = 1.0
+    eta: float = 0.01  # input cost weight (eta * k^2 |u_k|^2)
+    gamma_z: float = 1.0  # soft formation term in coordination
+    goal_weight: float = 1.0  # stage cost towards the destination
+    terminal_weight: float = 10.0
+    max_neighbours: int = 4
+    split_hysteresis: int = 3  # control periods a split must persist
+    merge_hysteresis: int = 3  # control periods a merge must persist
+    warm_start: bool = True
+    backend: str = "qp"  # "qp" | "ipopt"
+    qp_solver: str = "piqp"
+    hyperplane_updates: int = 1  # QP re-linearisations per prediction
+    safety_margin_m: float = 0.15  # extra clearance against corner clipping and tracking error
+    slack_weight: float = 1e4
+    exchange_timeout_s: float = 0.1  # bounded wait for neighbours' messages (real time)
+    lockstep_exchange_timeout_s: float = 3.0  # the same in lockstep simulation (wall clock)
+    position_gain: float = 1.0  # setpoint = planned velocity + gain * position error
+    setpoint_rate_hz: float = 20.0
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    physics_rate_hz: float = 200.0
+    tick_s: float = 0.05  # lockstep tick; every armed offboard vehicle answers each one
+    velocity_tau_s: float = 0.2  # first-order velocity tracking time constant
+    offboard_timeout_s: float = 0.5
+    autopilot: str = "px4"  # "px4" | "ardupilot"
+    seed: int = 0
+    disturbance_std_mps2: float = 0.0
+    base_port: int = 14540
+    gcs_port: int = 0  # 0: no ground-control stream
+    position_rate_hz: float = 50.0
+    lockstep_timeout_s: float = 5.0  # wall-clock wait for a late vehicle before counting it late
+    home_lat_deg: float = 47.397742
+    home_lon_deg: float = 8.545594
+    home_alt_m: float = 488.0
+    world_rate_hz: float = 2.0
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    description: str = ""
+    swarm_id: str = "swarm"
+    world: WorldConfig = field(default_factory=WorldConfig)
+    obstacles: tuple[ObstacleConfig, ...] = ()
+    vehicles: VehiclesConfig = field(default_factory=VehiclesConfig)
+    goal: GoalConfig = field(default_factory=GoalConfig)
+    radio: RadioConfig = field(default_factory=RadioConfig)
+    planner: PlannerConfig = field(default_factory=PlannerConfig)
+    sim: SimConfig = field(default_factory=SimConfig)
+    source: str = "<memory>"  # file it was loaded from (not a TOML key)
+
+    # ------------------------------------------------------------ derived views
+
+    def obstacles_at_start(self) -> tuple[Obstacle, ...]:
+        """World obstacles with ids in file order, referenced to t = 0."""
+        return tuple(
+            Obstacle(
+                obstacle_id=i,
+                center_m=np.array(o.center),
+                size_m=np.array(o.size),
+                rotation_rad=math.radians(o.rotation_deg),
+                velocity_mps=np.array(o.velocity),
+                blocks_radio=o.blocks_radio,
+                name=o.name or f"obstacle{i}",
+                t_ref_s=0.0,
+            )
+            for i, o in enumerate(self.obstacles)
+        )
+
+    def formation_offsets(self, count: int | None = None) -> np.ndarray:
+        """Nominal slot offsets (n, 2) [m] from the formation centre."""
+        n = self.vehicles.count if count is None else count
+        f = self.vehicles.formation
+        if f.offsets:
+            return np.array(f.offsets[:n], dtype=float)
+        return circle_offsets(n, f.radius_m)
+
+    def start_positions(self) -> np.ndarray:
+        """Start position of every vehicle (n, 2) [m]."""
+        return np.asarray(self.vehicles.formation.center, dtype=float) + self.formation_offsets()
+
+    def goal_positions(self) -> np.ndarray:
+        """Each vehicle's slot at the destination, same formation as at the start (n, 2) [m]."""
+        return np.asarray(self.goal.center, dtype=float) + self.formation_offsets()
+
+
+def circle_offsets(n: int, radius_m: float, phase_rad: float = 0.0) -> np.ndarray:
+    """``n`` slots evenly on a circle, the first at angle ``phase_rad`` from +x."""
+    if n <= 0:
+        return np.zeros((0, 2))
+    if n == 1:
+        return np.zeros((1, 2))
+    ang = phase_rad + 2.0 * np.pi * np.arange(n) / n
+    return radius_m * np.column_stack([np.cos(ang), np.sin(ang)])
+
+
+# ---------------------------------------------------------------- validation
+
+
+_SECTION_TYPES: dict[str, type] = {
+    "world": WorldConfig,
+    "vehicles": VehiclesConfig,
+    "goal": GoalConfig,
+    "radio": RadioConfig,
+    "planner": PlannerConfig,
+    "sim": SimConfig,
+}
+
+
+def _fail(src: str, path: str, value: object, expected: str) -> ConfigError:
+    return ConfigError(f"{src}: {path} = {value!r}: expected {expected}")
+
+
+def _coerce(src: str, path: str, value: object, default: object) -> object:
+    """Coerce ``value`` to the type of ``default``; raise ConfigError naming the field."""
+    if isinstance(default, bool):
+        if not isinstance(value, bool):
+            raise _fail(src, path, value, "true or false")
+        return value
+    if isinstance(default, int):
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise _fail(src, path, value, "an integer")
+        return value
+    if isinstance(default, float):
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise _fail(src, path, value, "a number")
+        if not math.isfinite(float(value)):
+            raise _fail(src, path, value, "a finite number")
+        return float(value)
+    if isinstance(default, str):
+        if not isinstance(value, str):
+            raise _fail(src, path, value, "a string")
+        return value
+    if isinstance(default, tuple) and path.endswith("offsets"):
+        if not isinstance(value, list):
+            raise _fail(src, path, value, "a list of [x, y] pairs")
+        return tuple(_pair(src, f"{path}[{k}]", v) for k, v in enumerate(value))
+    if isinstance(default, tuple):
+        return _pair(src, path, value)
+    raise _fail(src, path, value, f"a value like {default!r}")
+
+
+def _pair(src: str, path: str, value: object) -> tuple[float, float]:
+    if (
+        not isinstance(value, (list, tuple))
+        or len(value) != 2
+        or any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in value)
+        or not all(math.isfinite(float(v)) for v in value)
+    ):
+        raise _fail(src, path, value, "two finite numbers [x, y]")
+    return (float(value[0]), float(value[1]))
+
+
+def _build(src: str, prefix: str, cls: type, table: object) -> Any:
+    if not isinstance(table, Mapping):
+        raise _fail(src, prefix, table, "a table")
+    known = {f.name: f for f in fields(cls)}
+    kwargs: dict[str, object] = {}
+    for key, value in table.items():
+        path = f"{prefix}.{key}" if prefix else key
+        if key not in known or key == "source":
+            raise ConfigError(
+                f"{src}: unknown key {path!r}: expected one of {sorted(k for k in known if k != 'source')}"
+            )
+        f = known[key]
+        if f.name == "formation":
+            kwargs[key] = _build(src, path, FormationConfig, value)
+            continue
+        if f.default is not dataclasses.MISSING:
+            default = f.default
+        elif f.default_factory is not dataclasses.MISSING:
+            default = f.default_factory()
+        else:  # required fields of ObstacleConfig
+            default = (0.0, 0.0)
+        kwargs[key] = _coerce(src, path, value, default)
+    try:
+        return cls(**kwargs)
+    except TypeError as e:
+        missing = [n for n, f in known.items() if n not in kwargs and f.default is dataclasses.MISSING
+                   and f.default_factory is dataclasses.MISSING]
+        raise ConfigError(f"{src}: {prefix or 'scenario'}: missing required key(s) {missing}") from e
+
+
+def scenario_from_dict(data: Mapping[str, object], source: str = "<memory>") -> Scenario:
+    """Build and validate a scenario from a parsed TOML table."""
+    kwargs: dict[str, object] = {"source": source}
+    top = {f.name for f in fields(Scenario)} - {"source"}
+    for key, value in data.items():
+        if key not in top:
+            raise ConfigError(f"{source}: unknown key {key!r}: expected one of {sorted(top)}")
+        if key in ("name", "description", "swarm_id"):
+            if not isinstance(value, str):
+                raise _fail(source, key, value, "a string")
+            kwargs[key] = value
+        elif key == "obstacles":
+            if not isinstance(value, list):
+                raise _fail(source, key, value, "an array of tables [[obstacles]]")
+            kwargs[key] = tuple(
+                _build(source, f"obstacles[{k}]", ObstacleConfig, v) for k, v in enumerate(value)
+            )
+        else:
+            kwargs[key] = _build(source, key, _SECTION_TYPES[key], value)
+    if "name" not in kwargs:
+        kwargs["name"] = Path(source).stem
+    scenario = Scenario(**kwargs)  # type: ignore[arg-type]
+    validate(scenario)
+    return scenario
+
+
+def validate(s: Scenario) -> None:
+    """Check ranges and consistency; raise ConfigError naming the field."""
+    src = s.source
+
+    def need(cond: bool, path: str, value: object, expected: str) -> None:
+        if not cond:
+            raise _fail(src, path, value, expected)
+
+    bl, tr = s.world.bottom_left, s.world.top_right
+    need(bl[0] < tr[0] and bl[1] < tr[1], "world.top_right", list(tr), f"above and right of bottom_left {list(bl)}")
+    for k, o in enumerate(s.obstacles):
+        need(o.size[0] > 0 and o.size[1] > 0, f"obstacles[{k}].size", list(o.size), "positive width and height")
+    v = s.vehicles
+    need(1 <= v.count <= 64, "vehicles.count", v.count, "an integer in [1, 64]")
+    need(0.0 < v.radius_m <= 5.0, "vehicles.radius_m", v.radius_m, "a radius in (0, 5] m")
+    need(0.0 < v.max_speed_mps <= 30.0, "vehicles.max_speed_mps", v.max_speed_mps, "a speed in (0, 30] m/s")
+    need(0.0 < v.max_accel_mps2 <= 30.0, "vehicles.max_accel_mps2", v.max_accel_mps2, "an acceleration in (0, 30] m/s^2")
+    f = v.formation
+    need(f.radius_m >= 0.0, "vehicles.formation.radius_m", f.radius_m, "a radius >= 0 m")
+    need(not f.offsets or len(f.offsets) >= v.count, "vehicles.formation.offsets", len(f.offsets),
+         f"at least vehicles.count = {v.count} offsets")
+    need(s.goal.arrival_tolerance_m > 0, "goal.arrival_tolerance_m", s.goal.arrival_tolerance_m, "a tolerance > 0 m")
+    r = s.radio
+    need(r.range_m > 0, "radio.range_m", r.range_m, "a range > 0 m")
+    need(0.0 <= r.loss_probability < 1.0, "radio.loss_probability", r.loss_probability, "a probability in [0, 1)")
+    need(0.0 <= r.latency_s <= 5.0, "radio.latency_s", r.latency_s, "a latency in [0, 5] s")
+    p = s.planner
+    need(0.0 < p.ts_s <= 2.0, "planner.ts_s", p.ts_s, "a period in (0, 2] s")
+    need(2 <= p.horizon <= 100, "planner.horizon", p.horizon, "an integer in [2, 100]")
+    need(1 <= p.admm_iterations <= 50, "planner.admm_iterations", p.admm_iterations, "an integer in [1, 50]")
+    need(0 <= p.init_iterations <= 100, "planner.init_iterations", p.init_iterations, "an integer in [0, 100]")
+    for name in ("rho", "eta", "gamma_z"):
+        val = getattr(p, name)
+        need(val > 0, f"planner.{name}", val, "a number > 0")
+    for name in ("goal_weight", "terminal_weight", "safety_margin_m", "slack_weight", "position_gain"):
+        val = getattr(p, name)
+        need(val >= 0, f"planner.{name}", val, "a number >= 0")
+    need(1 <= p.max_neighbours <= 12, "planner.max_neighbours", p.max_neighbours, "an integer in [1, 12]")
+    need(p.split_hysteresis >= 1, "planner.split_hysteresis", p.split_hysteresis, "an integer >= 1")
+    need(p.merge_hysteresis >= 1, "planner.merge_hysteresis", p.merge_hysteresis, "an integer >= 1")
+    need(p.backend in ("qp", "ipopt"), "planner.backend", p.backend, "'qp' or 'ipopt'")
+    need(p.qp_solver in ("piqp", "osqp", "proxqp"), "planner.qp_solver", p.qp_solver, "'piqp', 'osqp' or 'proxqp'")
+    need(1 <= p.hyperplane_updates <= 5, "planner.hyperplane_updates", p.hyperplane_updates, "an integer in [1, 5]")
+    need(p.exchange_timeout_s > 0, "planner.exchange_timeout_s", p.exchange_timeout_s, "a timeout > 0 s")
+    need(p.lockstep_exchange_timeout_s > 0, "planner.lockstep_exchange_timeout_s", p.lockstep_exchange_timeout_s, "a timeout > 0 s")
+    need(5.0 <= p.setpoint_rate_hz <= 200.0, "planner.setpoint_rate_hz", p.setpoint_rate_hz, "a rate in [5, 200] Hz")
+    m = s.sim
+    need(100.0 <= m.physics_rate_hz <= 2000.0, "sim.physics_rate_hz", m.physics_rate_hz, "a rate in [100, 2000] Hz")
+    need(0.0 < m.tick_s <= 1.0, "sim.tick_s", m.tick_s, "a tick in (0, 1] s")
+    ratio = p.ts_s / m.tick_s
+    need(abs(ratio - round(ratio)) < 1e-9, "sim.tick_s", m.tick_s, f"a divisor of planner.ts_s = {p.ts_s}")
+    need(m.velocity_tau_s > 0, "sim.velocity_tau_s", m.velocity_tau_s, "a time constant > 0 s")
+    need(m.offboard_timeout_s > 0, "sim.offboard_timeout_s", m.offboard_timeout_s, "a timeout > 0 s")
+    need(m.autopilot in ("px4", "ardupilot"), "sim.autopilot", m.autopilot, "'px4' or 'ardupilot'")
+    need(m.seed >= 0, "sim.seed", m.seed, "an integer >= 0")
+    need(m.disturbance_std_mps2 >= 0, "sim.disturbance_std_mps2", m.disturbance_std_mps2, "a number >= 0")
+    need(1024 <= m.base_port <= 65000, "sim.base_port", m.base_port, "a UDP port in [1024, 65000]")
+    need(m.gcs_port == 0 or 1024 <= m.gcs_port <= 65535, "sim.gcs_port", m.gcs_port, "0 (off) or a UDP port")
+    need(1.0 <= m.position_rate_hz <= 250.0, "sim.position_rate_hz", m.position_rate_hz, "a rate in [1, 250] Hz")
+    need(m.lockstep_timeout_s > 0, "sim.lockstep_timeout_s", m.lockstep_timeout_s, "a timeout > 0 s")
+    need(-90 <= m.home_lat_deg <= 90, "sim.home_lat_deg", m.home_lat_deg, "a latitude in [-90, 90]")
+    need(-180 <= m.home_lon_deg <= 180, "sim.home_lon_deg", m.home_lon_deg, "a longitude in [-180, 180]")
+    need(0.0 < m.world_rate_hz <= 50.0, "sim.world_rate_hz", m.world_rate_hz, "a rate in (0, 50] Hz")
+    need(bool(s.swarm_id) and all(ch.isalnum() or ch in "-_" for ch in s.swarm_id), "swarm_id", s.swarm_id,
+         "letters, digits, '-' or '_'")
+
+
+# ---------------------------------------------------------------- loading
+
+
+def builtin_scenarios() -> list[str]:
+    """Names of the scenarios shipped with the package."""
+    folder = resources.files("onboard") / "scenarios"
+    return sorted(p.name[:-5] for p in folder.iterdir() if p.name.endswith(".toml"))
+
+
+def _read_source(name_or_path: str | Path) -> tuple[str, str]:
+    """Return (source label, TOML text) of a built-in name or a path."""
+    text_name = str(name_or_path)
+    path = Path(text_name)
+    if path.suffix == ".toml" or path.exists() or "/" in text_name:
+        try:
+            return str(path), path.read_text(encoding="utf-8")
+        except OSError as e:
+            raise ConfigError(f"{path}: cannot read scenario file: {e.strerror}") from e
+    if text_name in builtin_scenarios():
+        res = resources.files("onboard") / "scenarios" / f"{text_name}.toml"
+        return f"scenario '{text_name}'", res.read_text(encoding="utf-8")
+    raise ConfigError(
+        f"unknown scenario {text_name!r}: expected a file path or one of the built-in scenarios "
+        f"{builtin_scenarios()}"
+    )
+
+
+def load_scenario(
+    name_or_path: str | Path,
+    *,
+    count: int | None = None,
+    overrides: Sequence[str] = (),
+) -> Scenario:
+    """Load a built-in scenario by name or a TOML file, then apply ``-n`` and ``--set`` overrides.
+
+    ``overrides`` are ``"section.key=value"`` strings with TOML values
+    (``planner.rho=1.5``, ``sim.autopilot="ardupilot"`` or ``sim.autopilot=ardupilot``).
+    """
+    source, text = _read_source(name_or_path)
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{source}: not valid TOML: {e}") from e
+    for item in overrides:
+        _apply_override(data, item, source)
+    if count is not None:
+        data.setdefault("vehicles", {})["count"] = count
+    return scenario_from_dict(data, source=source)
+
+
+def _apply_override(data: dict[str, Any], item: str, source: str) -> None:
+    if "=" not in item:
+        raise ConfigError(f"--set {item!r}: expected section.key=value")
+    key, raw = item.split("=", 1)
+    key = key.strip()
+    try:
+        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw.strip()  # bare strings are allowed: sim.autopilot=ardupilot
+    parts = key.split(".")
+    if not all(parts):
+        raise ConfigError(f"--set {item!r}: expected section.key=value")
+    node: Any = data
+    for part in parts[:-1]:
+        node = node.setdefault(part, {})
+        if not isinstance(node, dict):
+            raise ConfigError(f"{source}: --set {key}: {part!r} is not a table")
+    node[parts[-1]] = value
+
+
+def scenario_to_dict(s: Scenario) -> dict[str, Any]:
+    """A JSON-able dict of every parameter (for summaries and logs)."""
+    out = dataclasses.asdict(s)
+    return out

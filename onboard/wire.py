@@ -3,16 +3,25 @@
 This is the only module that defines message schemas. Everything else imports it.
 Positions are [m; local NED x north, y east]; times are seconds of simulated or flight time.
 
-(Minimal first version: message types and keys. The codec, size limits and validation are
-added by the wire-contract work.)
+Codec. A payload is a msgpack array ``[signed, tag]``: ``signed`` is the msgpack encoding of
+``[SCHEMA_VERSION, type_code, sender, seq, t_s, body]`` as bytes, ``tag`` is the HMAC-SHA256 of
+``signed`` under the swarm key, or nil when sent unauthenticated. Arrays travel as
+``[shape, little-endian float64 bytes]``. ``decode`` checks everything (type, shape, finiteness,
+ranges, sizes) and raises only :class:`~onboard.errors.DecodeError` whose ``reason`` names what
+was wrong, for drop counters.
 """
 
 from __future__ import annotations
 
+import math
+import re
 from dataclasses import dataclass, field
 
+import msgpack
 import numpy as np
 
+from onboard.auth import TAG_BYTES, SwarmKey
+from onboard.errors import DecodeError, SwarmError
 from onboard.world import Obstacle
 
 SCHEMA_VERSION = 1
@@ -52,6 +61,10 @@ class AdmmX:
     step: int
     iteration: int
     positions_m: np.ndarray  # (H, 2)
+    # the neighbours it proposes for this step (its nearest audible group members); receivers make
+    # the neighbour relation symmetric: j in N_i iff j proposes i or i proposes j
+    proposed_neighbours: tuple[int, ...] = ()
+    group_id: int = -1  # the group it flies in
 
 
 @dataclass(frozen=True)
@@ -175,3 +188,669 @@ def key_world(swarm_id: str) -> str:
 
 def key_alive(swarm_id: str, i: int | str) -> str:
     return f"swarm/{swarm_id}/alive/{i}"
+
+
+# ---------------------------------------------------------------- limits and identifiers
+
+MAX_PAYLOAD_BYTES = 512 * 1024  # no payload, encoded or received, is larger
+MAX_HORIZON = 256  # rows of any (H, 2) array
+MAX_AGENTS = 1000  # agent ids are 0 .. MAX_AGENTS - 1
+MAX_OBSTACLES = 2000
+MAX_LIST = 1024  # members, visible, neighbours, offsets, hclass entries
+MAX_COUNTERS = 256
+MAX_STR = 64
+MAX_SEQ = 2**63 - 1
+_INT64 = (-(2**63), 2**63 - 1)
+
+SERVICE_IDS = (GROUND_ID, SIM_ID)
+
+TYPE_CODES: dict[type, int] = {t: k + 1 for k, t in enumerate(MESSAGE_TYPES)}
+TYPES_BY_CODE: dict[int, type] = {k: t for t, k in TYPE_CODES.items()}
+
+# kinds returned by parse_key
+KIND_STATE = "state"
+KIND_ADMM_X = "admm_x"
+KIND_ADMM_DUAL = "admm_dual"
+KIND_GROUP = "group"
+KIND_TELEMETRY = "telemetry"
+KIND_ASSIGN = "assign"
+KIND_WORLD = "world"
+KIND_ALIVE = "alive"
+
+KIND_OF_TYPE: dict[type, str] = {
+    AgentState: KIND_STATE,
+    AdmmX: KIND_ADMM_X,
+    AdmmDual: KIND_ADMM_DUAL,
+    GroupReport: KIND_GROUP,
+    Telemetry: KIND_TELEMETRY,
+    Assignment: KIND_ASSIGN,
+    WorldMsg: KIND_WORLD,
+}
+
+AUTH_REASONS = ("bad_tag", "unsigned", "sender_mismatch", "replay")
+
+
+class EncodeError(SwarmError, ValueError):
+    """A message cannot be put on the wire (non-finite array, wrong shape, out of range)."""
+
+
+def is_agent_id(i: object) -> bool:
+    return isinstance(i, int) and not isinstance(i, bool) and 0 <= i < MAX_AGENTS
+
+
+def check_swarm_id(swarm_id: str) -> str:
+    """Return ``swarm_id`` if usable as one key chunk; raise ValueError naming it otherwise."""
+    if not isinstance(swarm_id, str) or not _SWARM_ID_RE.fullmatch(swarm_id):
+        raise ValueError(
+            f"swarm id {swarm_id!r}: expected 1-64 characters of letters, digits, '_', '-' or '.'"
+        )
+    return swarm_id
+
+
+_SWARM_ID_RE = re.compile(r"[A-Za-z0-9_.\-]{1,64}")
+
+
+# ---------------------------------------------------------------- key expressions (parse)
+
+
+@dataclass(frozen=True)
+class ParsedKey:
+    """A key of the wire contract split into its parts. ``agent_id`` is the publishing agent
+    (for ``assign``: the receiving agent; for ``alive``: the token's id, None if not a number);
+    ``peer_id`` is the receiver of an ``admm_dual``."""
+
+    swarm_id: str
+    kind: str
+    agent_id: int | None = None
+    peer_id: int | None = None
+    name: str = ""  # the raw last chunk of an ``alive`` key
+
+
+def _parse_id(chunk: str, key_expr: str) -> int:
+    if not chunk.isdigit() or len(chunk) > 6 or (len(chunk) > 1 and chunk[0] == "0"):
+        raise DecodeError(f"key {key_expr!r}: {chunk!r} is not an id", reason="key")
+    return int(chunk)
+
+
+def parse_key(key_expr: str) -> ParsedKey:
+    """Split a concrete key of ``swarm/<swarm-id>/...``; DecodeError(reason="key") otherwise."""
+    if not isinstance(key_expr, str) or len(key_expr) > 256:
+        raise DecodeError("key is not a string of at most 256 characters", reason="key")
+    parts = key_expr.split("/")
+    if len(parts) < 3 or parts[0] != "swarm" or not _SWARM_ID_RE.fullmatch(parts[1]):
+        raise DecodeError(f"key {key_expr!r}: expected swarm/<swarm-id>/...", reason="key")
+    sid, rest = parts[1], parts[2:]
+    if rest[0] == "agent" and len(rest) >= 3:
+        i = _parse_id(rest[1], key_expr)
+        tail = rest[2:]
+        if tail == ["state"]:
+            return ParsedKey(sid, KIND_STATE, i)
+        if tail == ["admm", "x"]:
+            return ParsedKey(sid, KIND_ADMM_X, i)
+        if len(tail) == 3 and tail[:2] == ["admm", "dual"]:
+            return ParsedKey(sid, KIND_ADMM_DUAL, i, _parse_id(tail[2], key_expr))
+        if tail == ["group"]:
+            return ParsedKey(sid, KIND_GROUP, i)
+        if tail == ["telemetry"]:
+            return ParsedKey(sid, KIND_TELEMETRY, i)
+    elif rest[:2] == ["gs", "assign"] and len(rest) == 3:
+        return ParsedKey(sid, KIND_ASSIGN, _parse_id(rest[2], key_expr))
+    elif rest == ["world", "obstacles"]:
+        return ParsedKey(sid, KIND_WORLD)
+    elif rest[0] == "alive" and len(rest) == 2 and rest[1]:
+        agent = int(rest[1]) if rest[1].isdigit() and len(rest[1]) <= 6 else None
+        return ParsedKey(sid, KIND_ALIVE, agent, name=rest[1])
+    raise DecodeError(f"key {key_expr!r}: not a key of the wire contract", reason="key")
+
+
+def key_for(swarm_id: str, msg: object) -> str:
+    """The key ``msg`` is published on."""
+    check_swarm_id(swarm_id)
+    if isinstance(msg, AgentState):
+        return key_state(swarm_id, msg.sender)
+    if isinstance(msg, AdmmX):
+        return key_admm_x(swarm_id, msg.sender)
+    if isinstance(msg, AdmmDual):
+        return key_admm_dual(swarm_id, msg.sender, msg.receiver)
+    if isinstance(msg, GroupReport):
+        return key_group(swarm_id, msg.sender)
+    if isinstance(msg, Telemetry):
+        return key_telemetry(swarm_id, msg.sender)
+    if isinstance(msg, Assignment):
+        return key_assign(swarm_id, msg.receiver)
+    if isinstance(msg, WorldMsg):
+        return key_world(swarm_id)
+    raise TypeError(f"not a wire message: {type(msg).__name__}")
+
+
+def key_matches_message(parsed: ParsedKey, msg: object) -> bool:
+    """True iff the ids in the key agree with the message (sender, receiver, kind)."""
+    if KIND_OF_TYPE.get(type(msg)) != parsed.kind:
+        return False
+    if isinstance(msg, Assignment):
+        return msg.receiver == parsed.agent_id
+    if isinstance(msg, WorldMsg):
+        return True
+    if isinstance(msg, AdmmDual):
+        return msg.sender == parsed.agent_id and msg.receiver == parsed.peer_id
+    return getattr(msg, "sender", None) == parsed.agent_id
+
+
+def sub_keys(swarm_id: str) -> dict[str, str]:
+    """Key expressions to subscribe to, by kind (wildcards over agents)."""
+    r = key_root(check_swarm_id(swarm_id))
+    return {
+        KIND_STATE: f"{r}/agent/*/state",
+        KIND_ADMM_X: f"{r}/agent/*/admm/x",
+        KIND_ADMM_DUAL: f"{r}/agent/*/admm/dual/*",
+        KIND_GROUP: f"{r}/agent/*/group",
+        KIND_TELEMETRY: f"{r}/agent/*/telemetry",
+        KIND_ASSIGN: f"{r}/gs/assign/*",
+        KIND_WORLD: f"{r}/world/obstacles",
+        KIND_ALIVE: f"{r}/alive/*",
+        "all": f"{r}/**",
+    }
+
+
+# ---------------------------------------------------------------- encoding
+
+
+def _enc_arr(arr: object, name: str, rows: tuple[int, int] | None) -> list:
+    """``[shape, bytes]`` of a finite float64 array: (2,) when rows is None, else (H, 2)."""
+    try:
+        a = np.asarray(arr, dtype=np.float64)
+    except (TypeError, ValueError) as e:
+        raise EncodeError(f"{name}: not a numeric array") from e
+    if rows is None:
+        if a.shape != (2,):
+            raise EncodeError(f"{name}: shape {a.shape}, expected (2,)")
+    elif a.ndim != 2 or a.shape[1] != 2 or not rows[0] <= a.shape[0] <= rows[1]:
+        raise EncodeError(f"{name}: shape {a.shape}, expected (H, 2) with {rows[0]} <= H <= {rows[1]}")
+    if not np.all(np.isfinite(a)):
+        raise EncodeError(f"{name}: contains NaN or infinite values")
+    return [list(a.shape), np.ascontiguousarray(a, dtype="<f8").tobytes()]
+
+
+def _enc_int(v: object, name: str, lo: int = _INT64[0], hi: int = _INT64[1]) -> int:
+    if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, np.integer)):
+        raise EncodeError(f"{name}: {v!r} is not an integer")
+    v = int(v)
+    if not lo <= v <= hi:
+        raise EncodeError(f"{name}: {v} outside [{lo}, {hi}]")
+    return v
+
+
+def _enc_float(v: object, name: str, finite: bool = True) -> float:
+    try:
+        f = float(v)  # type: ignore[arg-type]
+    except (TypeError, ValueError) as e:
+        raise EncodeError(f"{name}: {v!r} is not a number") from e
+    if finite and not math.isfinite(f):
+        raise EncodeError(f"{name}: {f} is not finite")
+    return f
+
+
+def _enc_str(v: object, name: str) -> str:
+    if not isinstance(v, str) or len(v) > MAX_STR:
+        raise EncodeError(f"{name}: expected a string of at most {MAX_STR} characters")
+    return v
+
+
+def _enc_ids(v: object, name: str) -> list[int]:
+    try:
+        ids = [_enc_int(i, name, 0, MAX_AGENTS - 1) for i in v]  # type: ignore[union-attr]
+    except TypeError as e:
+        raise EncodeError(f"{name}: not a sequence of agent ids") from e
+    if len(ids) > MAX_LIST:
+        raise EncodeError(f"{name}: {len(ids)} entries, at most {MAX_LIST}")
+    return ids
+
+
+def _enc_obstacle(o: Obstacle) -> list:
+    return [
+        _enc_int(o.obstacle_id, "obstacle_id"),
+        *(float(x) for x in o.center_m),
+        *(float(x) for x in o.size_m),
+        _enc_float(o.rotation_rad, "rotation_rad"),
+        *(float(x) for x in o.velocity_mps),
+        bool(o.blocks_radio),
+        _enc_str(o.name, "obstacle name"),
+        _enc_float(o.t_ref_s, "t_ref_s"),
+    ]
+
+
+def _body(msg: object) -> list:
+    H = (1, MAX_HORIZON)
+    H0 = (0, MAX_HORIZON)
+    if isinstance(msg, AgentState):
+        return [
+            _enc_arr(msg.pos_m, "pos_m", None),
+            _enc_arr(msg.vel_mps, "vel_mps", None),
+            _enc_str(msg.mode, "mode"),
+            _enc_int(msg.health, "health", 0, 2**32 - 1),
+            _enc_int(msg.step, "step", -1),
+        ]
+    if isinstance(msg, AdmmX):
+        return [
+            _enc_int(msg.step, "step", 0),
+            _enc_int(msg.iteration, "iteration", 0, 2**31 - 1),
+            _enc_arr(msg.positions_m, "positions_m", H),
+        ]
+    if isinstance(msg, AdmmDual):
+        z = _enc_arr(msg.z_m, "z_m", H)
+        lam = _enc_arr(msg.lam, "lam", H)
+        if z[0] != lam[0]:
+            raise EncodeError(f"z_m shape {z[0]} and lam shape {lam[0]} differ")
+        return [
+            _enc_int(msg.receiver, "receiver", 0, MAX_AGENTS - 1),
+            _enc_int(msg.step, "step", 0),
+            _enc_int(msg.iteration, "iteration", 0, 2**31 - 1),
+            z,
+            lam,
+        ]
+    if isinstance(msg, GroupReport):
+        hclass = [[_enc_int(o, "hclass obstacle"), _enc_int(w, "hclass winding")] for o, w in msg.hclass]
+        if len(hclass) > MAX_LIST:
+            raise EncodeError(f"hclass: {len(hclass)} entries, at most {MAX_LIST}")
+        return [
+            _enc_int(msg.step, "step", -1),
+            hclass,
+            _enc_ids(msg.visible, "visible"),
+            _enc_ids(msg.members, "members"),
+            _enc_int(msg.group_id, "group_id"),
+            _enc_int(msg.epoch, "epoch"),
+            [_enc_float(x, "h_scalar", finite=False) for x in msg.h_scalar][:2],
+        ]
+    if isinstance(msg, Telemetry):
+        counters = {_enc_str(k, "counter name"): _enc_int(v, f"counter {k}") for k, v in msg.counters.items()}
+        if len(counters) > MAX_COUNTERS:
+            raise EncodeError(f"counters: {len(counters)} entries, at most {MAX_COUNTERS}")
+        return [
+            _enc_int(msg.step, "step", -1),
+            _enc_str(msg.mode, "mode"),
+            _enc_arr(msg.pos_m, "pos_m", None),
+            _enc_arr(msg.vel_mps, "vel_mps", None),
+            _enc_arr(msg.plan_m, "plan_m", H0),
+            _enc_ids(msg.neighbours, "neighbours"),
+            _enc_int(msg.group_id, "group_id"),
+            _enc_int(msg.epoch, "epoch"),
+            [_enc_float(getattr(msg, f), f, finite=False) for f in _TELEMETRY_FLOATS],
+            _enc_str(msg.solver_status, "solver_status"),
+            bool(msg.arrived),
+            counters,
+        ]
+    if isinstance(msg, Assignment):
+        ids = _enc_ids(list(msg.offsets_m.keys()), "offsets_m keys")
+        offs = np.array([np.asarray(msg.offsets_m[j], dtype=np.float64) for j in msg.offsets_m])
+        offs = offs.reshape(len(ids), 2) if len(ids) else np.zeros((0, 2))
+        return [
+            _enc_int(msg.receiver, "receiver", 0, MAX_AGENTS - 1),
+            _enc_int(msg.epoch, "epoch", 0),
+            _enc_int(msg.group_id, "group_id"),
+            _enc_ids(msg.members, "members"),
+            _enc_arr(msg.destination_m, "destination_m", None),
+            _enc_arr(msg.group_center_m, "group_center_m", None),
+            ids,
+            _enc_arr(offs, "offsets_m", (0, MAX_LIST)),
+        ]
+    if isinstance(msg, WorldMsg):
+        if len(msg.obstacles) > MAX_OBSTACLES:
+            raise EncodeError(f"obstacles: {len(msg.obstacles)}, at most {MAX_OBSTACLES}")
+        return [
+            _enc_arr(msg.bottom_left_m, "bottom_left_m", None),
+            _enc_arr(msg.top_right_m, "top_right_m", None),
+            [_enc_obstacle(o) for o in msg.obstacles],
+        ]
+    raise EncodeError(f"not a wire message: {type(msg).__name__}")
+
+
+_TELEMETRY_FLOATS = (
+    "prediction_ms",
+    "coordination_ms",
+    "waiting_ms",
+    "update_ms",
+    "primal_residual",
+    "dual_residual",
+    "fitness_deg",
+    "slack",
+)
+
+
+def encode(msg: object, *, seq: int, key: SwarmKey | None = None) -> bytes:
+    """Encode ``msg`` with sender sequence number ``seq``; sign it when ``key`` is given.
+
+    Raises :class:`EncodeError` (a ValueError) for a message that would not pass ``decode``:
+    nothing non-finite or mis-shaped is ever sent.
+    """
+    code = TYPE_CODES.get(type(msg))
+    if code is None:
+        raise EncodeError(f"not a wire message: {type(msg).__name__}")
+    sender = _enc_int(msg.sender, "sender", 0, 65535)  # type: ignore[attr-defined]
+    _check_sender_kind(type(msg), sender, EncodeError)
+    header = [
+        SCHEMA_VERSION,
+        code,
+        sender,
+        _enc_int(seq, "seq", 0, MAX_SEQ),
+        _enc_float(msg.t_s, "t_s"),  # type: ignore[attr-defined]
+        _body(msg),
+    ]
+    signed = msgpack.packb(header, use_bin_type=True)
+    tag = key.sign(signed) if key is not None else None
+    out = msgpack.packb([signed, tag], use_bin_type=True)
+    if len(out) > MAX_PAYLOAD_BYTES:
+        raise EncodeError(f"{type(msg).__name__}: {len(out)} bytes, at most {MAX_PAYLOAD_BYTES}")
+    return out
+
+
+def _check_sender_kind(cls: type, sender: int, err: type[Exception]) -> None:
+    if cls is Assignment:
+        ok = sender == GROUND_ID
+    elif cls is WorldMsg:
+        ok = sender in SERVICE_IDS
+    else:
+        ok = 0 <= sender < MAX_AGENTS
+    if not ok:
+        if err is DecodeError:
+            raise DecodeError(f"{cls.__name__}: sender {sender} not allowed", reason="sender")
+        raise err(f"{cls.__name__}: sender {sender} not allowed for this message type")
+
+
+# ---------------------------------------------------------------- decoding
+
+
+@dataclass(frozen=True)
+class Decoded:
+    """A validated inbound message and its envelope."""
+
+    msg: object
+    seq: int
+    sender: int
+    t_s: float
+    authenticated: bool
+
+
+def _bad(msg: str, reason: str = "schema") -> DecodeError:
+    return DecodeError(msg, reason=reason)
+
+
+def _d_list(v: object, name: str, n: int | None = None, max_len: int = MAX_LIST) -> list:
+    if not isinstance(v, list):
+        raise _bad(f"{name}: expected a list")
+    if n is not None and len(v) != n:
+        raise _bad(f"{name}: {len(v)} fields, expected {n}")
+    if len(v) > max_len:
+        raise _bad(f"{name}: {len(v)} entries, at most {max_len}", "size")
+    return v
+
+
+def _d_int(v: object, name: str, lo: int = _INT64[0], hi: int = _INT64[1]) -> int:
+    if isinstance(v, bool) or not isinstance(v, int):
+        raise _bad(f"{name}: expected an integer")
+    if not lo <= v <= hi:
+        raise _bad(f"{name}: {v} outside [{lo}, {hi}]", "range")
+    return v
+
+
+def _d_float(v: object, name: str, finite: bool = True) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise _bad(f"{name}: expected a number")
+    f = float(v)
+    if finite and not math.isfinite(f):
+        raise _bad(f"{name}: not finite", "nonfinite")
+    return f
+
+
+def _d_str(v: object, name: str) -> str:
+    if not isinstance(v, str):
+        raise _bad(f"{name}: expected a string")
+    if len(v) > MAX_STR:
+        raise _bad(f"{name}: longer than {MAX_STR}", "size")
+    return v
+
+
+def _d_bool(v: object, name: str) -> bool:
+    if not isinstance(v, bool):
+        raise _bad(f"{name}: expected true or false")
+    return v
+
+
+def _d_ids(v: object, name: str) -> tuple[int, ...]:
+    return tuple(_d_int(i, name, 0, MAX_AGENTS - 1) for i in _d_list(v, name))
+
+
+def _d_arr(v: object, name: str, rows: tuple[int, int] | None) -> np.ndarray:
+    """A read-only float64 array from ``[shape, bytes]``; checked before any allocation."""
+    shape_l, data = _d_list(v, name, 2)
+    shape = _d_list(shape_l, f"{name} shape", max_len=2)
+    if rows is None:
+        if len(shape) != 1 or shape[0] != 2:
+            raise _bad(f"{name}: shape {shape}, expected [2]", "shape")
+    elif (
+        len(shape) != 2
+        or shape[1] != 2
+        or isinstance(shape[0], bool)
+        or not isinstance(shape[0], int)
+        or not rows[0] <= shape[0] <= rows[1]
+    ):
+        raise _bad(f"{name}: shape {shape}, expected [H, 2] with {rows[0]} <= H <= {rows[1]}", "shape")
+    count = 2 if rows is None else shape[0] * 2
+    if not isinstance(data, bytes) or len(data) != 8 * count:
+        raise _bad(f"{name}: expected {8 * count} bytes of float64", "shape")
+    a = np.frombuffer(data, dtype="<f8").astype(np.float64).reshape(tuple(shape))
+    if not np.all(np.isfinite(a)):
+        raise _bad(f"{name}: contains NaN or infinite values", "nonfinite")
+    a.setflags(write=False)
+    return a
+
+
+def _d_obstacle(v: object, t_name: str) -> Obstacle:
+    f = _d_list(v, t_name, 11)
+    try:
+        return Obstacle(
+            obstacle_id=_d_int(f[0], "obstacle_id"),
+            center_m=np.array([_d_float(f[1], "center"), _d_float(f[2], "center")]),
+            size_m=np.array([_d_float(f[3], "size"), _d_float(f[4], "size")]),
+            rotation_rad=_d_float(f[5], "rotation_rad"),
+            velocity_mps=np.array([_d_float(f[6], "velocity"), _d_float(f[7], "velocity")]),
+            blocks_radio=_d_bool(f[8], "blocks_radio"),
+            name=_d_str(f[9], "obstacle name"),
+            t_ref_s=_d_float(f[10], "t_ref_s"),
+        )
+    except DecodeError:
+        raise
+    except ValueError as e:
+        raise _bad(f"{t_name}: {e}", "range") from e
+
+
+def _decode_body(cls: type, sender: int, t_s: float, body: object) -> object:
+    H = (1, MAX_HORIZON)
+    H0 = (0, MAX_HORIZON)
+    name = cls.__name__
+    if cls is AgentState:
+        b = _d_list(body, name, 5)
+        return AgentState(
+            sender=sender,
+            t_s=t_s,
+            pos_m=_d_arr(b[0], "pos_m", None),
+            vel_mps=_d_arr(b[1], "vel_mps", None),
+            mode=_d_str(b[2], "mode"),
+            health=_d_int(b[3], "health", 0, 2**32 - 1),
+            step=_d_int(b[4], "step", -1),
+        )
+    if cls is AdmmX:
+        b = _d_list(body, name, 3)
+        return AdmmX(
+            sender=sender,
+            t_s=t_s,
+            step=_d_int(b[0], "step", 0),
+            iteration=_d_int(b[1], "iteration", 0, 2**31 - 1),
+            positions_m=_d_arr(b[2], "positions_m", H),
+        )
+    if cls is AdmmDual:
+        b = _d_list(body, name, 5)
+        z = _d_arr(b[3], "z_m", H)
+        lam = _d_arr(b[4], "lam", H)
+        if z.shape != lam.shape:
+            raise _bad(f"z_m shape {z.shape} and lam shape {lam.shape} differ", "shape")
+        return AdmmDual(
+            sender=sender,
+            receiver=_d_int(b[0], "receiver", 0, MAX_AGENTS - 1),
+            t_s=t_s,
+            step=_d_int(b[1], "step", 0),
+            iteration=_d_int(b[2], "iteration", 0, 2**31 - 1),
+            z_m=z,
+            lam=lam,
+        )
+    if cls is GroupReport:
+        b = _d_list(body, name, 7)
+        hclass = tuple(
+            (_d_int(p[0], "hclass obstacle"), _d_int(p[1], "hclass winding"))
+            for p in (_d_list(e, "hclass entry", 2) for e in _d_list(b[1], "hclass"))
+        )
+        hs = _d_list(b[6], "h_scalar", 2)
+        return GroupReport(
+            sender=sender,
+            t_s=t_s,
+            step=_d_int(b[0], "step", -1),
+            hclass=hclass,
+            visible=_d_ids(b[2], "visible"),
+            members=_d_ids(b[3], "members"),
+            group_id=_d_int(b[4], "group_id"),
+            epoch=_d_int(b[5], "epoch"),
+            h_scalar=(_d_float(hs[0], "h_scalar", False), _d_float(hs[1], "h_scalar", False)),
+        )
+    if cls is Telemetry:
+        b = _d_list(body, name, 12)
+        fl = _d_list(b[8], "telemetry floats", len(_TELEMETRY_FLOATS))
+        counters_raw = b[11]
+        if not isinstance(counters_raw, dict):
+            raise _bad("counters: expected a map")
+        if len(counters_raw) > MAX_COUNTERS:
+            raise _bad(f"counters: more than {MAX_COUNTERS}", "size")
+        counters = {_d_str(k, "counter name"): _d_int(v, "counter") for k, v in counters_raw.items()}
+        return Telemetry(
+            sender=sender,
+            t_s=t_s,
+            step=_d_int(b[0], "step", -1),
+            mode=_d_str(b[1], "mode"),
+            pos_m=_d_arr(b[2], "pos_m", None),
+            vel_mps=_d_arr(b[3], "vel_mps", None),
+            plan_m=_d_arr(b[4], "plan_m", H0),
+            neighbours=_d_ids(b[5], "neighbours"),
+            group_id=_d_int(b[6], "group_id"),
+            epoch=_d_int(b[7], "epoch"),
+            solver_status=_d_str(b[9], "solver_status"),
+            arrived=_d_bool(b[10], "arrived"),
+            counters=counters,
+            **{f: _d_float(x, f, finite=False) for f, x in zip(_TELEMETRY_FLOATS, fl, strict=True)},
+        )
+    if cls is Assignment:
+        b = _d_list(body, name, 8)
+        ids = _d_ids(b[6], "offsets_m keys")
+        offs = _d_arr(b[7], "offsets_m", (0, MAX_LIST))
+        if offs.shape[0] != len(ids) or len(set(ids)) != len(ids):
+            raise _bad("offsets_m: ids and rows differ or ids repeat", "shape")
+        offsets = {}
+        for j, row in zip(ids, offs, strict=True):
+            r = row.copy()
+            r.setflags(write=False)
+            offsets[j] = r
+        return Assignment(
+            sender=sender,
+            t_s=t_s,
+            receiver=_d_int(b[0], "receiver", 0, MAX_AGENTS - 1),
+            epoch=_d_int(b[1], "epoch", 0),
+            group_id=_d_int(b[2], "group_id"),
+            members=_d_ids(b[3], "members"),
+            destination_m=_d_arr(b[4], "destination_m", None),
+            group_center_m=_d_arr(b[5], "group_center_m", None),
+            offsets_m=offsets,
+        )
+    if cls is WorldMsg:
+        b = _d_list(body, name, 3)
+        obs = _d_list(b[2], "obstacles", max_len=MAX_OBSTACLES)
+        return WorldMsg(
+            sender=sender,
+            t_s=t_s,
+            bottom_left_m=_d_arr(b[0], "bottom_left_m", None),
+            top_right_m=_d_arr(b[1], "top_right_m", None),
+            obstacles=tuple(_d_obstacle(o, f"obstacle[{k}]") for k, o in enumerate(obs)),
+        )
+    raise _bad(f"no decoder for {name}")  # pragma: no cover
+
+
+_UNPACK_LIMITS = {
+    "max_bin_len": MAX_PAYLOAD_BYTES,
+    "max_str_len": 4 * MAX_STR,
+    "max_array_len": MAX_OBSTACLES + 16,
+    "max_map_len": MAX_COUNTERS,
+    "max_ext_len": 0,
+}
+
+
+def _unpack(data: bytes, what: str) -> object:
+    try:
+        return msgpack.unpackb(data, raw=False, use_list=True, strict_map_key=True, **_UNPACK_LIMITS)
+    except Exception as e:  # msgpack raises many types (ExtraData, FormatError, ValueError...)
+        raise DecodeError(f"{what}: not valid msgpack ({type(e).__name__})", reason="msgpack") from e
+
+
+def peek_header(payload: bytes) -> tuple[int, int, int, float] | None:
+    """(type_code, sender, seq, t_s) of a payload without validating it, or None."""
+    try:
+        outer = _unpack(payload, "payload")
+        inner = _unpack(outer[0], "message")  # type: ignore[index]
+        return int(inner[1]), int(inner[2]), int(inner[3]), float(inner[4])  # type: ignore[index]
+    except Exception:
+        return None
+
+
+def decode(payload: bytes, *, key: SwarmKey | None = None) -> Decoded:
+    """Validate and decode one payload; raise only DecodeError (see ``reason``).
+
+    With ``key`` the tag must be present and correct (reasons ``"unsigned"``, ``"bad_tag"``);
+    without a key a tag is not checked and ``authenticated`` is False.
+    """
+    try:
+        return _decode(payload, key)
+    except DecodeError:
+        raise
+    except Exception as e:  # a validation path missed above; still only DecodeError escapes
+        raise DecodeError(f"malformed message ({type(e).__name__}: {e})", reason="schema") from e
+
+
+def _decode(payload: bytes, key: SwarmKey | None) -> Decoded:
+    if not isinstance(payload, (bytes, bytearray, memoryview)):
+        raise _bad(f"payload is {type(payload).__name__}, expected bytes", "type")
+    payload = bytes(payload)
+    if len(payload) > MAX_PAYLOAD_BYTES:
+        raise _bad(f"payload of {len(payload)} bytes, at most {MAX_PAYLOAD_BYTES}", "size")
+    outer = _unpack(payload, "payload")
+    if not isinstance(outer, list) or len(outer) != 2 or not isinstance(outer[0], bytes):
+        raise _bad("payload: expected [message bytes, tag]", "envelope")
+    signed, tag = outer
+    if tag is not None and (not isinstance(tag, bytes) or len(tag) != TAG_BYTES):
+        raise _bad("payload: tag is not 32 bytes", "envelope")
+    authenticated = False
+    if key is not None:
+        if tag is None:
+            raise _bad("message is not signed", "unsigned")
+        if not key.verify(signed, tag):
+            raise _bad("message tag does not verify under the swarm key", "bad_tag")
+        authenticated = True
+    header = _unpack(signed, "message")
+    if not isinstance(header, list) or len(header) != 6:
+        raise _bad("message: expected [version, type, sender, seq, t_s, body]", "envelope")
+    version, code, sender, seq, t_s, body = header
+    if version != SCHEMA_VERSION:
+        raise _bad(f"schema version {version!r}, expected {SCHEMA_VERSION}", "version")
+    if isinstance(code, bool) or not isinstance(code, int) or code not in TYPES_BY_CODE:
+        raise _bad(f"unknown message type {code!r}", "type")
+    cls = TYPES_BY_CODE[code]
+    sender = _d_int(sender, "sender", 0, 65535)
+    _check_sender_kind(cls, sender, DecodeError)
+    seq = _d_int(seq, "seq", 0, MAX_SEQ)
+    t_s = _d_float(t_s, "t_s")
+    msg = _decode_body(cls, sender, t_s, body)
+    return Decoded(msg=msg, seq=seq, sender=sender, t_s=t_s, authenticated=authenticated)

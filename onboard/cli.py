@@ -1,0 +1,142 @@
+"""``swarm-onboard``: the per-vehicle companion process.
+
+    swarm-onboard --id I --scenario S [--mavlink URL] [--zenoh-config FILE] [--key FILE]
+    swarm-onboard replay FILE.mcap --id I --verify
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+from collections.abc import Sequence
+
+from onboard.errors import ConfigError
+
+log = logging.getLogger("onboard")
+
+
+def _add_common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scenario", default="paper", help="built-in scenario name or TOML file")
+    p.add_argument("-n", "--count", type=int, default=None, help="override vehicles.count")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a scenario field, e.g. planner.rho=1.5 (repeatable)")
+    p.add_argument("--log-level", default="INFO")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="swarm-onboard", description=__doc__.split("\n\n")[0])
+    p.add_argument("--id", type=int, required=False, help="vehicle id (index from 0)")
+    _add_common(p)
+    p.add_argument("--mavlink", default=None,
+                   help="MAVLink URL of the autopilot (default udpin:0.0.0.0:<14540+id>, the PX4 "
+                        "SITL convention; e.g. serial:/dev/ttyAMA0:921600 or udpin:0.0.0.0:14550)")
+    p.add_argument("--zenoh-config", default=None, help="Zenoh JSON5 configuration file")
+    p.add_argument("--zenoh-base-port", type=int, default=7447,
+                   help="port plan for one machine when no --zenoh-config is given")
+    p.add_argument("--key", default=None, help="pre-shared swarm key file (else $SWARM_KEY)")
+    p.add_argument("--lockstep", action="store_true",
+                   help="the autopilot is a lockstep simulator: use long exchange waits")
+    p.add_argument("--clock", choices=("autopilot", "system"), default="autopilot",
+                   help="time base of control steps: autopilot time_boot_ms (simulation, one "
+                        "autopilot clock) or this computer's clock (real vehicles, synced clocks)")
+    p.add_argument("--no-link-filter", action="store_true",
+                   help="do not emulate radio range/line of sight even if the scenario asks")
+    return p
+
+
+def build_replay_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="swarm-onboard replay",
+                                description="re-run a vehicle's planner on a recording")
+    p.add_argument("file", help="MCAP recording (traffic.mcap of a run)")
+    p.add_argument("--id", type=int, required=True)
+    _add_common(p)
+    p.add_argument("--verify", action="store_true",
+                   help="compare the re-computed outbound messages with the recorded ones")
+    p.add_argument("--tol", type=float, default=1e-6, help="absolute tolerance [m] of plans")
+    p.add_argument("--key", default=None)
+    return p
+
+
+def _setup_logging(level: str, agent_id: int | None) -> None:
+    fmt = f"%(asctime)s %(levelname)s [agent {agent_id}] %(name)s: %(message)s"
+    logging.basicConfig(level=getattr(logging, level.upper(), logging.INFO), format=fmt)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] == "replay":
+        args = build_replay_parser().parse_args(argv[1:])
+        _setup_logging(args.log_level, args.id)
+        from onboard.replay import replay_main
+
+        try:
+            return replay_main(args)
+        except ConfigError as e:
+            print(f"swarm-onboard: {e}", file=sys.stderr)
+            return 2
+    args = build_parser().parse_args(argv)
+    if args.id is None:
+        print("swarm-onboard: --id is required", file=sys.stderr)
+        return 2
+    _setup_logging(args.log_level, args.id)
+    try:
+        return run(args)
+    except ConfigError as e:
+        print(f"swarm-onboard: {e}", file=sys.stderr)
+        return 2
+
+
+def run(args: argparse.Namespace) -> int:
+    from onboard.agent import OnboardAgent
+    from onboard.auth import SwarmKey
+    from onboard.mavlink_adapter import Autopilot
+    from onboard.scenario import load_scenario
+    from onboard.transport.bus import SwarmBus
+    from onboard.transport.linkfilter import LinkFilter
+    from onboard.transport.zenoh_transport import ZenohTransport, mesh_endpoints
+
+    scenario = load_scenario(args.scenario, count=args.count, overrides=args.overrides)
+    n = scenario.vehicles.count
+    if not 0 <= args.id < n:
+        raise ConfigError(f"--id {args.id}: expected a vehicle id in [0, {n - 1}] for "
+                          f"scenario {scenario.name!r} with {n} vehicles")
+    key = SwarmKey.load(args.key)
+    if args.zenoh_config:
+        transport = ZenohTransport.open(config_file=args.zenoh_config)
+    else:
+        listen, connect = mesh_endpoints(args.zenoh_base_port, n, args.id)
+        transport = ZenohTransport.open(listen=listen, connect=connect)
+    link = None
+    if scenario.radio.emulate and not args.no_link_filter:
+        link = LinkFilter(args.id, scenario.radio, seed=scenario.sim.seed)
+    bus = SwarmBus(transport, scenario.swarm_id, args.id, key=key, link=link)
+    url = args.mavlink or f"udpin:0.0.0.0:{scenario.sim.base_port + args.id}"
+    autopilot = Autopilot(url, target_system=args.id + 1,
+                          max_speed_mps=scenario.vehicles.max_speed_mps)
+    stop = threading.Event()
+
+    def _on_signal(signum, _frame) -> None:
+        log.info("signal %d: hold and exit", signum)
+        stop.set()
+
+    signal.signal(signal.SIGTERM, _on_signal)
+    signal.signal(signal.SIGINT, _on_signal)
+    agent = OnboardAgent(args.id, scenario, autopilot, bus, lockstep=args.lockstep,
+                         clock=args.clock, stop_event=stop)
+    try:
+        return agent.run()
+    finally:
+        bus.close()
+        autopilot.close()
+        transport.close()
+
+
+def entry() -> None:
+    sys.exit(main())
+
+
+if __name__ == "__main__":
+    entry()

@@ -103,7 +103,7 @@ def follow_plan(
         ref_p, ref_v = plan_pos_m[-1], np.zeros(2)
     else:
         s = max(s, 0.0)
-        k = int(math.floor(s))
+        k = math.floor(s)
         w = s - k
         ref_p = (1.0 - w) * plan_pos_m[k] + w * plan_pos_m[k + 1]
         ref_v = (1.0 - w) * plan_vel_mps[k] + w * plan_vel_mps[k + 1]
@@ -257,7 +257,7 @@ class OnboardAgent:
         return pos.time_s if self.clock == "autopilot" else time.time()
 
     def _step_of(self, t_s: float) -> int:
-        return int(math.floor(t_s / self.cfg.ts_s + 1e-6))
+        return math.floor(t_s / self.cfg.ts_s + 1e-6)
 
     # ------------------------------------------------------------ main loop
 
@@ -559,6 +559,7 @@ class OnboardAgent:
                 slack=float(result.slack_max),
                 arrived=self.arrived,
                 counters={str(a): int(b) for a, b in counters.items() if isinstance(b, int)},
+                members=tuple(self.group_members),
             )
         )
         log.debug(

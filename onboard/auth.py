@@ -47,7 +47,9 @@ def _secret_from_bytes(raw: bytes, origin: str) -> bytes:
         text = None
     if text is not None:
         if not text:
-            raise ConfigError(f"{origin}: swarm key is empty: expected at least {MIN_KEY_BYTES} bytes")
+            raise ConfigError(
+                f"{origin}: swarm key is empty: expected at least {MIN_KEY_BYTES} bytes"
+            )
         try:
             secret = bytes.fromhex(text) if len(text) % 2 == 0 else text.encode("utf-8")
         except ValueError:
@@ -97,7 +99,9 @@ class SwarmKey:
         return cls(_secret_from_bytes(value.encode("utf-8"), f"${var}"), origin=f"${var}")
 
     @classmethod
-    def load(cls, path: str | os.PathLike[str] | None = None, var: str = "SWARM_KEY") -> SwarmKey | None:
+    def load(
+        cls, path: str | os.PathLike[str] | None = None, var: str = "SWARM_KEY"
+    ) -> SwarmKey | None:
         """The key from ``path`` if given, else from ``$var``; None (and one warning) if neither."""
         if path is not None and str(path) != "":
             return cls.from_file(path)

@@ -20,6 +20,23 @@ What it does, in the order a flight uses it:
 
 Coordinates: local NED, x north, y east [m]; altitude is the autopilot's business (vz = 0).
 
+On a real vehicle (the simulator needs none of this):
+
+- Take off first: ``start_control(..., takeoff_alt_m=H)``. Armed on the ground with vz = 0 the
+  vehicle would stay there, and both autopilots disarm an idle armed vehicle after a while
+  (PX4 COM_DISARM_PRFLT, ArduPilot DISARM_DELAY, about 10 s by default).
+- PX4: a MAVLink instance in Onboard mode on the companion's port (MAV_n_CONFIG, MAV_n_MODE,
+  MAV_n_RATE); COM_OF_LOSS_T (how long without setpoints before the offboard failsafe) and
+  COM_OBL_RC_ACT (what it does then); without an RC transmitter COM_RC_IN_MODE = 4 and/or
+  COM_RCL_EXCEPT bit 2 (value 4: no RC-loss failsafe in offboard); NAV_DLL_ACT for the ground
+  link; a valid local position estimate (GPS, flow, mocap) or OFFBOARD is refused.
+- ArduPilot copter: an EKF origin (GPS fix, or SET_GPS_GLOBAL_ORIGIN indoors) or GUIDED is
+  refused; ARMING_CHECK passes; SERIALn_PROTOCOL = 2 (MAVLink 2) on the companion's port.
+  A velocity command lasts 3 s, so the stream here (one per position, 50 Hz) is ample. Its
+  GCS failsafe listens to SYSID_MYGCS (255), not to this companion's heartbeat.
+- vz = 0 commands zero climb rate, not a fixed altitude: the autopilot's altitude estimate may
+  drift slowly over a long flight.
+
 Threading: an :class:`Autopilot` is used from one thread. Input is read only inside its calls
 (``next_position``, ``status``, ``lost``, ...), which drain whatever is pending on the socket, so
 a caller that stops calling stops noticing anything.
@@ -42,8 +59,8 @@ from onboard.errors import AutopilotError, ConfigError
 
 os.environ.setdefault("MAVLINK20", "1")
 
-from pymavlink import mavutil  # noqa: E402
-from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 log = logging.getLogger(__name__)
 
@@ -83,6 +100,10 @@ PX4_AUTO_SUB_MODES = {
 PX4_MAIN_OFFBOARD = 6
 PX4_MAIN_AUTO = 4
 PX4_SUB_AUTO_LOITER = 3
+_PX4_MODE_CODES: dict[str, tuple[int, int]] = {
+    name: (main, 0) for main, name in PX4_MAIN_MODES.items() if main != PX4_MAIN_AUTO
+}
+_PX4_MODE_CODES.update({f"AUTO.{name}": (PX4_MAIN_AUTO, sub) for sub, name in PX4_AUTO_SUB_MODES.items()})
 
 # ArduCopter custom_mode numbers.
 COPTER_MODES = {
@@ -113,6 +134,7 @@ COPTER_MODES = {
     27: "AUTO_RTL",
 }
 COPTER_GUIDED = 4
+_COPTER_MODE_CODES = {name: number for number, name in COPTER_MODES.items()}
 COPTER_LOITER = 5
 COPTER_BRAKE = 17
 
@@ -234,6 +256,51 @@ def sanitize_velocity(vel_mps: Any, max_speed_mps: float) -> np.ndarray:
     return v
 
 
+_NETWORK_PREFIXES = ("udpin:", "udpout:", "udp:", "tcp:", "tcpin:")
+DEFAULT_SERIAL_BAUD = 921600
+
+
+def parse_url(url: str) -> tuple[str, int]:
+    """Split a MAVLink URL into (pymavlink device, baud rate).
+
+    Accepted: ``udpin:HOST:PORT`` (listen), ``udpout:HOST:PORT``, ``udp:HOST:PORT``,
+    ``tcp:HOST:PORT``, ``tcpin:HOST:PORT``, ``serial:DEVICE[:BAUD]`` and a bare ``/dev/...``
+    path with an optional ``,BAUD`` or ``:BAUD``. Anything else (log files, programs, ...) is a
+    ConfigError naming the URL.
+    """
+    if not isinstance(url, str) or not url.strip():
+        raise ConfigError(f"mavlink url {url!r}: expected a connection string like udpin:0.0.0.0:14540")
+    url = url.strip()
+    if url.startswith(_NETWORK_PREFIXES):
+        rest = url.split(":", 1)[1]
+        host, _, port = rest.rpartition(":")
+        if not host or not port.isdigit() or not 0 < int(port) < 65536:
+            raise ConfigError(f"mavlink url {url!r}: expected HOST:PORT with a port in [1, 65535] after the scheme")
+        return url, DEFAULT_SERIAL_BAUD
+    if url.startswith("serial:"):
+        path = url[len("serial:"):]
+    elif url.startswith("/dev/") or url.upper().startswith("COM"):
+        path = url
+    else:
+        raise ConfigError(
+            f"mavlink url {url!r}: expected udpin:/udpout:/udp:/tcp:/tcpin:HOST:PORT, "
+            "serial:DEVICE[:BAUD] or a /dev/ path"
+        )
+    baud = DEFAULT_SERIAL_BAUD
+    for sep in (",", ":"):
+        head, found, tail = path.rpartition(sep)
+        if found and tail.isdigit():
+            path, baud = head, int(tail)
+            break
+    if not path or baud <= 0:
+        raise ConfigError(f"mavlink url {url!r}: expected a serial device and a baud rate > 0")
+    return path, baud
+
+
+def _is_real(x: Any) -> bool:
+    return isinstance(x, (int, float, np.integer, np.floating)) and not isinstance(x, bool)
+
+
 def _readonly(a: np.ndarray) -> np.ndarray:
     a.setflags(write=False)
     return a
@@ -245,11 +312,12 @@ def _readonly(a: np.ndarray) -> np.ndarray:
 class Autopilot:
     """MAVLink 2 client of one autopilot.
 
-    ``url`` is a pymavlink connection string (``udpin:0.0.0.0:14540`` listens for PX4 SITL
-    instance 0; ``udpout:``, ``tcp:`` and serial devices work too). ``target_system`` pins the
+    ``url`` is a MAVLink URL (see :func:`parse_url`: ``udpin:0.0.0.0:14540`` listens for PX4
+    SITL instance 0; ``udpout:``, ``tcp:`` and ``serial:/dev/ttyAMA0:921600`` work too). ``target_system`` pins the
     autopilot's system id (else the first autopilot heartbeat decides). ``max_speed_mps`` bounds
     every setpoint. ``heartbeat_timeout_s`` is how long without a HEARTBEAT makes the link
     :attr:`lost`. ``tlog_path`` writes every message sent and received as a ``.tlog``.
+    ``clock`` is the wall clock [s] behind every timeout (injectable for tests).
     """
 
     def __init__(
@@ -262,11 +330,10 @@ class Autopilot:
         tlog_path: str | os.PathLike[str] | None = None,
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
-        if not isinstance(url, str) or not url:
-            raise ConfigError(f"mavlink url {url!r}: expected a connection string like udpin:0.0.0.0:14540")
-        if not (isinstance(max_speed_mps, (int, float)) and math.isfinite(max_speed_mps) and max_speed_mps > 0):
+        parse_url(url)  # refuse a bad URL before anything else
+        if not (_is_real(max_speed_mps) and math.isfinite(max_speed_mps) and max_speed_mps > 0):
             raise ConfigError(f"max_speed_mps {max_speed_mps!r}: expected a finite speed > 0 m/s")
-        if not (math.isfinite(heartbeat_timeout_s) and heartbeat_timeout_s > 0):
+        if not (_is_real(heartbeat_timeout_s) and math.isfinite(heartbeat_timeout_s) and heartbeat_timeout_s > 0):
             raise ConfigError(f"heartbeat_timeout_s {heartbeat_timeout_s!r}: expected a timeout > 0 s")
         if target_system is not None and not 1 <= int(target_system) <= 255:
             raise ConfigError(f"target_system {target_system!r}: expected a MAVLink system id in [1, 255]")
@@ -278,15 +345,17 @@ class Autopilot:
         self._target_component = 1
         self._info: AutopilotInfo | None = None
 
+        device, baud = parse_url(url)
         try:
             self._conn = mavutil.mavlink_connection(
-                url,
+                device,
+                baud=baud,
                 dialect=DIALECT,
                 source_system=self._target_system or 1,
                 source_component=mavlink.MAV_COMP_ID_ONBOARD_COMPUTER,
                 autoreconnect=True,
             )
-        except (OSError, ValueError) as e:
+        except (OSError, ValueError, ImportError) as e:
             raise AutopilotError(f"cannot open MAVLink connection {url!r}: {e}") from e
         self._conn.robust_parsing = True
         self._conn.mav.robust_parsing = True
@@ -296,6 +365,7 @@ class Autopilot:
             try:
                 self._tlog = open(tlog_path, "wb")  # noqa: SIM115 - closed in close()
             except OSError as e:
+                self._conn.close()
                 raise AutopilotError(f"cannot open telemetry log {os.fspath(tlog_path)!r}: {e}") from e
             self._conn.mav.set_send_callback(self._log_sent)
 
@@ -307,6 +377,9 @@ class Autopilot:
         self._system_status = 0
         self._landed_state = 0
         self._last_statustext = ""
+        self._statustexts: list[str] = []
+        self._texts_since = 0
+        self._home_amsl_m: float | None = None
         self._lost_reported = False
         self._hb_count = 0
         self._acks: dict[int, int] = {}  # command -> last result
@@ -328,6 +401,7 @@ class Autopilot:
             "malformed": 0,
             "ignored": 0,
             "foreign": 0,
+            "before_connect": 0,
             "setpoints_sent": 0,
             "setpoints_sanitized": 0,
             "commands_sent": 0,
@@ -410,55 +484,147 @@ class Autopilot:
 
     # ------------------------------------------------------------ taking control
 
-    def start_control(self, timeout_s: float, *, prestream_s: float = 1.0) -> None:
+    def start_control(
+        self,
+        timeout_s: float,
+        *,
+        prestream_s: float = 1.0,
+        takeoff_alt_m: float | None = None,
+    ) -> None:
         """Take control: the vehicle ends armed in OFFBOARD (PX4) or GUIDED (ArduPilot).
 
-        Sequence (every wait also answers each LOCAL_POSITION_NED with a zero-velocity setpoint
-        stamped with its time_boot_ms, and keeps a >= 20 Hz setpoint stream on a timer):
+        Every wait in here answers each LOCAL_POSITION_NED with a zero-velocity setpoint stamped
+        with its time_boot_ms and keeps a >= 20 Hz setpoint stream on a timer, so a lockstep
+        simulator frozen at t = 0 and a real autopilot's offboard watchdog are both served.
 
-        - PX4: stream setpoints for ``prestream_s`` (PX4 wants the stream before it accepts
-          OFFBOARD; recent versions want > 1 s), MAV_CMD_DO_SET_MODE(1, 6, 0) until the
-          HEARTBEAT shows OFFBOARD, then MAV_CMD_COMPONENT_ARM_DISARM(1) until it shows armed.
-        - ArduPilot: MAV_CMD_DO_SET_MODE(1, 4) until GUIDED, then arm the same way.
+        PX4, ``takeoff_alt_m`` None (vehicle already flying, or the simulator):
+            stream setpoints for ``prestream_s`` (PX4 accepts OFFBOARD only while they stream;
+            recent versions want > 1 s of them), MAV_CMD_DO_SET_MODE(1, 6, 0) until the HEARTBEAT
+            shows OFFBOARD, MAV_CMD_COMPONENT_ARM_DISARM(1) until it shows armed.
+        PX4 with ``takeoff_alt_m`` (vehicle on the ground):
+            stream, arm in the current mode, MAV_CMD_NAV_TAKEOFF (param7 = home AMSL altitude +
+            ``takeoff_alt_m`` when GLOBAL_POSITION_INT tells home's altitude, else NaN = the
+            autopilot's MIS_TAKEOFF_ALT) until AUTO.TAKEOFF shows and then ends, then OFFBOARD.
+        ArduPilot:
+            MAV_CMD_DO_SET_MODE(1, 4) until GUIDED, arm; with ``takeoff_alt_m`` also
+            MAV_CMD_NAV_TAKEOFF(param7 = ``takeoff_alt_m`` relative) and wait until the altitude
+            is 90 % reached (a velocity setpoint would cut ArduCopter's takeoff climb short).
 
-        No takeoff is commanded: a simulated point mass already flies at altitude. A real
-        vehicle on the ground needs one (see the module's report / ``docs``). Raises
-        AutopilotError naming the step on a refusal (COMMAND_ACK not accepted, with the last
-        STATUSTEXT) or when ``timeout_s`` wall seconds pass.
+        Raises AutopilotError naming the step on a refusal (COMMAND_ACK not accepted, with the
+        autopilot's STATUSTEXT) or when ``timeout_s`` wall seconds pass.
         """
         info = self._require_connected("start_control")
+        if takeoff_alt_m is not None and not (math.isfinite(takeoff_alt_m) and takeoff_alt_m > 0):
+            raise ConfigError(f"takeoff_alt_m {takeoff_alt_m!r}: expected an altitude > 0 m or None")
         deadline = self._clock() + timeout_s
         if info.flavour == "px4":
             self._wait(prestream_s, lambda: False)
-            self._command_until(
-                "switch to OFFBOARD",
-                mavlink.MAV_CMD_DO_SET_MODE,
-                (float(mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float(PX4_MAIN_OFFBOARD), 0.0),
-                lambda: self._mode_is_px4(PX4_MAIN_OFFBOARD),
-                deadline,
-            )
+            if takeoff_alt_m is not None:
+                self._arm(deadline, require_control=False)
+                self._takeoff_px4(takeoff_alt_m, deadline)
+            self._set_mode_until("OFFBOARD", deadline)
+            self._arm(deadline, require_control=True)
         elif info.flavour == "ardupilot":
             self._wait(min(prestream_s, 0.2), lambda: False)
-            self._command_until(
-                "switch to GUIDED",
-                mavlink.MAV_CMD_DO_SET_MODE,
-                (float(mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float(COPTER_GUIDED)),
-                lambda: self._custom_mode == COPTER_GUIDED,
-                deadline,
-            )
+            self._set_mode_until("GUIDED", deadline)
+            self._arm(deadline, require_control=True)
+            if takeoff_alt_m is not None:
+                self._takeoff_ardupilot(takeoff_alt_m, deadline)
         else:
             raise AutopilotError(
                 f"start_control: autopilot type MAV_AUTOPILOT {info.autopilot} is neither PX4 nor "
                 "ArduPilot; refusing to guess its modes"
             )
+        log.info("in control: armed in %s", self._mode_name())
+
+    def set_mode(self, mode_name: str, timeout_s: float = 3.0) -> None:
+        """Switch to a named flight mode ("OFFBOARD", "AUTO.LOITER", "AUTO.LAND", "GUIDED",
+        "BRAKE", "LAND", ...) and wait for the HEARTBEAT to show it.
+
+        ConfigError for a name the flavour does not have; AutopilotError on refusal / timeout.
+        """
+        self._require_connected("set_mode")
+        self._set_mode_until(mode_name, self._clock() + timeout_s)
+
+    def land(self, timeout_s: float = 3.0) -> bool:
+        """Best effort landing (PX4 AUTO.LAND, ArduPilot LAND); True if confirmed. Never raises."""
+        if self._info is None or self._closed:
+            return False
+        try:
+            self.set_mode("AUTO.LAND" if self.flavour == "px4" else "LAND", timeout_s)
+        except (AutopilotError, ConfigError) as e:
+            log.warning("%s", e)
+            return False
+        return True
+
+    # ------------------------------------------------------------ start_control steps
+
+    def _mode_command(self, mode_name: str) -> tuple[tuple[float, ...], Callable[[], bool]]:
+        one = float(mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED)
+        if self.flavour == "px4":
+            code = _PX4_MODE_CODES.get(mode_name)
+            if code is None:
+                raise ConfigError(
+                    f"PX4 mode {mode_name!r}: expected one of {', '.join(sorted(_PX4_MODE_CODES))}"
+                )
+            main, sub = code
+            return (one, float(main), float(sub)), lambda: self._mode_is_px4(main, sub)
+        if self.flavour == "ardupilot":
+            number = _COPTER_MODE_CODES.get(mode_name)
+            if number is None:
+                raise ConfigError(
+                    f"ArduPilot mode {mode_name!r}: expected one of {', '.join(sorted(_COPTER_MODE_CODES))}"
+                )
+            return (one, float(number)), lambda: self._custom_mode == number
+        raise AutopilotError(f"set_mode: unknown autopilot flavour, cannot name mode {mode_name!r}")
+
+    def _set_mode_until(self, mode_name: str, deadline: float) -> None:
+        params, done = self._mode_command(mode_name)
+        self._command_until(f"switch to {mode_name}", mavlink.MAV_CMD_DO_SET_MODE, params, done, deadline)
+
+    def _arm(self, deadline: float, *, require_control: bool) -> None:
+        if require_control:
+            done = lambda: self._armed() and self._in_control()  # noqa: E731
+        else:
+            done = self._armed
+        self._command_until("arm", mavlink.MAV_CMD_COMPONENT_ARM_DISARM, (1.0,), done, deadline)
+
+    def _takeoff_px4(self, alt_m: float, deadline: float) -> None:
+        target_amsl = math.nan
+        if self._home_amsl_m is not None:
+            target_amsl = self._home_amsl_m + alt_m
+        else:
+            log.warning("home altitude unknown (no GLOBAL_POSITION_INT): PX4 takes off to MIS_TAKEOFF_ALT")
         self._command_until(
-            "arm",
-            mavlink.MAV_CMD_COMPONENT_ARM_DISARM,
-            (1.0,),
-            lambda: self._armed() and self._in_control(),
+            "take off",
+            mavlink.MAV_CMD_NAV_TAKEOFF,
+            (0.0, 0.0, 0.0, math.nan, math.nan, math.nan, target_amsl),
+            lambda: self._mode_is_px4(*_PX4_MODE_CODES["AUTO.TAKEOFF"]),
             deadline,
         )
-        log.info("in control: armed in %s", self._mode_name())
+        if not self._wait(max(deadline - self._clock(), 0.0),
+                          lambda: not self._mode_is_px4(*_PX4_MODE_CODES["AUTO.TAKEOFF"])):
+            raise AutopilotError(f"take off: still in AUTO.TAKEOFF at the deadline on {self.url}")
+        log.info("takeoff done, now %s", self._mode_name())
+
+    def _takeoff_ardupilot(self, alt_m: float, deadline: float) -> None:
+        self._command_until(
+            "take off",
+            mavlink.MAV_CMD_NAV_TAKEOFF,
+            (0.0, 0.0, 0.0, math.nan, 0.0, 0.0, float(alt_m)),
+            lambda: False,
+            deadline,
+            accept_on_ack=True,
+        )
+
+        def high_enough() -> bool:
+            p = self._last_position
+            return p is not None and p.z_m <= -0.9 * alt_m
+
+        if not self._wait(max(deadline - self._clock(), 0.0), high_enough):
+            z = "unknown" if self._last_position is None else f"{-self._last_position.z_m:.1f} m"
+            raise AutopilotError(f"take off: altitude {z} short of {alt_m:g} m at the deadline on {self.url}")
+        log.info("takeoff done at %.1f m", -self._last_position.z_m if self._last_position else math.nan)
 
     def hold(self, timeout_s: float = 1.5) -> bool:
         """Hand control back to the autopilot to hold position; best effort, never raises.
@@ -470,26 +636,14 @@ class Autopilot:
         if self._info is None or self._closed:
             return False
         deadline = self._clock() + timeout_s
-        attempts: list[tuple[str, tuple[float, ...], Callable[[], bool]]]
-        if self._info.flavour == "px4":
-            attempts = [(
-                "hold (AUTO.LOITER)",
-                (float(mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float(PX4_MAIN_AUTO), float(PX4_SUB_AUTO_LOITER)),
-                lambda: self._mode_is_px4(PX4_MAIN_AUTO, PX4_SUB_AUTO_LOITER),
-            )]
-        elif self._info.flavour == "ardupilot":
-            one = float(mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED)
-            attempts = [
-                ("hold (BRAKE)", (one, float(COPTER_BRAKE)), lambda: self._custom_mode == COPTER_BRAKE),
-                ("hold (LOITER)", (one, float(COPTER_LOITER)), lambda: self._custom_mode == COPTER_LOITER),
-            ]
-        else:
-            return False
-        for what, params, done in attempts:
+        names = ["AUTO.LOITER"] if self._info.flavour == "px4" else ["BRAKE", "LOITER"]
+        for k, name in enumerate(names):
+            # a fallback mode keeps at least half of the time
+            share = deadline if k == len(names) - 1 else self._clock() + (deadline - self._clock()) / 2
             try:
-                self._command_until(what, mavlink.MAV_CMD_DO_SET_MODE, params, done, deadline)
-            except AutopilotError as e:
-                log.warning("%s", e)
+                self._set_mode_until(name, share)
+            except (AutopilotError, ConfigError) as e:
+                log.warning("hold: %s", e)
                 continue
             log.info("holding: %s", self._mode_name())
             return True
@@ -504,6 +658,8 @@ class Autopilot:
         only ever one, in real time the newest is what matters. Other messages are processed on
         the way. None on timeout.
         """
+        if self._closed:
+            return None
         deadline = self._clock() + timeout_s
         while True:
             self._pump(0.0)
@@ -673,12 +829,15 @@ class Autopilot:
         params: tuple[float, ...],
         done: Callable[[], bool],
         deadline: float,
+        *,
+        accept_on_ack: bool = False,
     ) -> None:
         """Send ``command`` (resent every second with a rising confirmation) until ``done()``
-        holds on a HEARTBEAT received after the first send. Raises AutopilotError on a refusing
-        COMMAND_ACK or at ``deadline``."""
+        holds on a HEARTBEAT received after the first send (or, with ``accept_on_ack``, until
+        it is ACCEPTED). Raises AutopilotError on a refusing COMMAND_ACK or at ``deadline``."""
         self._acks.pop(command, None)
         hb_at_send = self._hb_count
+        self._texts_since = len(self._statustexts)
         confirmation = 0
         last_sent = -math.inf
         last_result: int | None = None
@@ -693,6 +852,8 @@ class Autopilot:
                 last_result = result
                 if result not in (_ACK_ACCEPTED, _ACK_IN_PROGRESS, _ACK_TEMPORARILY_REJECTED):
                     raise AutopilotError(self._refusal(what, result))
+                if accept_on_ack and result == _ACK_ACCEPTED:
+                    return
             if self._hb_count > hb_at_send and done():
                 return
             if self._update_lost() and self._last_hb_wall is not None:
@@ -707,16 +868,28 @@ class Autopilot:
                 raise AutopilotError(
                     f"{what}: timed out ({ack}; autopilot reports {self._mode_name() or 'no mode'}, "
                     f"{'armed' if self._armed() else 'disarmed'}"
-                    + (f"; last message: {self._last_statustext!r}" if self._last_statustext else "")
+                    + (f"; it said {self._fresh_texts()!r}" if self._fresh_texts() else "")
                     + ")"
                 )
-            self._wait(min(remaining, 0.2), lambda: False)
+            # return at once on an ACK or a confirming heartbeat: in lockstep every moment spent
+            # here is simulated time answered with zero velocity
+            self._wait(
+                min(remaining, 0.2, max(last_sent + _COMMAND_RETRY_S - self._clock(), 0.0)),
+                lambda: command in self._acks or (self._hb_count > hb_at_send and done()),
+            )
 
     def _refusal(self, what: str, result: int) -> str:
+        # the reason usually comes as STATUSTEXT just before or just after the ACK
+        if not self._fresh_texts():
+            self._wait(0.3, lambda: bool(self._fresh_texts()))
         text = f"{what}: refused by the autopilot (COMMAND_ACK {_ACK_NAMES.get(result, str(result))}"
-        if self._last_statustext:
-            text += f"; it said {self._last_statustext!r}"
-        return text + ")"
+        reason = self._fresh_texts()
+        if reason:
+            text += f"; it said {reason!r}"
+        return text + f") on {self.url}"
+
+    def _fresh_texts(self) -> str:
+        return "; ".join(self._statustexts[self._texts_since:][-3:])
 
     # ------------------------------------------------------------ internals: receiving
 
@@ -730,14 +903,15 @@ class Autopilot:
             got_position = False
             while True:
                 try:
-                    msg = self._conn.recv_msg()
+                    msgs = self._read()
                 except Exception as e:  # a broken datagram must never reach the control loop
                     self.counters["malformed"] += 1
-                    log.debug("MAVLink parse error: %s", e)
-                    continue
-                if msg is None:
+                    log.debug("MAVLink receive error: %s", e)
                     break
-                got_position |= self._handle(msg)
+                if msgs is None:
+                    break
+                for msg in msgs:
+                    got_position |= self._handle(msg)
             if stop_on_position and got_position:
                 return
             remaining = deadline - self._clock()
@@ -747,6 +921,30 @@ class Autopilot:
                 self._conn.select(remaining)
             except (OSError, ValueError):
                 return
+
+    def _read(self) -> list[Any] | None:
+        """The messages of the next datagram (UDP) or the next message (streams); None when
+        nothing is pending. On UDP every datagram is parsed on its own, so a truncated or
+        corrupt one cannot swallow the valid message that follows it."""
+        conn = self._conn
+        if not isinstance(conn, mavutil.mavudp):
+            m = conn.recv_msg()
+            return None if m is None else [m]
+        data = conn.recv()
+        if not data:
+            return None
+        mav = conn.mav
+        mav.buf = bytearray()
+        mav.buf_index = 0
+        mav.expected_length = mavlink.HEADER_LEN_V1 + 2
+        msgs: list[Any] = []
+        m = mav.parse_char(data)
+        while m is not None:
+            msgs.append(m)
+            m = mav.parse_char(b"")
+        if mav.buf_len() > 0:
+            self.counters["malformed"] += 1  # a truncated packet at the end of the datagram
+        return msgs
 
     def _handle(self, msg: Any) -> bool:
         """Digest one pymavlink message; True if it queued a position."""
@@ -758,7 +956,10 @@ class Autopilot:
         src_sys, src_comp = msg.get_srcSystem(), msg.get_srcComponent()
         if mtype == "HEARTBEAT":
             return self._on_heartbeat(msg, src_sys, src_comp)
-        if self._info is None or src_sys != self._target_system:
+        if self._info is None:
+            self.counters["before_connect"] += 1
+            return False
+        if src_sys != self._target_system:
             self.counters["foreign"] += 1
             return False
         if src_comp != self._target_component:
@@ -773,10 +974,18 @@ class Autopilot:
             text = str(getattr(msg, "text", "")).rstrip("\x00").strip()
             if text:
                 self._last_statustext = text
+                self._statustexts.append(text)
+                if len(self._statustexts) > 200:
+                    drop = len(self._statustexts) - 100
+                    del self._statustexts[:drop]
+                    self._texts_since = max(0, self._texts_since - drop)
                 level = logging.WARNING if int(msg.severity) <= mavlink.MAV_SEVERITY_WARNING else logging.INFO
                 log.log(level, "autopilot says: %s", text)
         elif mtype == "EXTENDED_SYS_STATE":
             self._landed_state = int(msg.landed_state)
+        elif mtype == "GLOBAL_POSITION_INT":
+            if msg.alt != 0 or msg.relative_alt != 0:
+                self._home_amsl_m = (int(msg.alt) - int(msg.relative_alt)) / 1000.0
         elif mtype == "SYSTEM_TIME":
             self._last_time_boot_ms = int(msg.time_boot_ms)
         else:

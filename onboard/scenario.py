@@ -107,6 +107,9 @@ class PlannerConfig:
     lockstep_exchange_timeout_s: float = 3.0  # the same in lockstep simulation (wall clock)
     position_gain: float = 1.0  # setpoint = planned velocity + gain * position error
     setpoint_rate_hz: float = 20.0
+    cruise_fraction: float = 0.8  # goal reference advances at this fraction of max speed
+    guidance_margin_m: float = 0.5  # goal reference bends round blocking obstacles this far out
+    escape_tilt_deg: float = 20.0  # qp: tilt of a face plane met head-on (0 = the plain rule)
 
 
 @dataclass(frozen=True)
@@ -122,6 +125,7 @@ class SimConfig:
     gcs_port: int = 0  # 0: no ground-control stream
     position_rate_hz: float = 50.0
     lockstep_timeout_s: float = 5.0  # wall-clock wait for a late vehicle before counting it late
+    start_timeout_s: float = 60.0  # lockstep: wall seconds to wait for all vehicles in offboard
     home_lat_deg: float = 47.397742
     home_lon_deg: float = 8.545594
     home_alt_m: float = 488.0
@@ -346,6 +350,9 @@ def validate(s: Scenario) -> None:
     need(p.exchange_timeout_s > 0, "planner.exchange_timeout_s", p.exchange_timeout_s, "a timeout > 0 s")
     need(p.lockstep_exchange_timeout_s > 0, "planner.lockstep_exchange_timeout_s", p.lockstep_exchange_timeout_s, "a timeout > 0 s")
     need(5.0 <= p.setpoint_rate_hz <= 200.0, "planner.setpoint_rate_hz", p.setpoint_rate_hz, "a rate in [5, 200] Hz")
+    need(0.1 <= p.cruise_fraction <= 1.0, "planner.cruise_fraction", p.cruise_fraction, "a fraction in [0.1, 1]")
+    need(0.0 <= p.guidance_margin_m <= 10.0, "planner.guidance_margin_m", p.guidance_margin_m, "a margin in [0, 10] m")
+    need(0.0 <= p.escape_tilt_deg < 60.0, "planner.escape_tilt_deg", p.escape_tilt_deg, "an angle in [0, 60) deg")
     m = s.sim
     need(100.0 <= m.physics_rate_hz <= 2000.0, "sim.physics_rate_hz", m.physics_rate_hz, "a rate in [100, 2000] Hz")
     need(0.0 < m.tick_s <= 1.0, "sim.tick_s", m.tick_s, "a tick in (0, 1] s")
@@ -360,6 +367,7 @@ def validate(s: Scenario) -> None:
     need(m.gcs_port == 0 or 1024 <= m.gcs_port <= 65535, "sim.gcs_port", m.gcs_port, "0 (off) or a UDP port")
     need(1.0 <= m.position_rate_hz <= 250.0, "sim.position_rate_hz", m.position_rate_hz, "a rate in [1, 250] Hz")
     need(m.lockstep_timeout_s > 0, "sim.lockstep_timeout_s", m.lockstep_timeout_s, "a timeout > 0 s")
+    need(m.start_timeout_s > 0, "sim.start_timeout_s", m.start_timeout_s, "a timeout > 0 s")
     need(-90 <= m.home_lat_deg <= 90, "sim.home_lat_deg", m.home_lat_deg, "a latitude in [-90, 90]")
     need(-180 <= m.home_lon_deg <= 180, "sim.home_lon_deg", m.home_lon_deg, "a longitude in [-180, 180]")
     need(0.0 < m.world_rate_hz <= 50.0, "sim.world_rate_hz", m.world_rate_hz, "a rate in (0, 50] Hz")

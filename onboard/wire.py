@@ -120,6 +120,9 @@ class Telemetry:
     slack: float
     arrived: bool
     counters: dict[str, int] = field(default_factory=dict)  # link-filter and decode counters
+    # its group view after this step's update (sorted, includes itself); empty if not reported.
+    # The ground station answers a confirmed split/merge from this before the next step starts.
+    members: tuple[int, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -365,7 +368,9 @@ def _enc_arr(arr: object, name: str, rows: tuple[int, int] | None) -> list:
         if a.shape != (2,):
             raise EncodeError(f"{name}: shape {a.shape}, expected (2,)")
     elif a.ndim != 2 or a.shape[1] != 2 or not rows[0] <= a.shape[0] <= rows[1]:
-        raise EncodeError(f"{name}: shape {a.shape}, expected (H, 2) with {rows[0]} <= H <= {rows[1]}")
+        raise EncodeError(
+            f"{name}: shape {a.shape}, expected (H, 2) with {rows[0]} <= H <= {rows[1]}"
+        )
     if not np.all(np.isfinite(a)):
         raise EncodeError(f"{name}: contains NaN or infinite values")
     return [list(a.shape), np.ascontiguousarray(a, dtype="<f8").tobytes()]
@@ -435,6 +440,8 @@ def _body(msg: object) -> list:
             _enc_int(msg.step, "step", 0),
             _enc_int(msg.iteration, "iteration", 0, 2**31 - 1),
             _enc_arr(msg.positions_m, "positions_m", H),
+            _enc_ids(msg.proposed_neighbours, "proposed_neighbours"),
+            _enc_int(msg.group_id, "group_id"),
         ]
     if isinstance(msg, AdmmDual):
         z = _enc_arr(msg.z_m, "z_m", H)
@@ -449,7 +456,9 @@ def _body(msg: object) -> list:
             lam,
         ]
     if isinstance(msg, GroupReport):
-        hclass = [[_enc_int(o, "hclass obstacle"), _enc_int(w, "hclass winding")] for o, w in msg.hclass]
+        hclass = [
+            [_enc_int(o, "hclass obstacle"), _enc_int(w, "hclass winding")] for o, w in msg.hclass
+        ]
         if len(hclass) > MAX_LIST:
             raise EncodeError(f"hclass: {len(hclass)} entries, at most {MAX_LIST}")
         return [
@@ -462,7 +471,10 @@ def _body(msg: object) -> list:
             [_enc_float(x, "h_scalar", finite=False) for x in msg.h_scalar][:2],
         ]
     if isinstance(msg, Telemetry):
-        counters = {_enc_str(k, "counter name"): _enc_int(v, f"counter {k}") for k, v in msg.counters.items()}
+        counters = {
+            _enc_str(k, "counter name"): _enc_int(v, f"counter {k}")
+            for k, v in msg.counters.items()
+        }
         if len(counters) > MAX_COUNTERS:
             raise EncodeError(f"counters: {len(counters)} entries, at most {MAX_COUNTERS}")
         return [
@@ -478,6 +490,7 @@ def _body(msg: object) -> list:
             _enc_str(msg.solver_status, "solver_status"),
             bool(msg.arrived),
             counters,
+            _enc_ids(msg.members, "members"),
         ]
     if isinstance(msg, Assignment):
         ids = _enc_ids(list(msg.offsets_m.keys()), "offsets_m keys")
@@ -633,7 +646,9 @@ def _d_arr(v: object, name: str, rows: tuple[int, int] | None) -> np.ndarray:
         or not isinstance(shape[0], int)
         or not rows[0] <= shape[0] <= rows[1]
     ):
-        raise _bad(f"{name}: shape {shape}, expected [H, 2] with {rows[0]} <= H <= {rows[1]}", "shape")
+        raise _bad(
+            f"{name}: shape {shape}, expected [H, 2] with {rows[0]} <= H <= {rows[1]}", "shape"
+        )
     count = 2 if rows is None else shape[0] * 2
     if not isinstance(data, bytes) or len(data) != 8 * count:
         raise _bad(f"{name}: expected {8 * count} bytes of float64", "shape")
@@ -679,13 +694,17 @@ def _decode_body(cls: type, sender: int, t_s: float, body: object) -> object:
             step=_d_int(b[4], "step", -1),
         )
     if cls is AdmmX:
-        b = _d_list(body, name, 3)
+        if isinstance(body, list) and len(body) == 3:
+            body = [*body, [], -1]  # without the optional neighbour proposal and group
+        b = _d_list(body, name, 5)
         return AdmmX(
             sender=sender,
             t_s=t_s,
             step=_d_int(b[0], "step", 0),
             iteration=_d_int(b[1], "iteration", 0, 2**31 - 1),
             positions_m=_d_arr(b[2], "positions_m", H),
+            proposed_neighbours=_d_ids(b[3], "proposed_neighbours"),
+            group_id=_d_int(b[4], "group_id"),
         )
     if cls is AdmmDual:
         b = _d_list(body, name, 5)
@@ -721,14 +740,18 @@ def _decode_body(cls: type, sender: int, t_s: float, body: object) -> object:
             h_scalar=(_d_float(hs[0], "h_scalar", False), _d_float(hs[1], "h_scalar", False)),
         )
     if cls is Telemetry:
-        b = _d_list(body, name, 12)
+        if isinstance(body, list) and len(body) == 12:
+            body = [*body, []]  # without the optional members view
+        b = _d_list(body, name, 13)
         fl = _d_list(b[8], "telemetry floats", len(_TELEMETRY_FLOATS))
         counters_raw = b[11]
         if not isinstance(counters_raw, dict):
             raise _bad("counters: expected a map")
         if len(counters_raw) > MAX_COUNTERS:
             raise _bad(f"counters: more than {MAX_COUNTERS}", "size")
-        counters = {_d_str(k, "counter name"): _d_int(v, "counter") for k, v in counters_raw.items()}
+        counters = {
+            _d_str(k, "counter name"): _d_int(v, "counter") for k, v in counters_raw.items()
+        }
         return Telemetry(
             sender=sender,
             t_s=t_s,
@@ -743,6 +766,7 @@ def _decode_body(cls: type, sender: int, t_s: float, body: object) -> object:
             solver_status=_d_str(b[9], "solver_status"),
             arrived=_d_bool(b[10], "arrived"),
             counters=counters,
+            members=_d_ids(b[12], "members"),
             **{f: _d_float(x, f, finite=False) for f, x in zip(_TELEMETRY_FLOATS, fl, strict=True)},
         )
     if cls is Assignment:
@@ -791,9 +815,13 @@ _UNPACK_LIMITS = {
 
 def _unpack(data: bytes, what: str) -> object:
     try:
-        return msgpack.unpackb(data, raw=False, use_list=True, strict_map_key=True, **_UNPACK_LIMITS)
+        return msgpack.unpackb(
+            data, raw=False, use_list=True, strict_map_key=True, **_UNPACK_LIMITS
+        )
     except Exception as e:  # msgpack raises many types (ExtraData, FormatError, ValueError...)
-        raise DecodeError(f"{what}: not valid msgpack ({type(e).__name__})", reason="msgpack") from e
+        raise DecodeError(
+            f"{what}: not valid msgpack ({type(e).__name__})", reason="msgpack"
+        ) from e
 
 
 def peek_header(payload: bytes) -> tuple[int, int, int, float] | None:

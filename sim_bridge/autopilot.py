@@ -217,10 +217,10 @@ class AutopilotModel:
         elif self.mode == "AUTO.TAKEOFF" and t_s - self._mode_since_s >= TAKEOFF_DURATION_S:
             self._set_mode("AUTO.LOITER", t_s)
             notes.append("Takeoff complete")
-        elif self.mode in ("AUTO.LAND", "LAND") and t_s - self._mode_since_s >= LANDING_DURATION_S:
-            if self.armed:
-                self.armed = False
-                notes.append("Landed, disarmed")
+        elif (self.mode in ("AUTO.LAND", "LAND") and self.armed
+              and t_s - self._mode_since_s >= LANDING_DURATION_S):
+            self.armed = False
+            notes.append("Landed, disarmed")
         return notes
 
     def intent(self, t_s: float) -> Intent:

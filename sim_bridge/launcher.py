@@ -11,6 +11,7 @@ run folder: ``summary.json``, ``traffic.mcap``, ``vehicle<i>.tlog``, ``ground_tr
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import math
@@ -109,10 +110,8 @@ class Child:
 
     def signal(self, sig: int) -> None:
         if self.alive():
-            try:
+            with contextlib.suppress(ProcessLookupError):
                 os.killpg(self.proc.pid, sig)
-            except ProcessLookupError:
-                pass
 
 
 # ---------------------------------------------------------------- what the launcher observes
@@ -303,10 +302,8 @@ class Launcher:
             deadline = time.monotonic() + 10.0
             for c in group:
                 while c.alive() and time.monotonic() < deadline:
-                    try:
+                    with contextlib.suppress(subprocess.TimeoutExpired):
                         c.proc.wait(timeout=0.2)
-                    except subprocess.TimeoutExpired:
-                        pass
                 if c.alive():
                     log.warning("%s did not stop on SIGTERM; SIGKILL", c.name)
                     c.signal(signal.SIGKILL)
@@ -329,7 +326,10 @@ class Launcher:
         self.out.mkdir(parents=True, exist_ok=True)
         listen, connect = mesh_endpoints(self.zenoh_base, self.n, "sim")
         transport = ZenohTransport.open(listen=listen, connect=connect)
-        bus = SwarmBus(transport, self.scenario.swarm_id, wire.SIM_ID, subscribe_admm=False)
+        from onboard.auth import SwarmKey
+
+        bus = SwarmBus(transport, self.scenario.swarm_id, wire.SIM_ID, subscribe_admm=False,
+                       key=SwarmKey.load(self.args.key))  # the world must be signed like the rest
         obs = Observer(self.n)
         bus.on(wire.Telemetry, obs.on_telemetry)
         bus.on(wire.GroupReport, obs.on_group)
@@ -458,7 +458,7 @@ class Launcher:
             "by_counter": counters,
         }
         events = partition_events(obs.partitions)
-        collisions = list(ref.collisions)
+        collisions = ref.to_dict()["collisions"]
         success = bool(live) and set(arrived) >= live and not collisions and not interrupted
         return {
             "scenario": self.scenario.name,
@@ -505,8 +505,26 @@ def _json_default(o):
     return str(o)
 
 
-def main(args: argparse.Namespace) -> int:
-    """Run ``swarm-sim launch`` with parsed arguments; exit 0 on success, 1 otherwise."""
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="swarm-sim launch", description=__doc__.split("\n\n")[0])
+    add_launch_arguments(p)
+    return p
+
+
+def main(argv: Sequence[str] | argparse.Namespace) -> int:
+    """Run ``swarm-sim launch``; exit 0 on success (every vehicle not killed arrived, no
+    collision), 1 otherwise, 2 on bad arguments."""
+    args = argv if isinstance(argv, argparse.Namespace) else build_parser().parse_args(list(argv))
+    logging.basicConfig(level=getattr(logging, args.log_level.upper(), logging.INFO),
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        return _launch(args)
+    except ConfigError as e:
+        print(f"swarm-sim launch: {e}", file=sys.stderr)
+        return 2
+
+
+def _launch(args: argparse.Namespace) -> int:
     scenario = load_scenario(args.scenario, count=args.count, overrides=_overrides(args))
     out = Path(args.out) if args.out else Path("runs") / f"{scenario.name}-{time.strftime('%Y%m%d-%H%M%S')}"
     launcher = Launcher(scenario, args, out)

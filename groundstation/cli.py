@@ -1,0 +1,269 @@
+"""``swarm-gs``: the ground station and the operator's tools.
+
+    swarm-gs run      --scenario S            the higher-level controller (assignments)
+    swarm-gs monitor  [--once]                live dashboard / one plain-text snapshot
+    swarm-gs record   --out FILE.mcap         record all Zenoh traffic of the swarm
+    swarm-gs replay   FILE [--speed X]        republish a recording onto Zenoh
+    swarm-gs replay   FILE --verify           re-run the controller on it and compare
+    swarm-gs report   RUN_DIR                 trajectories.png and a printed summary
+
+Common options: --scenario, --swarm-id, --zenoh-config FILE, --zenoh-base-port, --key FILE.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+from onboard.errors import ConfigError
+
+log = logging.getLogger("groundstation")
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scenario", default="paper", help="built-in scenario name or TOML file")
+    p.add_argument("-n", "--count", type=int, default=None, help="override vehicles.count")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a scenario field, e.g. planner.ts_s=0.2 (repeatable)")
+    p.add_argument("--swarm-id", default=None, help="swarm id (default: the scenario's)")
+    p.add_argument("--zenoh-config", default=None, help="Zenoh JSON5 configuration file")
+    p.add_argument("--zenoh-base-port", type=int, default=7447,
+                   help="port plan for one machine when no --zenoh-config is given")
+    p.add_argument("--key", default=None, help="pre-shared swarm key file (else $SWARM_KEY)")
+    p.add_argument("--log-level", default="INFO")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="swarm-gs", description="Ground station of the swarm.")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    r = sub.add_parser("run", help="run the controller (assignments after splits and merges)")
+    _common(r)
+    r.add_argument("--resend-s", type=float, default=0.5,
+                   help="re-send an unacknowledged assignment this often [s]")
+
+    m = sub.add_parser("monitor", help="live terminal dashboard")
+    _common(m)
+    m.add_argument("--once", action="store_true",
+                   help="print one plain-text snapshot (a line per vehicle) and exit")
+    m.add_argument("--wait", type=float, default=10.0,
+                   help="--once: wait at most this long for every vehicle [s]")
+    m.add_argument("--rate", type=float, default=5.0, help="refresh rate [Hz]")
+
+    rec = sub.add_parser("record", help="record the swarm's Zenoh traffic to MCAP")
+    _common(rec)
+    rec.add_argument("--out", required=True, help="MCAP file to write")
+    rec.add_argument("--duration", type=float, default=None, help="stop after this long [s]")
+
+    rp = sub.add_parser("replay", help="republish a recording, or --verify the controller on it")
+    _common(rp)
+    rp.add_argument("file", help="MCAP recording (traffic.mcap of a run)")
+    rp.add_argument("--speed", type=float, default=1.0, help="replay speed factor")
+    rp.add_argument("--verify", action="store_true",
+                    help="re-run the controller on the recorded inputs and compare assignments")
+    rp.add_argument("--tol", type=float, default=1e-6, help="destination tolerance [m]")
+    rp.add_argument("--role", default="sim",
+                    help="mesh role whose port the replayer listens on (default: sim)")
+
+    rep = sub.add_parser("report", help="render trajectories.png of a run folder")
+    rep.add_argument("run_dir", help="run folder (summary.json, ground_truth.csv, traffic.mcap)")
+    rep.add_argument("--scenario", default=None,
+                     help="scenario if the folder has no summary.json with its parameters")
+    rep.add_argument("--out", default=None, help="PNG to write (default RUN_DIR/trajectories.png)")
+    rep.add_argument("--snapshots", type=int, default=3, help="number of snapshot panels")
+    rep.add_argument("--log-level", default="WARNING")
+    return p
+
+
+def _setup_logging(level: str, *, stream=None) -> None:
+    logging.basicConfig(level=getattr(logging, str(level).upper(), logging.INFO),
+                        format="%(asctime)s %(levelname)s [gs] %(name)s: %(message)s",
+                        stream=stream or sys.stderr)
+
+
+def _scenario(args: argparse.Namespace):
+    from onboard.scenario import load_scenario
+
+    return load_scenario(args.scenario, count=args.count, overrides=args.overrides)
+
+
+def _stop_on_signals() -> threading.Event:
+    stop = threading.Event()
+
+    def handler(signum, _frame) -> None:
+        log.info("signal %d: stopping", signum)
+        stop.set()
+
+    signal.signal(signal.SIGTERM, handler)
+    signal.signal(signal.SIGINT, handler)
+    return stop
+
+
+def _open_bus(args, scenario, role: str, self_id: int | None = None):
+    from groundstation.controller import open_ground_bus
+    from onboard.wire import GROUND_ID
+
+    return open_ground_bus(scenario, role=role, zenoh_config=args.zenoh_config,
+                           base_port=args.zenoh_base_port, key_file=args.key,
+                           swarm_id=args.swarm_id,
+                           self_id=GROUND_ID if self_id is None else self_id)
+
+
+# ---------------------------------------------------------------- commands
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from groundstation.controller import Controller
+
+    scenario = _scenario(args)
+    stop = _stop_on_signals()
+    bus, transport = _open_bus(args, scenario, "gs")
+    ctl = Controller(scenario, bus, resend_s=args.resend_s)
+    ctl.start()
+    bus.start()
+    log.info("controller of swarm %s (%d vehicles) running", bus.swarm_id, scenario.vehicles.count)
+    try:
+        ctl.run(stop)
+    finally:
+        s = ctl.core.stats
+        log.info("controller stopping: epoch %d, %d epochs issued, %d assignments, %d re-sends",
+                 ctl.epoch, s.epochs_issued, s.assignments_sent, s.resends)
+        bus.close()
+        transport.close()
+    return 0
+
+
+def cmd_monitor(args: argparse.Namespace) -> int:
+    from groundstation.monitor import (
+        MONITOR_ID,
+        MonitorModel,
+        run_live,
+        snapshot_lines,
+        wait_for_data,
+    )
+
+    scenario = _scenario(args)
+    stop = threading.Event()
+    bus, transport = _open_bus(args, scenario, "monitor", MONITOR_ID)
+    model = MonitorModel(scenario)
+    model.attach(bus)
+    bus.start()
+    try:
+        if args.once:
+            if not wait_for_data(model, expected=scenario.vehicles.count, timeout_s=args.wait):
+                print(f"swarm-gs monitor: no vehicle of swarm {bus.swarm_id} heard within "
+                      f"{args.wait:g} s", file=sys.stderr)
+                return 1
+            print("\n".join(snapshot_lines(model)))
+            return 0
+        signal.signal(signal.SIGTERM, lambda *_: stop.set())
+        return run_live(model, rate_hz=args.rate, stop=stop)
+    finally:
+        bus.close()
+        transport.close()
+
+
+def cmd_record(args: argparse.Namespace) -> int:
+    from onboard.recording import Recorder
+    from onboard.transport.zenoh_transport import ZenohTransport, mesh_endpoints
+    from onboard.wire import check_swarm_id
+
+    scenario = _scenario(args)
+    swarm_id = check_swarm_id(args.swarm_id or scenario.swarm_id)
+    stop = _stop_on_signals()
+    if args.zenoh_config:
+        transport = ZenohTransport.open(config_file=args.zenoh_config)
+    else:
+        listen, connect = mesh_endpoints(args.zenoh_base_port, scenario.vehicles.count, "recorder")
+        transport = ZenohTransport.open(listen=listen, connect=connect)
+    try:
+        recorder = Recorder(transport, swarm_id, args.out)
+    except OSError as e:
+        transport.close()
+        raise ConfigError(f"{args.out}: cannot write recording: {e.strerror or e}") from e
+    log.info("recording swarm %s to %s", swarm_id, args.out)
+    try:
+        stop.wait(args.duration)
+    finally:
+        counts = recorder.close()
+        transport.close()
+    print(f"recorded {counts.samples} samples, {counts.liveliness} liveliness changes on "
+          f"{counts.channels} channels to {args.out} ({counts.dropped} dropped)")
+    return 0
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    scenario = _scenario(args)
+    if not Path(args.file).exists():
+        raise ConfigError(f"{args.file}: no such recording")
+    if args.verify:
+        from groundstation.replay import verify_recording
+        from onboard.auth import SwarmKey
+
+        key = SwarmKey.load(args.key) if args.key else None
+        res = verify_recording(args.file, scenario, key=key, swarm_id=args.swarm_id, tol_m=args.tol)
+        if res.ok:
+            print(f"replay verify: OK: {res.compared} assignments (vehicle, epoch) match")
+            return 0
+        print(f"replay verify: MISMATCH: {res.first_difference}")
+        return 1
+    from onboard.recording import ReplayPublisher
+    from onboard.transport.zenoh_transport import ZenohTransport, mesh_endpoints
+
+    stop = _stop_on_signals()
+    if args.zenoh_config:
+        transport = ZenohTransport.open(config_file=args.zenoh_config)
+    else:
+        listen, connect = mesh_endpoints(args.zenoh_base_port, scenario.vehicles.count, args.role)
+        transport = ZenohTransport.open(listen=listen, connect=connect)
+    pub = ReplayPublisher(args.file, transport, speed=args.speed)
+    watcher = threading.Thread(target=lambda: (stop.wait(), pub.stop()), daemon=True)
+    watcher.start()
+    t0 = time.monotonic()
+    try:
+        n = pub.run()
+    finally:
+        transport.close()
+    print(f"replayed {n} samples in {time.monotonic() - t0:.1f} s")
+    return 0
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from groundstation.report import render_report
+    from onboard.scenario import load_scenario
+
+    scenario = load_scenario(args.scenario) if args.scenario else None
+    res = render_report(args.run_dir, args.out, scenario=scenario, snapshots=args.snapshots)
+    print("\n".join(res.lines))
+    return 0
+
+
+COMMANDS = {"run": cmd_run, "monitor": cmd_monitor, "record": cmd_record, "replay": cmd_replay,
+            "report": cmd_report}
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(list(sys.argv[1:] if argv is None else argv))
+    if args.command == "monitor" and not args.once:
+        _setup_logging("ERROR" if args.log_level.upper() == "INFO" else args.log_level)
+    else:
+        _setup_logging(args.log_level)
+    try:
+        return COMMANDS[args.command](args)
+    except ConfigError as e:
+        print(f"swarm-gs {args.command}: {e}", file=sys.stderr)
+        return 2
+
+
+def entry() -> None:
+    sys.exit(main())
+
+
+if __name__ == "__main__":
+    entry()

@@ -1,0 +1,580 @@
+"""The ground station's higher-level controller: new formations after splits and merges.
+
+The vehicles decide for themselves (with hysteresis) when their group splits or merges and report
+their view of their group every control step. The controller:
+
+1. collects, per control step, every vehicle's view (``members``, the epoch it flies) and its
+   position at that step;
+2. takes the most recent step for which every live vehicle has reported; if any view differs
+   from the partition of the current epoch, derives the new partition (the views themselves when
+   they agree, else the components of mutual membership), bumps the epoch, runs the allocator
+   and publishes one :class:`onboard.wire.Assignment` per vehicle to ``gs/assign/<i>``;
+3. re-sends each assignment about every ``resend_s`` until that vehicle reports (telemetry or
+   group report) an epoch at least as new.
+
+Everything that decides an assignment is a deterministic function of the reports of one step and
+the scenario, so a recording replayed through :class:`ControllerCore` reproduces it.
+
+A restarted controller rebuilds its picture: the current epoch is the highest epoch the vehicles
+report. If they all fly that epoch and their views agree, it adopts their partition and publishes
+nothing; otherwise it issues the next epoch.
+
+:class:`ControllerCore` holds the logic and knows nothing of Zenoh; :class:`Controller` ties it
+to a ``SwarmBus`` (signing, if a key is configured, is the bus's job).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from groundstation.allocator import allocate
+from onboard import wire
+from onboard.scenario import Scenario
+from onboard.world import Obstacle
+
+log = logging.getLogger(__name__)
+
+Partition = tuple[tuple[int, ...], ...]  # sorted groups, each sorted
+
+
+def normalise_partition(groups: Iterable[Iterable[int]]) -> Partition:
+    return tuple(sorted(tuple(sorted(int(i) for i in g)) for g in groups if g))
+
+
+def mutual_components(views: Mapping[int, Iterable[int]]) -> Partition:
+    """Groups from possibly disagreeing views: components of "i lists j and j lists i".
+
+    Only vehicles that have a view take part; a member listed by nobody else stays alone.
+    """
+    sets = {i: set(v) | {i} for i, v in views.items()}
+    parent = {i: i for i in sets}
+
+    def find(a: int) -> int:
+        while parent[a] != a:
+            parent[a] = parent[parent[a]]
+            a = parent[a]
+        return a
+
+    for i, vi in sets.items():
+        for j in vi:
+            if j != i and j in sets and i in sets[j]:
+                ra, rb = find(i), find(j)
+                if ra != rb:
+                    parent[max(ra, rb)] = min(ra, rb)
+    comps: dict[int, list[int]] = {}
+    for i in sets:
+        comps.setdefault(find(i), []).append(i)
+    return normalise_partition(comps.values())
+
+
+def views_agree(views: Mapping[int, Iterable[int]]) -> bool:
+    """True if the views form a partition: every vehicle's view is exactly its group's."""
+    sets = {i: frozenset(v) | {i} for i, v in views.items()}
+    for vi in sets.values():
+        for j in vi:
+            if sets.get(j, vi) != vi:
+                return False
+    return True
+
+
+@dataclass(frozen=True)
+class View:
+    """One vehicle's report for one control step."""
+
+    sender: int
+    step: int
+    t_s: float
+    members: tuple[int, ...]
+    epoch: int
+
+
+@dataclass(frozen=True)
+class GroupEvent:
+    """Something the operator should see: a split, a merge, a vehicle lost or back."""
+
+    t_s: float
+    kind: str  # "split" | "merge" | "regroup" | "lost" | "back" | "epoch"
+    text: str
+
+
+@dataclass
+class _Pending:
+    assignment: wire.Assignment
+    last_sent_s: float
+    sends: int = 1
+
+
+@dataclass
+class ControllerStats:
+    epochs_issued: int = 0
+    assignments_sent: int = 0
+    resends: int = 0
+    steps_complete: int = 0
+    allocation_errors: int = 0
+    extra: dict[str, int] = field(default_factory=dict)
+
+
+class ControllerCore:
+    """The controller's logic, fed with decoded messages; returns assignments to publish.
+
+    ``views_from`` selects which message carries a vehicle's group view of a step:
+    ``"telemetry"`` (``Telemetry.members``: the view confirmed at that step, so the answer can
+    reach the vehicles before their next step), ``"group"`` (``GroupReport.members``: the view
+    the vehicle flew that step with, one step later) or ``"auto"``: group reports until the
+    first telemetry that carries a view, telemetry from then on.
+    """
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        *,
+        resend_s: float = 0.5,
+        stale_steps: int = 10,
+        keep_steps: int = 64,
+        views_from: str = "auto",
+    ) -> None:
+        if views_from not in ("auto", "group", "telemetry"):
+            raise ValueError(f"views_from must be 'auto', 'group' or 'telemetry', got {views_from!r}")
+        self.views_from = views_from
+        self.scenario = scenario
+        self.n = scenario.vehicles.count
+        self.resend_s = resend_s
+        self.stale_steps = stale_steps
+        self.keep_steps = keep_steps
+        self.epoch = 0
+        self.partition: Partition = (tuple(range(self.n)),)
+        self.rebuilt = False  # True once the picture of the current epoch is known
+        self.views: dict[int, dict[int, View]] = {}  # step -> sender -> view
+        self.step_pos: dict[tuple[int, int], np.ndarray] = {}  # (sender, step) -> pos [m]
+        self.latest_pos: dict[int, np.ndarray] = {}
+        self.acked: dict[int, int] = {}  # vehicle -> highest epoch it reported
+        self.last_step_of: dict[int, int] = {}  # vehicle -> newest step it reported a view for
+        self.last_done_step = -(10**9)
+        self.pending: dict[int, _Pending] = {}
+        self.alive: set[int] | None = None  # None: liveliness unknown (treat reporters as live)
+        self.world: wire.WorldMsg | None = None
+        self.events: list[GroupEvent] = []
+        self.history: list[tuple[int, Partition]] = [(0, self.partition)]
+        self.stats = ControllerStats()
+        self._lost: set[int] = set()
+        self._first_step: int | None = None
+
+    # ------------------------------------------------------------ inputs
+
+    def on_state(self, msg: wire.AgentState) -> None:
+        p = np.asarray(msg.pos_m, dtype=float)
+        if p.shape != (2,) or not np.all(np.isfinite(p)):
+            return
+        self.latest_pos[msg.sender] = p
+        if msg.step >= 0:
+            # the first state of a step is the one at the control update
+            self.step_pos.setdefault((msg.sender, msg.step), p)
+            self._prune_positions(msg.step)
+
+    def on_telemetry(self, msg: wire.Telemetry) -> None:
+        p = np.asarray(msg.pos_m, dtype=float)
+        if p.shape == (2,) and np.all(np.isfinite(p)):
+            self.latest_pos[msg.sender] = p
+            if msg.step >= 0:
+                self.step_pos[(msg.sender, msg.step)] = p  # the position of the control update
+        self._ack(msg.sender, msg.epoch)
+        members = tuple(getattr(msg, "members", ()) or ())
+        if members and self.views_from == "auto":
+            log.debug("group views from telemetry from now on")
+            self.views_from = "telemetry"
+            self.views.clear()
+        if members and self.views_from == "telemetry":
+            self._add_view(View(msg.sender, msg.step, msg.t_s, members, msg.epoch))
+
+    def on_group_report(self, msg: wire.GroupReport) -> None:
+        self._ack(msg.sender, msg.epoch)
+        if self.views_from in ("group", "auto"):
+            self._add_view(View(msg.sender, msg.step, msg.t_s, tuple(msg.members), msg.epoch))
+
+    def on_world(self, msg: wire.WorldMsg) -> None:
+        self.world = msg
+
+    def set_alive(self, alive: Iterable[int] | None, t_s: float = 0.0) -> None:
+        """Liveliness of vehicle processes (ids); ``None`` when unknown."""
+        if alive is None:
+            self.alive = None
+            return
+        new = {int(i) for i in alive if 0 <= int(i) < 65534}
+        if self.alive is not None:
+            for i in sorted(self.alive - new):
+                if i in self.last_step_of:
+                    self._event(t_s, "lost", f"vehicle {i} lost")
+            for i in sorted(new - self.alive):
+                if i in self.last_step_of and i in self._lost:
+                    self._event(t_s, "back", f"vehicle {i} back")
+        self._lost |= (self.alive or set()) - new
+        self._lost -= new
+        self.alive = new
+
+    # ------------------------------------------------------------ bookkeeping
+
+    def _ack(self, sender: int, epoch: int) -> None:
+        if epoch > self.acked.get(sender, -1):
+            self.acked[sender] = epoch
+        p = self.pending.get(sender)
+        if p is not None and epoch >= p.assignment.epoch:
+            del self.pending[sender]
+
+    def _add_view(self, v: View) -> None:
+        if v.step <= self.last_done_step:
+            return  # a step already decided (or older)
+        self.views.setdefault(v.step, {})[v.sender] = v
+        if self._first_step is None:
+            self._first_step = v.step
+        if v.step > self.last_step_of.get(v.sender, -(10**9)):
+            self.last_step_of[v.sender] = v.step
+        if len(self.views) > self.keep_steps:
+            for k in sorted(self.views)[: len(self.views) - self.keep_steps]:
+                del self.views[k]
+        self._prune_positions(v.step)
+
+    def _prune_positions(self, newest_step: int) -> None:
+        if len(self.step_pos) > 4 * self.keep_steps * max(self.n, 1):
+            cutoff = newest_step - self.keep_steps
+            for key in [key for key in self.step_pos if key[1] < cutoff]:
+                del self.step_pos[key]
+
+    def _event(self, t_s: float, kind: str, text: str) -> None:
+        self.events.append(GroupEvent(t_s, kind, text))
+        if len(self.events) > 200:
+            del self.events[:100]
+        log.info("%s at t=%.2f s: %s", kind, t_s, text)
+
+    def live_reporters(self) -> set[int]:
+        """Vehicles that must have reported for a step to count as complete.
+
+        Every vehicle of the scenario (and any other that reports) unless it is known lost
+        (its liveliness token was seen and went away), has not reported for ``stale_steps``
+        steps, or has never reported although ``stale_steps`` steps have passed since the first
+        report seen. Liveliness only ever removes vehicles: at start-up the tokens may arrive
+        after the first reports, and deciding on a step before every vehicle had its say would
+        split the swarm for nothing.
+        """
+        if not self.last_step_of:
+            return set()
+        newest = max(self.last_step_of.values())
+        live: set[int] = set()
+        for i in set(range(self.n)) | set(self.last_step_of):
+            if i in self._lost:
+                continue
+            k = self.last_step_of.get(i)
+            if k is not None:
+                if newest - k <= self.stale_steps:
+                    live.add(i)
+            elif newest - self._first_step <= self.stale_steps:
+                live.add(i)
+        return live
+
+    # ------------------------------------------------------------ decisions
+
+    def process(self) -> list[wire.Assignment]:
+        """Decide on the most recent complete step not yet decided; return new assignments."""
+        live = self.live_reporters()
+        if not live:
+            return []
+        complete = [k for k, vs in self.views.items()
+                    if k > self.last_done_step and live <= set(vs)]
+        if not complete:
+            return []
+        k = max(complete)
+        self.last_done_step = k
+        views = {i: self.views[k][i] for i in sorted(live)}
+        for old in [s for s in self.views if s <= k]:
+            del self.views[old]
+        for key in [key for key in self.step_pos if key[1] < k - self.keep_steps]:
+            del self.step_pos[key]
+        self.stats.steps_complete += 1
+        return self._decide(k, views)
+
+    def _decide(self, k: int, views: Mapping[int, View]) -> list[wire.Assignment]:
+        t_s = max(v.t_s for v in views.values())
+        member_views = {i: v.members for i, v in views.items()}
+        if not self.rebuilt:
+            self.rebuilt = True
+            top = max(v.epoch for v in views.values())
+            if top > self.epoch:
+                self.epoch = top
+                same = all(v.epoch == top for v in views.values())
+                if same and views_agree(member_views):
+                    self.partition = mutual_components(member_views)
+                    self.history.append((top, self.partition))
+                    log.info("rebuilt: epoch %d, groups %s", top, list(self.partition))
+                    return []
+                log.info("rebuilt: epoch %d with views in transition; issuing the next epoch", top)
+                return self._issue(k, t_s, mutual_components(member_views))
+        group_of = {i: g for g in self.partition for i in g}
+        if all(set(v) | {i} == set(group_of.get(i, ())) for i, v in member_views.items()):
+            return []
+        new = mutual_components(member_views)
+        current_live = normalise_partition(
+            [[i for i in g if i in member_views] for g in self.partition]
+        )
+        if new == current_live and set(member_views) == {i for g in self.partition for i in g}:
+            log.debug("step %d: views disagree with epoch %d but the groups are the same", k,
+                      self.epoch)
+            return []
+        return self._issue(k, t_s, new)
+
+    def _positions_at(self, k: int, ids: Iterable[int]) -> dict[int, np.ndarray] | None:
+        out: dict[int, np.ndarray] = {}
+        for i in ids:
+            p = self.step_pos.get((i, k))
+            if p is None:
+                p = self.latest_pos.get(i)
+                if p is None:
+                    return None
+                self.stats.extra["position_fallbacks"] = self.stats.extra.get("position_fallbacks", 0) + 1
+            out[i] = p
+        return out
+
+    def _obstacles(self, t_s: float) -> tuple[Obstacle, ...]:
+        obstacles = self.world.obstacles if self.world is not None else self.scenario.obstacles_at_start()
+        return tuple(o.at(t_s) for o in obstacles)
+
+    def _issue(self, k: int, t_s: float, partition: Partition) -> list[wire.Assignment]:
+        ids = [i for g in partition for i in g]
+        pos = self._positions_at(k, ids)
+        if pos is None:
+            log.warning("step %d: no positions for every vehicle of %s; not allocating", k,
+                        list(partition))
+            self.stats.allocation_errors += 1
+            return []
+        obstacles = self._obstacles(t_s)
+        try:
+            plans = allocate(partition, pos, self.scenario,
+                             blocking_obstacles=[o for o in obstacles if o.blocks_radio],
+                             obstacles=obstacles, t_s=t_s)
+        except ValueError as e:
+            log.error("step %d: allocation failed: %s", k, e)
+            self.stats.allocation_errors += 1
+            return []
+        old = self.partition
+        self.epoch += 1
+        self.partition = partition
+        self.history.append((self.epoch, partition))
+        self.stats.epochs_issued += 1
+        kind = "split" if len(partition) > len(old) else "merge" if len(partition) < len(old) else "regroup"
+        self._event(t_s, kind, f"epoch {self.epoch}: groups {[list(g) for g in partition]}")
+        out = []
+        for i in sorted(plans):
+            p = plans[i]
+            out.append(wire.Assignment(
+                sender=wire.GROUND_ID,
+                t_s=float(t_s),
+                receiver=i,
+                epoch=self.epoch,
+                group_id=p.group_id,
+                members=p.members,
+                destination_m=np.asarray(p.destination_m, dtype=float),
+                group_center_m=np.asarray(p.group_center_m, dtype=float),
+                offsets_m={int(j): np.asarray(v, dtype=float) for j, v in p.offsets_m.items()},
+            ))
+        return out
+
+    def sent(self, assignments: Iterable[wire.Assignment], now_s: float) -> None:
+        """Record that ``assignments`` went out at ``now_s`` (controller clock)."""
+        for a in assignments:
+            if self.acked.get(a.receiver, -1) >= a.epoch:
+                continue
+            self.pending[a.receiver] = _Pending(a, now_s)
+            self.stats.assignments_sent += 1
+
+    def due_resends(self, now_s: float) -> list[wire.Assignment]:
+        """Unacknowledged assignments whose re-send is due; marks them sent."""
+        out = []
+        for i in sorted(self.pending):
+            p = self.pending[i]
+            if self.alive is not None and i not in self.alive and i in self.last_step_of:
+                continue  # lost: keep it pending in case it comes back
+            if now_s - p.last_sent_s >= self.resend_s:
+                p.last_sent_s = now_s
+                p.sends += 1
+                self.stats.resends += 1
+                out.append(p.assignment)
+        return out
+
+
+class Controller:
+    """:class:`ControllerCore` on a ``SwarmBus``: subscribes, decides promptly, re-sends.
+
+    ``clock`` returns seconds (monotonic in flight; recorded times in a replay). With
+    ``inline=True`` decisions are taken inside the bus callback (in-process replay); otherwise
+    the callback only wakes :meth:`run`'s thread, which decides and publishes at once, so that
+    no transport thread ever blocks on a publish.
+    """
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        bus,
+        *,
+        clock: Callable[[], float] = time.monotonic,
+        resend_s: float = 0.5,
+        views_from: str = "auto",
+        inline: bool = False,
+    ) -> None:
+        self.scenario = scenario
+        self.bus = bus
+        self.clock = clock
+        self.inline = inline
+        self.core = ControllerCore(scenario, resend_s=resend_s, views_from=views_from)
+        self._lock = threading.RLock()
+        self._publish_lock = threading.Lock()  # keeps each batch of assignments in order
+        self._wake = threading.Event()
+        self.published: list[wire.Assignment] = []  # every assignment sent (incl. re-sends)
+        self._started = False
+
+    # ------------------------------------------------------------ wiring
+
+    def start(self) -> None:
+        """Register the callbacks (the bus itself is started by its owner)."""
+        if self._started:
+            return
+        self._started = True
+        self.bus.on(wire.AgentState, self._on_state)
+        self.bus.on(wire.GroupReport, self._on_report)
+        self.bus.on(wire.Telemetry, self._on_telemetry)
+        self.bus.on(wire.WorldMsg, self._on_world)
+        on_live = getattr(self.bus, "on_liveliness", None)
+        if on_live is not None:
+            on_live(lambda _ident, _alive: self._wake.set())
+
+    def _alive(self) -> set[int] | None:
+        fn = getattr(self.bus, "alive", None)
+        if fn is None:
+            return None
+        try:
+            return {int(i) for i in fn()}
+        except Exception as e:  # liveliness is best effort
+            log.debug("alive() failed: %s", e)
+            return None
+
+    def _on_state(self, msg: wire.AgentState) -> None:
+        with self._lock:
+            self.core.on_state(msg)
+
+    def _on_world(self, msg: wire.WorldMsg) -> None:
+        with self._lock:
+            self.core.on_world(msg)
+
+    def _on_report(self, msg: wire.GroupReport) -> None:
+        out: list[wire.Assignment] = []
+        with self._lock:
+            self.core.on_group_report(msg)
+            if self.inline:
+                out = self._decide()
+        self._publish(out)
+        self._wake.set()
+
+    def _on_telemetry(self, msg: wire.Telemetry) -> None:
+        out: list[wire.Assignment] = []
+        with self._lock:
+            self.core.on_telemetry(msg)
+            if self.inline:
+                out = self._decide()
+        self._publish(out)
+        self._wake.set()
+
+    def _decide(self) -> list[wire.Assignment]:
+        """New assignments of a completed step (call with the lock held; publish after)."""
+        self.core.set_alive(self._alive(), self._event_time())
+        out = self.core.process()
+        if out:
+            self.core.sent(out, self.clock())
+        return out
+
+    def _event_time(self) -> float:
+        steps = self.core.last_step_of
+        if not steps:
+            return 0.0
+        return max(steps.values()) * self.scenario.planner.ts_s
+
+    def _publish(self, msgs: Iterable[wire.Assignment]) -> None:
+        with self._publish_lock:
+            self._publish_locked(msgs)
+
+    def _publish_locked(self, msgs: Iterable[wire.Assignment]) -> None:
+        for m in msgs:
+            try:
+                self.bus.publish(m)
+            except Exception as e:  # a failed put must not kill the controller
+                log.warning("publishing assignment to %d failed: %s", m.receiver, e)
+                continue
+            self.published.append(m)
+            if len(self.published) > 10_000:
+                del self.published[:5_000]
+
+    # ------------------------------------------------------------ periodic work
+
+    def tick(self) -> None:
+        """Decide if a step completed and re-send unacknowledged assignments.
+
+        Publishing happens outside the lock, so that a slow put never holds up the bus
+        callbacks."""
+        with self._lock:
+            out = self._decide()
+            out += self.core.due_resends(self.clock())
+        self._publish(out)
+
+    def run(self, stop: threading.Event, period_s: float = 0.1) -> None:
+        """Until ``stop`` is set: decide on every wake-up, re-send at least every ``period_s``."""
+        self.start()
+        while not stop.is_set():
+            self._wake.wait(period_s)
+            self._wake.clear()
+            self.tick()
+
+    # ------------------------------------------------------------ views for tools
+
+    @property
+    def epoch(self) -> int:
+        return self.core.epoch
+
+    @property
+    def partition(self) -> Partition:
+        return self.core.partition
+
+
+def open_ground_bus(
+    scenario: Scenario,
+    *,
+    role: str = "gs",
+    self_id: int = wire.GROUND_ID,
+    zenoh_config: str | None = None,
+    base_port: int = 7447,
+    key_file: str | None = None,
+    swarm_id: str | None = None,
+    subscribe_telemetry: bool = True,
+):
+    """A started ``SwarmBus`` for a ground tool on the one-machine mesh (or a Zenoh file).
+
+    Returns ``(bus, transport)``; close both (bus first) when done.
+    """
+    from onboard.auth import SwarmKey
+    from onboard.transport.bus import SwarmBus
+    from onboard.transport.zenoh_transport import ZenohTransport, mesh_endpoints
+
+    key = SwarmKey.load(key_file)
+    if zenoh_config:
+        transport = ZenohTransport.open(config_file=zenoh_config)
+    else:
+        listen, connect = mesh_endpoints(base_port, scenario.vehicles.count, role)
+        transport = ZenohTransport.open(listen=listen, connect=connect)
+    try:
+        bus = SwarmBus(transport, swarm_id or scenario.swarm_id, self_id, key=key,
+                       subscribe_admm=False, subscribe_telemetry=subscribe_telemetry)
+    except Exception:
+        transport.close()
+        raise
+    return bus, transport

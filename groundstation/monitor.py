@@ -1,0 +1,495 @@
+"""``swarm-gs monitor``: the operator's live view of a swarm.
+
+:class:`MonitorModel` keeps the latest state, group report and telemetry of every vehicle, the
+world, liveliness and recent events (split, merge, vehicle lost, new epoch); it is fed with
+decoded messages (from a ``SwarmBus`` via :meth:`MonitorModel.attach`, or directly in tests).
+Two renderings read it: :func:`snapshot_lines` (plain text, one line per vehicle starting with
+its id, for scripts and ``--once``) and :func:`render` (a ``rich`` dashboard sized for 80x24:
+vehicle table, groups with their homology classes, events and a small map).
+:func:`run_live` drives the dashboard at about 5 Hz until q or Ctrl-C and restores the terminal.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import select
+import sys
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from onboard import wire
+from onboard.errors import DecodeError
+from onboard.scenario import Scenario
+from onboard.world import Obstacle
+
+log = logging.getLogger(__name__)
+
+MONITOR_ID = 65000  # bus id of monitors: neither a vehicle nor the ground station
+
+
+@dataclass(frozen=True)
+class VehicleRow:
+    """What the dashboard shows about one vehicle."""
+
+    vehicle_id: int
+    alive: bool
+    group_id: int | None
+    members: tuple[int, ...]
+    mode: str
+    pos_m: np.ndarray | None
+    speed_mps: float | None
+    neighbours: tuple[int, ...]
+    solve_ms: float | None
+    link_drops: int | None
+    seen_ago_s: float | None
+    epoch: int | None
+    t_s: float | None
+    hclass: tuple[tuple[int, int], ...]
+
+
+def _drops(counters: dict[str, int]) -> int:
+    """Messages the vehicle did not consume: its dropped counters, or received - consumed."""
+    dropped = [v for k, v in counters.items() if "drop" in k or "malformed" in k or "rejected" in k]
+    if dropped:
+        return int(sum(dropped))
+    if "received" in counters and "consumed" in counters:
+        return max(0, int(counters["received"]) - int(counters["consumed"]))
+    return 0
+
+
+class MonitorModel:
+    """Thread-safe picture of the swarm for the dashboard. ``clock`` is wall time [s]."""
+
+    def __init__(self, scenario: Scenario, *, clock: Callable[[], float] = time.monotonic,
+                 max_events: int = 50) -> None:
+        self.scenario = scenario
+        self.clock = clock
+        self._lock = threading.Lock()
+        self.states: dict[int, wire.AgentState] = {}
+        self.reports: dict[int, wire.GroupReport] = {}
+        self.telemetry: dict[int, wire.Telemetry] = {}
+        self.assignments: dict[int, wire.Assignment] = {}
+        self.world: wire.WorldMsg | None = None
+        self.seen: dict[int, float] = {}
+        self.alive: set[int] = set()
+        self.ever_alive: set[int] = set()
+        self.events: deque[tuple[float, str]] = deque(maxlen=max_events)
+        self._partition: tuple[tuple[int, ...], ...] | None = None
+        self._epoch = 0
+        self.track: dict[int, deque] = {}
+        self.dropped = 0  # undecodable assignment samples
+
+    # ------------------------------------------------------------ inputs
+
+    def _touch(self, i: int) -> None:
+        self.seen[i] = self.clock()
+
+    def on_state(self, m: wire.AgentState) -> None:
+        with self._lock:
+            self.states[m.sender] = m
+            self._touch(m.sender)
+            tr = self.track.setdefault(m.sender, deque(maxlen=400))
+            if not tr or np.hypot(*(tr[-1] - m.pos_m)) > 0.25:
+                tr.append(np.asarray(m.pos_m, dtype=float))
+
+    def on_group_report(self, m: wire.GroupReport) -> None:
+        with self._lock:
+            self.reports[m.sender] = m
+            self._touch(m.sender)
+            self._check_groups(m.t_s)
+
+    def on_telemetry(self, m: wire.Telemetry) -> None:
+        with self._lock:
+            self.telemetry[m.sender] = m
+            self._touch(m.sender)
+
+    def on_world(self, m: wire.WorldMsg) -> None:
+        with self._lock:
+            self.world = m
+
+    def on_assignment(self, m: wire.Assignment) -> None:
+        with self._lock:
+            old = self.assignments.get(m.receiver)
+            if old is None or m.epoch > old.epoch:
+                self.assignments[m.receiver] = m
+            if m.epoch > self._epoch:
+                self._epoch = m.epoch
+                self._event(m.t_s, f"epoch {m.epoch} assigned")
+
+    def on_alive(self, ident: object, alive: bool) -> None:
+        if not wire.is_agent_id(ident):
+            return
+        i = int(ident)  # type: ignore[call-overload]
+        with self._lock:
+            if alive:
+                if i not in self.alive and i in self.ever_alive:
+                    self._event(None, f"vehicle {i} back")
+                self.alive.add(i)
+                self.ever_alive.add(i)
+            elif i in self.alive:
+                self.alive.discard(i)
+                self._event(None, f"vehicle {i} lost")
+
+    def _event(self, t_s: float | None, text: str) -> None:
+        if t_s is None:
+            st = [s.t_s for s in self.states.values()]
+            t_s = max(st) if st else 0.0
+        self.events.append((float(t_s), text))
+
+    def _check_groups(self, t_s: float) -> None:
+        views = {i: tuple(r.members) for i, r in self.reports.items()}
+        groups = sorted({v for v in views.values()})
+        covered = sorted(i for g in groups for i in g)
+        if len(covered) != len(set(covered)) or set(covered) != set(views):
+            return  # views in transition disagree or not everyone reported yet
+        part = tuple(groups)
+        if self._partition is None:
+            self._partition = part
+            return
+        if part != self._partition:
+            before, self._partition = self._partition, part
+            if len(part) > len(before):
+                kind = "split"
+            elif len(part) < len(before):
+                kind = "merge"
+            else:
+                kind = "regroup"
+            self._event(t_s, f"{kind}: {' | '.join(','.join(map(str, g)) for g in part)}")
+
+    def attach(self, bus) -> list:
+        """Subscribe to a ``SwarmBus`` (call before ``bus.start()``).
+
+        A monitor's bus uses its own id (:data:`MONITOR_ID`), so that its liveliness token is not
+        taken for the ground station's; the assignments to every vehicle are then subscribed to
+        here, decoded (and authenticated, with the bus's key) like the bus does. Returns the extra
+        subscriptions (closed with the transport).
+        """
+        bus.on(wire.AgentState, self.on_state)
+        bus.on(wire.GroupReport, self.on_group_report)
+        bus.on(wire.Telemetry, self.on_telemetry)
+        bus.on(wire.WorldMsg, self.on_world)
+        bus.on(wire.Assignment, self.on_assignment)
+        bus.on_liveliness(self.on_alive)
+        if bus.self_id in wire.SERVICE_IDS:
+            return []
+        expr = f"{wire.key_root(bus.swarm_id)}/gs/assign/*"
+
+        def on_sample(key: str, payload: bytes) -> None:
+            try:
+                msg = wire.decode(payload, key=bus.key).msg
+            except DecodeError as e:
+                self.dropped += 1
+                log.debug("dropped assignment sample on %s: %s", key, e)
+                return
+            if isinstance(msg, wire.Assignment) and msg.sender == wire.GROUND_ID:
+                self.on_assignment(msg)
+
+        return [bus.transport.subscribe(expr, on_sample)]
+
+    # ------------------------------------------------------------ views
+
+    def vehicle_ids(self) -> list[int]:
+        with self._lock:
+            return sorted(set(self.states) | set(self.reports) | set(self.telemetry) | self.alive)
+
+    def rows(self) -> list[VehicleRow]:
+        now = self.clock()
+        with self._lock:
+            ids = sorted(set(self.states) | set(self.reports) | set(self.telemetry) | self.alive)
+            out = []
+            for i in ids:
+                st, rep, tel = self.states.get(i), self.reports.get(i), self.telemetry.get(i)
+                newest_pos = None
+                t_s = None
+                speed = None
+                mode = "?"
+                for m in sorted((x for x in (st, tel) if x is not None), key=lambda x: x.t_s):
+                    newest_pos, t_s = np.asarray(m.pos_m, float), m.t_s
+                    speed = float(np.hypot(*m.vel_mps))
+                    mode = m.mode
+                out.append(VehicleRow(
+                    vehicle_id=i,
+                    alive=i in self.alive or not self.ever_alive,
+                    group_id=rep.group_id if rep is not None else (tel.group_id if tel else None),
+                    members=tuple(rep.members) if rep is not None else (),
+                    mode=mode,
+                    pos_m=newest_pos,
+                    speed_mps=speed,
+                    neighbours=tuple(tel.neighbours) if tel is not None else (),
+                    solve_ms=float(tel.prediction_ms) if tel is not None else None,
+                    link_drops=_drops(tel.counters) if tel is not None else None,
+                    seen_ago_s=(now - self.seen[i]) if i in self.seen else None,
+                    epoch=(rep.epoch if rep is not None else (tel.epoch if tel else None)),
+                    t_s=t_s,
+                    hclass=tuple(rep.hclass) if rep is not None else (),
+                ))
+            return out
+
+    def groups(self) -> list[tuple[int, tuple[int, ...], list[tuple[tuple[int, int], ...]]]]:
+        """``(group_id, members, distinct homology classes of its members)`` per reported group."""
+        with self._lock:
+            by_gid: dict[tuple[int, ...], list] = {}
+            gids: dict[tuple[int, ...], int] = {}
+            for r in self.reports.values():
+                key = tuple(r.members)
+                by_gid.setdefault(key, [])
+                if tuple(r.hclass) not in by_gid[key]:
+                    by_gid[key].append(tuple(r.hclass))
+                gids[key] = min(gids.get(key, r.group_id), r.group_id)
+            return [(gids[k], k, v) for k, v in sorted(by_gid.items(), key=lambda kv: gids[kv[0]])]
+
+    def obstacles(self) -> tuple[Obstacle, ...]:
+        with self._lock:
+            if self.world is not None:
+                return tuple(self.world.obstacles)
+        return self.scenario.obstacles_at_start()
+
+    def sim_time_s(self) -> float | None:
+        with self._lock:
+            ts = [m.t_s for m in list(self.states.values()) + list(self.telemetry.values())
+                  if m.t_s >= 0]
+            return max(ts) if ts else None
+
+    def epoch(self) -> int:
+        with self._lock:
+            e = [r.epoch for r in self.reports.values()] + [self._epoch]
+            return max(e)
+
+    def recent_events(self, n: int = 5) -> list[tuple[float, str]]:
+        with self._lock:
+            return list(self.events)[-n:]
+
+
+# ---------------------------------------------------------------- text rendering
+
+
+def hclass_text(hclass: Iterable[tuple[int, int]], obstacles: Iterable[Obstacle] = ()) -> str:
+    """``tower:+1 crossing:-1`` (winding number around each obstacle); ``0`` if none."""
+    names = {o.obstacle_id: (o.name or f"o{o.obstacle_id}") for o in obstacles}
+    parts = [f"{names.get(oid, f'o{oid}')}:{w:+d}" for oid, w in hclass if w != 0]
+    return " ".join(parts) if parts else "0"
+
+
+def _ids_short(ids: Sequence[int], width: int) -> str:
+    """``1,2,3`` or, if longer than ``width``, as many as fit and ``+k`` more."""
+    text = ",".join(map(str, ids))
+    if len(text) <= width:
+        return text or "-"
+    for k in range(len(ids) - 1, 0, -1):
+        head = ",".join(map(str, ids[:k])) + f"+{len(ids) - k}"
+        if len(head) <= width:
+            return head
+    return f"{len(ids)} nbrs"[:width]
+
+
+def _fmt(v: float | None, spec: str, missing: str = "-") -> str:
+    return missing if v is None or not math.isfinite(v) else format(v, spec)
+
+
+def snapshot_lines(model: MonitorModel) -> list[str]:
+    """Plain-text snapshot: ``#`` header lines, then one line per vehicle starting with its id."""
+    obstacles = model.obstacles()
+    t = model.sim_time_s()
+    rows = model.rows()
+    lines = [
+        f"# swarm {model.scenario.swarm_id} scenario {model.scenario.name} "
+        f"t={_fmt(t, '.2f')}s vehicles={len(rows)} alive={sum(r.alive for r in rows)} "
+        f"epoch={model.epoch()}"
+    ]
+    for r in rows:
+        pos = "-" if r.pos_m is None else f"({r.pos_m[0]:.2f},{r.pos_m[1]:.2f})"
+        lines.append(
+            f"{r.vehicle_id} group={'-' if r.group_id is None else r.group_id} "
+            f"members={','.join(map(str, r.members)) or '-'} mode={r.mode} pos={pos} "
+            f"speed={_fmt(r.speed_mps, '.2f')} nb={','.join(map(str, r.neighbours)) or '-'} "
+            f"solve_ms={_fmt(r.solve_ms, '.1f')} drops={'-' if r.link_drops is None else r.link_drops} "
+            f"seen={_fmt(r.seen_ago_s, '.1f')}s epoch={'-' if r.epoch is None else r.epoch} "
+            f"alive={'yes' if r.alive else 'no'}"
+        )
+    for gid, members, classes in model.groups():
+        cls = "; ".join(hclass_text(c, obstacles) for c in classes)
+        lines.append(f"# group {gid}: {','.join(map(str, members))} class {cls}")
+    for t_s, text in model.recent_events(5):
+        lines.append(f"# event t={t_s:.1f}s {text}")
+    return lines
+
+
+def ascii_map(model: MonitorModel, width: int = 34, height: int = 9) -> list[str]:
+    """A character map of the world: x to the right, y up; obstacles ``#`` (radio-blocking
+    ``X``), vehicles by the last digit of their id."""
+    sc = model.scenario
+    bl = np.asarray(sc.world.bottom_left, float)
+    tr = np.asarray(sc.world.top_right, float)
+    grid = [[" "] * width for _ in range(height)]
+    span = np.maximum(tr - bl, 1e-9)
+
+    def cell(p: np.ndarray) -> tuple[int, int] | None:
+        c = int((p[0] - bl[0]) / span[0] * (width - 1) + 0.5)
+        r = int((tr[1] - p[1]) / span[1] * (height - 1) + 0.5)
+        if 0 <= c < width and 0 <= r < height:
+            return r, c
+        return None
+
+    t = model.sim_time_s() or 0.0
+    for o in model.obstacles():
+        corners = o.corners_at(t)
+        lo, hi = corners.min(axis=0), corners.max(axis=0)
+        xs = np.linspace(lo[0], hi[0], max(2, int((hi[0] - lo[0]) / span[0] * width * 2) + 2))
+        ys = np.linspace(lo[1], hi[1], max(2, int((hi[1] - lo[1]) / span[1] * height * 2) + 2))
+        for x in xs:
+            for y in ys:
+                rc = cell(np.array([x, y]))
+                if rc is not None:
+                    grid[rc[0]][rc[1]] = "X" if o.blocks_radio else "#"
+    g = cell(np.asarray(sc.goal.center, float))
+    if g is not None:
+        grid[g[0]][g[1]] = "G"
+    for r in model.rows():
+        if r.pos_m is None:
+            continue
+        rc = cell(r.pos_m)
+        if rc is not None:
+            grid[rc[0]][rc[1]] = str(r.vehicle_id % 10) if r.alive else "x"
+    return ["".join(row) for row in grid]
+
+
+# ---------------------------------------------------------------- rich dashboard
+
+
+_GROUP_STYLES = ("cyan", "magenta", "green", "yellow", "blue", "red", "bright_white")
+
+
+def render(model: MonitorModel):
+    """The dashboard as one ``rich`` renderable (fits 80x24 for up to ~12 vehicles)."""
+    from rich.console import Group
+    from rich.table import Table
+    from rich.text import Text
+
+    obstacles = model.obstacles()
+    rows = model.rows()
+    t = model.sim_time_s()
+    head = Text.assemble(
+        (f" swarm {model.scenario.swarm_id} ", "bold reverse"),
+        f"  t={_fmt(t, '.1f')} s  vehicles {sum(r.alive for r in rows)}/{len(rows)} alive  "
+        f"epoch {model.epoch()}   q quits",
+    )
+    gids = sorted({r.group_id for r in rows if r.group_id is not None})
+    style_of = {g: _GROUP_STYLES[k % len(_GROUP_STYLES)] for k, g in enumerate(gids)}
+    table = Table(box=None, pad_edge=False, show_edge=False, padding=(0, 1), header_style="bold")
+    for name, justify in (("id", "right"), ("grp", "right"), ("mode", "left"),
+                          ("x", "right"), ("y", "right"), ("v", "right"), ("nbrs", "left"),
+                          ("ms", "right"), ("drop", "right"), ("seen", "right")):
+        table.add_column(name, justify=justify, no_wrap=True)  # type: ignore[arg-type]
+    for r in rows:
+        style = style_of.get(r.group_id, "") if r.alive else "dim strike"
+        table.add_row(
+            str(r.vehicle_id),
+            "-" if r.group_id is None else str(r.group_id),
+            (r.mode if r.alive else "LOST")[:8],
+            "-" if r.pos_m is None else f"{r.pos_m[0]:.1f}",
+            "-" if r.pos_m is None else f"{r.pos_m[1]:.1f}",
+            _fmt(r.speed_mps, ".1f"),
+            _ids_short(r.neighbours, 11),
+            _fmt(r.solve_ms, ".0f"),
+            "-" if r.link_drops is None else str(r.link_drops),
+            _fmt(r.seen_ago_s, ".1f"),
+            style=style,
+        )
+    side = Text()
+    side.append("groups\n", style="bold")
+    for gid, members, classes in model.groups():
+        cls = "; ".join(hclass_text(c, obstacles) for c in classes)
+        side.append(f" {gid}: {','.join(map(str, members))}"[:22], style=style_of.get(gid, ""))
+        side.append(f"  [{cls}]"[:20] + "\n")
+    side.append("events\n", style="bold")
+    for t_s, text in model.recent_events(4):
+        side.append(f" {t_s:6.1f} {text}"[:42] + "\n")
+    bottom = Table.grid(padding=(0, 2))
+    bottom.add_column(width=42, no_wrap=True)
+    bottom.add_column(no_wrap=True)
+    bottom.add_row(side, Text("\n".join(ascii_map(model)), style="white on grey11"))
+    return Group(head, table, bottom)
+
+
+class _Keys:
+    """Non-blocking single-key input on a terminal (cbreak mode; restored on close)."""
+
+    def __init__(self, stream) -> None:
+        self.stream = stream
+        self.fd: int | None = None
+        self._old = None
+        try:
+            if stream.isatty():
+                import termios
+                import tty
+
+                self.fd = stream.fileno()
+                self._old = termios.tcgetattr(self.fd)
+                tty.setcbreak(self.fd)
+        except (OSError, ValueError, ImportError) as e:
+            log.debug("no key input: %s", e)
+            self.fd = None
+
+    def read(self, timeout_s: float) -> str:
+        if self.fd is None:
+            time.sleep(timeout_s)
+            return ""
+        ready, _, _ = select.select([self.fd], [], [], timeout_s)
+        if not ready:
+            return ""
+        try:
+            return os.read(self.fd, 32).decode("utf-8", "replace")
+        except OSError:
+            return ""
+
+    def close(self) -> None:
+        if self.fd is not None and self._old is not None:
+            import termios
+
+            termios.tcsetattr(self.fd, termios.TCSADRAIN, self._old)
+            self.fd = None
+
+
+def run_live(model: MonitorModel, *, rate_hz: float = 5.0, stop: threading.Event | None = None,
+             stdin=None, console=None) -> int:
+    """Show the dashboard until q, Ctrl-C or ``stop``; the terminal is restored on every exit."""
+    from rich.console import Console
+    from rich.live import Live
+
+    stop = stop or threading.Event()
+    console = console or Console()
+    keys = _Keys(stdin or sys.stdin)
+    period = 1.0 / rate_hz
+    try:
+        with Live(render(model), console=console, screen=True, auto_refresh=False,
+                  transient=True) as live:
+            while not stop.is_set():
+                if "q" in keys.read(period).lower():
+                    break
+                live.update(render(model), refresh=True)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        keys.close()
+    return 0
+
+
+def wait_for_data(model: MonitorModel, *, expected: int, timeout_s: float,
+                  stop: threading.Event | None = None) -> bool:
+    """Wait (bounded) until ``expected`` vehicles have a position and a group report (or at least
+    one vehicle when the timeout is reached). True if any vehicle was heard."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline and not (stop and stop.is_set()):
+        rows = model.rows()
+        full = [r for r in rows if r.pos_m is not None and r.group_id is not None]
+        if len(full) >= expected:
+            return True
+        time.sleep(0.05)
+    return any(r.pos_m is not None for r in model.rows())

@@ -1,0 +1,491 @@
+"""One agent's state machine of the modified ADMM (Algorithm 1 of the paper).
+
+The agent owns x_i (its plan), z_i, lambda_i and, per neighbour j, the received plan x_j, its
+own proposal z_{i->j} with multiplier lambda_{i->j}, and j's proposal for it z_{j->i} with
+lambda_{j->i}. It consumes and produces the message objects of :mod:`onboard.wire` and never
+touches a network or a clock. One control step is::
+
+    agent.begin_step(step, t_s, pos, vel, obstacles, others)   # time-shift warm start
+    for it in range(m):
+        x_msg = agent.predict()                 # step 1 (send x_msg to the neighbours: step 2)
+        agent.receive_x({j: AdmmX, ...})        # step 2, missing neighbours keep their last x_j
+        duals = agent.coordinate()              # steps 3 and 4; send duals[j] to j (step 5)
+        agent.receive_dual({j: AdmmDual, ...})  # step 5
+    agent.plan                                  # the plan to fly
+
+Every (H, 2) array has H = N + 1 rows, row k at time t_s + k * ts_s; row 0 is the measured
+position. Row 0 carries no multiplier (lambda(0) = 0): x_i(0) is not a decision variable, and
+the coordination rows at k = 0 therefore never feed back into the prediction.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+
+from onboard.planner import geometry
+from onboard.planner.coordination import Coordinator
+from onboard.planner.dynamics import brake_inputs, rollout
+from onboard.planner.prediction import IpoptPredictor, PredictionProblem, QpPredictor
+from onboard.planner.types import PredictionResult, SolveStatus
+from onboard.scenario import PlannerConfig, VehiclesConfig
+from onboard.wire import AdmmDual, AdmmX
+from onboard.world import Obstacle
+
+log = logging.getLogger(__name__)
+
+#: obstacle and separation row slots of the prediction problem (nearest ones are used)
+DEFAULT_OBSTACLE_SLOTS = 4
+DEFAULT_SEPARATION_SLOTS = 6
+
+
+def _shift_rows(arr: np.ndarray, s: int, *, extrapolate: bool) -> np.ndarray:
+    """Drop the first ``s`` rows, fill the tail linearly (or by repetition)."""
+    H = arr.shape[0]
+    if s <= 0:
+        return arr.copy()
+    out = np.empty_like(arr)
+    keep = max(H - s, 1)
+    out[:keep] = arr[H - keep:]
+    last = arr[-1]
+    step = arr[-1] - arr[-2] if (extrapolate and H >= 2) else np.zeros_like(last)
+    for i in range(keep, H):
+        out[i] = last + step * (i - keep + 1 + max(s - H + 1, 0))
+    return out
+
+
+class _Peer:
+    """What agent i keeps about neighbour j."""
+
+    __slots__ = ("lam_ij", "lam_ji", "x_j", "z_ij", "z_ji")
+
+    def __init__(self, x_j: np.ndarray, x_i: np.ndarray) -> None:
+        self.x_j = x_j.copy()
+        self.z_ij = x_j.copy()
+        self.lam_ij = np.zeros_like(x_j)
+        self.z_ji = x_i.copy()
+        self.lam_ji = np.zeros_like(x_i)
+
+
+class AdmmAgent:
+    """Agent ``agent_id``'s ADMM state machine; builds its prediction problem once."""
+
+    def __init__(self, agent_id: int, planner: PlannerConfig, vehicles: VehiclesConfig,
+                 *, backend: str | None = None,
+                 obstacle_slots: int = DEFAULT_OBSTACLE_SLOTS,
+                 separation_slots: int = DEFAULT_SEPARATION_SLOTS) -> None:
+        self.agent_id = int(agent_id)
+        self.cfg = planner
+        self.veh = vehicles
+        self.N = int(planner.horizon)
+        self.H = self.N + 1
+        self.ts = float(planner.ts_s)
+        self.rho = float(planner.rho)
+        self.backend = backend or planner.backend
+        common = dict(horizon=self.N, ts_s=self.ts, max_speed_mps=vehicles.max_speed_mps,
+                      max_accel_mps2=vehicles.max_accel_mps2, eta=planner.eta,
+                      slack_weight=planner.slack_weight, obstacle_slots=obstacle_slots,
+                      separation_slots=separation_slots,
+                      escape_tilt_rad=math.radians(planner.escape_tilt_deg))
+        if self.backend == "qp":
+            self.predictor: QpPredictor | IpoptPredictor = QpPredictor(
+                solver=planner.qp_solver, hyperplane_updates=planner.hyperplane_updates, **common)
+        elif self.backend == "ipopt":
+            self.predictor = IpoptPredictor(**common)
+        else:
+            raise ValueError(f"backend {self.backend!r}: expected 'qp' or 'ipopt'")
+        self.obstacle_clearance_m = vehicles.radius_m + planner.safety_margin_m
+        self.vehicle_clearance_m = 2.0 * vehicles.radius_m + planner.safety_margin_m
+        self.cruise_mps = vehicles.max_speed_mps * planner.cruise_fraction
+        self.guidance_margin_m = planner.guidance_margin_m
+        self.goal_m: np.ndarray | None = None
+        self._offsets: dict[int, np.ndarray] = {}
+        self._coord = Coordinator({}, self.rho, planner.gamma_z)
+        self._peers: dict[int, _Peer] = {}
+        self._known: dict[int, np.ndarray] = {}  # latest plan (H, 2) heard from each agent
+        self.step = -1
+        self.t_s = float("nan")
+        self.iteration = 0
+        self.pos = np.zeros(2)
+        self.vel = np.zeros(2)
+        self.x = np.zeros((self.H, 2))
+        self.z = np.zeros((self.H, 2))
+        self.lam = np.zeros((self.H, 2))
+        self._plan: PredictionResult | None = None
+        self._shifted: PredictionResult | None = None
+        self._residuals = (float("nan"), float("nan"))
+        self._obstacles: tuple[Obstacle, ...] = ()
+        self._others: dict[int, np.ndarray] = {}
+        self._sep = (np.zeros((separation_slots, self.N, 2)), np.zeros((separation_slots, self.N)),
+                     np.zeros(separation_slots, dtype=bool))
+        self._goal_W = np.zeros(self.N)
+        self._goal_m = np.zeros((self.N, 2))
+        self._goal_c = 0.0
+        self.reference_m = np.zeros((self.N, 2))
+        self.last_prediction: PredictionResult | None = None
+        self._sep_stale = False
+        #: keep the hyperplanes and separation rows of begin_step for all iterations of a step
+        #: (a static problem: what the convergence tests and the central comparison use)
+        self.freeze_linearisation = False
+        self._lin0 = self.x.copy()
+
+    # ------------------------------------------------------------ configuration
+
+    @property
+    def neighbours(self) -> tuple[int, ...]:
+        return self._coord.neighbours
+
+    def set_goal(self, destination_m) -> None:
+        """This agent's own slot at the destination [m]."""
+        g = np.asarray(destination_m, dtype=float).reshape(2)
+        if not np.all(np.isfinite(g)):
+            raise ValueError(f"destination_m must be finite, got {g.tolist()}")
+        self.goal_m = g
+
+    def set_neighbours(self, offsets_m: Mapping[int, np.ndarray]) -> None:
+        """Neighbours and desired offsets dx_ij = p_i - p_j [m].
+
+        New neighbours start from their latest known plan with zero multipliers; removed
+        ones are dropped. The coordination is re-factorised only when something changed.
+        """
+        new = {int(j): np.asarray(d, dtype=float).reshape(2) for j, d in offsets_m.items()
+               if int(j) != self.agent_id}
+        same = set(new) == set(self._offsets) and all(
+            np.array_equal(new[j], self._offsets[j]) for j in new)
+        if same:
+            return
+        self._offsets = new
+        self._coord = Coordinator(new, self.rho, self.cfg.gamma_z)
+        for j in list(self._peers):
+            if j not in new:
+                del self._peers[j]
+        for j in new:
+            if j not in self._peers:
+                xj = self._known.get(j)
+                if xj is None:
+                    xj = self.x - new[j][None, :]  # no plan heard yet: where it should be
+                self._peers[j] = _Peer(xj, self.x)
+
+    # ------------------------------------------------------------ one control step
+
+    def _aligned(self, value: object, t_s: float) -> np.ndarray | None:
+        """An (H, 2) plan aligned to t_s from a position, a plan or an AdmmX."""
+        if isinstance(value, AdmmX):
+            arr = np.asarray(value.positions_m, dtype=float)
+            s = round((t_s - value.t_s) / self.ts)
+        else:
+            arr = np.asarray(value, dtype=float)
+            s = 0
+        if arr.shape == (2,):
+            arr = np.repeat(arr[None, :], self.H, axis=0)
+        if arr.ndim != 2 or arr.shape[1] != 2 or arr.shape[0] < 2 or not np.all(np.isfinite(arr)):
+            return None
+        if arr.shape[0] != self.H:
+            arr = np.vstack([arr[: self.H], np.repeat(arr[-1:], max(0, self.H - arr.shape[0]), 0)])
+        return _shift_rows(arr, s, extrapolate=True) if s > 0 else arr
+
+    def begin_step(self, step: int, t_s: float, pos_m, vel_mps, obstacles: Sequence[Obstacle],
+                   others: Mapping[int, object]) -> None:
+        """Start control step ``step`` at time ``t_s`` from the measured state.
+
+        ``others``: every audible vehicle (any group) -> its latest plan (H, 2) aligned to
+        t_s, its position (2,), or its latest :class:`AdmmX` (time-shifted here by its t_s).
+        Used for the linearised separation rows and to initialise new neighbours.
+        """
+        pos = np.asarray(pos_m, dtype=float).reshape(2)
+        vel = np.asarray(vel_mps, dtype=float).reshape(2)
+        if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(vel))):
+            raise ValueError("begin_step: pos_m and vel_mps must be finite")
+        if self.goal_m is None:
+            self.goal_m = pos.copy()
+        shift = None
+        if self._plan is not None and math.isfinite(self.t_s):
+            shift = round((t_s - self.t_s) / self.ts)
+        self.step, self.t_s, self.iteration = int(step), float(t_s), 0
+        self.pos, self.vel = pos, vel
+        self._others = {}
+        for j, val in others.items():
+            if int(j) == self.agent_id:
+                continue
+            arr = self._aligned(val, t_s)
+            if arr is not None:
+                self._others[int(j)] = arr
+                self._known[int(j)] = arr
+        can_shift = shift is not None and 0 <= shift < self.N
+        self._shifted = None
+        if can_shift:  # the time-shifted previous plan: warm start and failure fallback
+            prev = self._plan
+            u = np.zeros((self.N, 2))
+            u[: self.N - shift] = prev.inputs_mps2[shift:]
+            ppos, pvel = rollout(prev.positions_m[shift], prev.velocities_mps[shift], u,
+                                 ts_s=self.ts)
+            self._shifted = PredictionResult(
+                status=prev.status, cost=prev.cost, iterations=0, solve_time_s=0.0,
+                positions_m=ppos, velocities_mps=pvel, inputs_mps2=u, slack_max=prev.slack_max,
+                violation=prev.violation, fallback=True)
+        if self.cfg.warm_start and can_shift:
+            s = shift
+            self.x = _shift_rows(self.x, s, extrapolate=True)
+            self.z = _shift_rows(self.z, s, extrapolate=True)
+            self.lam = _shift_rows(self.lam, s, extrapolate=False)
+            for p in self._peers.values():
+                p.x_j = _shift_rows(p.x_j, s, extrapolate=True)
+                p.z_ij = _shift_rows(p.z_ij, s, extrapolate=True)
+                p.z_ji = _shift_rows(p.z_ji, s, extrapolate=True)
+                p.lam_ij = _shift_rows(p.lam_ij, s, extrapolate=False)
+                p.lam_ji = _shift_rows(p.lam_ji, s, extrapolate=False)
+            self._warm_u = self._shifted.inputs_mps2.copy()
+        else:  # cold start: brake-and-hold plan, copies from the latest plans, zero multipliers
+            hold = self.hold_plan()
+            self.x = hold.positions_m.copy()
+            self.z = self.x.copy()
+            self.lam = np.zeros_like(self.x)
+            self._warm_u = hold.inputs_mps2.copy()
+            for j in list(self._peers):
+                xj = self._others.get(j, self._known.get(j))
+                self._peers[j] = _Peer(xj if xj is not None else self.x - self._offsets[j], self.x)
+        self.x[0] = pos
+        self.lam[0] = 0.0
+        for j, p in self._peers.items():
+            if j in self._others:
+                p.x_j = self._others[j].copy()
+            p.lam_ij[0] = 0.0
+            p.lam_ji[0] = 0.0
+        self._lin0 = self.x.copy()
+        self._select_obstacles(obstacles)
+        self._build_separation()
+        self._build_goal_terms()
+
+    def _select_obstacles(self, obstacles: Sequence[Obstacle]) -> None:
+        slots = self.predictor.O
+        reach = self.cruise_mps / 0.8 * self.N * self.ts + 2.0 + self.obstacle_clearance_m
+        scored = []
+        for ob in obstacles:
+            # distance from a few plan samples to the obstacle at the matching time
+            ks = np.arange(0, self.H, 4)
+            d = min(float(geometry.distance_to_rect(ob, self.t_s + k * self.ts, self.x[k:k + 1])[0])
+                    for k in ks)
+            if d < reach:
+                scored.append((d, ob.obstacle_id, ob))
+        scored.sort(key=lambda e: (e[0], e[1]))
+        self._obstacles = tuple(e[2] for e in scored[:slots])
+
+    def _build_separation(self) -> None:
+        self._sep_stale = False
+        normals, rhs, active = self._sep
+        normals[:] = 0.0
+        rhs[:] = 0.0
+        active[:] = False
+        reach = 2.0 * self.veh.max_speed_mps * self.N * self.ts + self.vehicle_clearance_m
+        cand = []
+        for j, plan in self._others.items():
+            d = float(np.min(np.linalg.norm(self.x - plan, axis=1)))
+            if d < reach:
+                cand.append((d, j))
+        cand.sort()
+        for slot, (_, j) in enumerate(cand[: normals.shape[0]]):
+            q = self._others[j][1:]
+            diff = self.x[1:] - q
+            dist = np.linalg.norm(diff, axis=1)
+            fallback = np.array([1.0, 0.0]) if self.agent_id < j else np.array([-1.0, 0.0])
+            n = np.where(dist[:, None] > 1e-6, diff / np.maximum(dist, 1e-6)[:, None], fallback)
+            normals[slot] = n
+            rhs[slot] = np.einsum("ki,ki->k", n, q) + self.vehicle_clearance_m
+            active[slot] = True
+
+    def _reference(self) -> np.ndarray:
+        """Goal reference r_k (N, 2): towards the destination at cruise speed, bent round the
+        first obstacle that blocks the straight line (the shorter way round; for an obstacle
+        dead ahead, even agent ids go left and odd ones right, so a formation meeting a tower
+        on its axis divides evenly instead of dragging every vehicle to one side)."""
+        start, goal = self.pos, self.goal_m
+        pts = [start]
+        blocking = []
+        margin = self.obstacle_clearance_m + self.guidance_margin_m
+        for ob in self._obstacles:
+            if float(geometry.segment_distance_to_rect(ob, self.t_s, start, goal)[0]) < margin \
+                    and float(geometry.distance_to_rect(ob, self.t_s, [start])[0]) > 0.0 \
+                    and float(geometry.distance_to_rect(ob, self.t_s, [goal])[0]) > margin:
+                c = ob.center_at(self.t_s)
+                blocking.append((float(np.dot(c - start, goal - start)), ob))
+        if blocking:
+            blocking.sort(key=lambda e: e[0])
+            ob = blocking[0][1]
+            c = ob.center_at(self.t_s)
+            axis = goal - start
+            axis = axis / max(float(np.linalg.norm(axis)), 1e-9)
+            left = np.array([-axis[1], axis[0]])
+            corners = ob.corners_at(self.t_s)
+            along = (corners - start) @ axis
+            ahead = along > 1e-3
+            lat = (corners - start) @ left
+            lat_c = float((c - start) @ left)
+            half_extent = 0.5 * float(lat.max() - lat.min())
+            if abs(lat_c) <= 0.1 * half_extent:  # dead ahead: even ids left, odd ids right
+                side = 1.0 if self.agent_id % 2 == 0 else -1.0
+            else:  # the shorter way round
+                side = -1.0 if lat_c > 0.0 else 1.0
+            if np.any(ahead):
+                score = np.where(ahead, side * lat, -np.inf)
+                best = np.flatnonzero(score >= score.max() - 1e-6)
+                corner = corners[best[int(np.argmin(along[best]))]]
+            else:
+                corner = None
+            if corner is not None:
+                out = corner - c
+                pts.append(corner + out / max(float(np.linalg.norm(out)), 1e-9) * margin)
+        pts.append(goal)
+        pts = np.array(pts)
+        seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+        cum = np.concatenate([[0.0], np.cumsum(seg)])
+        total = float(cum[-1])
+        s = np.minimum(self.cruise_mps * self.ts * np.arange(1, self.N + 1), total)
+        if total < 1e-9:
+            return np.repeat(goal[None, :], self.N, axis=0)
+        rx = np.interp(s, cum, pts[:, 0])
+        ry = np.interp(s, cum, pts[:, 1])
+        return np.column_stack([rx, ry])
+
+    def _build_goal_terms(self) -> None:
+        ref = self._reference()
+        self.reference_m = ref
+        W = np.full(self.N, float(self.cfg.goal_weight))
+        W[-1] += float(self.cfg.terminal_weight)
+        self._goal_W = W
+        self._goal_m = W[:, None] * ref
+        self._goal_c = float(np.sum(W * np.sum(ref * ref, axis=1)))
+
+    def _problem(self) -> PredictionProblem:
+        rho = self.rho
+        n = len(self._peers)
+        W = self._goal_W + 0.5 * rho * (1 + n)
+        zsum = self.z[1:].copy()
+        lsum = self.lam[1:].copy()
+        const = self._goal_c + float(np.sum(0.5 * rho * self.z[1:] ** 2 - self.lam[1:] * self.z[1:]))
+        for p in self._peers.values():
+            zsum += p.z_ji[1:]
+            lsum += p.lam_ji[1:]
+            const += float(np.sum(0.5 * rho * p.z_ji[1:] ** 2 - p.lam_ji[1:] * p.z_ji[1:]))
+        m = self._goal_m + 0.5 * (rho * zsum - lsum)
+        normals, rhs, active = self._sep
+        return PredictionProblem(p0=self.pos, v0=self.vel, W=W, m=m, const=const, t0_s=self.t_s,
+                                 obstacles=self._obstacles,
+                                 clearance_m=self.obstacle_clearance_m, sep_normals=normals,
+                                 sep_rhs=rhs, sep_active=active, destination_m=self.goal_m)
+
+    def predict(self) -> AdmmX:
+        """Step 1: the prediction; returns the AdmmX to send to every neighbour (step 2)."""
+        if self._sep_stale and not self.freeze_linearisation:
+            self._build_separation()
+        prob = self._problem()
+        lin = self._lin0 if self.freeze_linearisation else self.x
+        try:
+            res = self.predictor.solve(prob, lin, self._warm_u,
+                                       updates=1 if self.freeze_linearisation else None)
+        except Exception as e:
+            log.warning("agent %d: prediction raised %s", self.agent_id, e)
+            res = None
+        self.last_prediction = res
+        if res is not None and res.ok:
+            plan = res
+        else:
+            status = res.status if res is not None else SolveStatus.ERROR
+            if status not in (SolveStatus.ERROR, SolveStatus.INFEASIBLE):
+                status = SolveStatus.ERROR
+            base = self._shifted if self._shifted is not None else self.hold_plan()
+            from dataclasses import replace
+
+            plan = replace(base, status=status, fallback=True,
+                           solve_time_s=res.solve_time_s if res is not None else 0.0)
+            log.debug("agent %d step %d: prediction %s, flying the fallback plan",
+                      self.agent_id, self.step, status.value)
+        self._plan = plan
+        self._warm_u = plan.inputs_mps2.copy()
+        self.x = plan.positions_m.copy()
+        msg = AdmmX(sender=self.agent_id, t_s=self.t_s, step=self.step,
+                    iteration=self.iteration, positions_m=self.x.copy())
+        return msg
+
+    def receive_x(self, msgs: Mapping[int, AdmmX]) -> None:
+        """Step 2: neighbours' plans x_j. Missing or malformed ones keep their last x_j."""
+        for j, msg in msgs.items():
+            arr = np.asarray(msg.positions_m, dtype=float)
+            if arr.shape != (self.H, 2) or not np.all(np.isfinite(arr)):
+                log.debug("agent %d: ignoring x from %d with shape %s", self.agent_id, j, arr.shape)
+                continue
+            self._known[int(j)] = arr
+            peer = self._peers.get(int(j))
+            if peer is not None:
+                peer.x_j = arr.copy()
+                self._others[int(j)] = peer.x_j  # separation re-linearised on the newest plan
+        self._sep_stale = True
+
+    def coordinate(self) -> dict[int, AdmmDual]:
+        """Steps 3 and 4: z_i, z_{i->j} in closed form, then the dual update."""
+        rho = self.rho
+        a_js = {j: p.x_j + p.lam_ij / rho for j, p in self._peers.items()}
+        z_old = self.z
+        z_new, z_ij = self._coord.solve(self.x + self.lam / rho, a_js)
+        self.z = z_new
+        self.lam = self.lam + rho * (self.x - z_new)
+        self.lam[0] = 0.0
+        sq_p = float(np.sum((self.x[1:] - z_new[1:]) ** 2))
+        sq_d = float(np.sum((z_new[1:] - z_old[1:]) ** 2))
+        cnt = self.N
+        out: dict[int, AdmmDual] = {}
+        for j, p in self._peers.items():
+            zn = z_ij[j]
+            sq_d += float(np.sum((zn[1:] - p.z_ij[1:]) ** 2))
+            p.z_ij = zn
+            p.lam_ij = p.lam_ij + rho * (p.x_j - zn)
+            p.lam_ij[0] = 0.0
+            sq_p += float(np.sum((p.x_j[1:] - zn[1:]) ** 2))
+            sq_p += float(np.sum((self.x[1:] - p.z_ji[1:]) ** 2))
+            cnt += 2 * self.N
+            out[j] = AdmmDual(sender=self.agent_id, receiver=j, t_s=self.t_s, step=self.step,
+                              iteration=self.iteration, z_m=zn.copy(), lam=p.lam_ij.copy())
+        self._residuals = (math.sqrt(sq_p / cnt), rho * math.sqrt(sq_d / max(cnt, 1)))
+        self.iteration += 1
+        return out
+
+    def receive_dual(self, msgs: Mapping[int, AdmmDual]) -> None:
+        """Step 5: z_{j->i} and lambda_{j->i}; missing or malformed ones keep their last value."""
+        for j, msg in msgs.items():
+            peer = self._peers.get(int(j))
+            if peer is None:
+                continue
+            z = np.asarray(msg.z_m, dtype=float)
+            lam = np.asarray(msg.lam, dtype=float)
+            if z.shape != (self.H, 2) or lam.shape != (self.H, 2) or not (
+                    np.all(np.isfinite(z)) and np.all(np.isfinite(lam))):
+                continue
+            peer.z_ji = z.copy()
+            peer.lam_ji = lam.copy()
+            peer.lam_ji[0] = 0.0
+
+    # ------------------------------------------------------------ views
+
+    @property
+    def plan(self) -> PredictionResult:
+        """The latest prediction (the plan to fly); a hold plan before the first one."""
+        return self._plan if self._plan is not None else self.hold_plan()
+
+    @property
+    def residuals(self) -> tuple[float, float]:
+        """(primal [m], dual [rho * m]) RMS residuals of the last coordination."""
+        return self._residuals
+
+    @property
+    def obstacles_in_use(self) -> tuple[Obstacle, ...]:
+        return self._obstacles
+
+    def hold_plan(self) -> PredictionResult:
+        """Safe fallback: brake at the acceleration limit along the velocity, then hold."""
+        u = brake_inputs(self.vel, self.N, ts_s=self.ts, max_accel_mps2=self.veh.max_accel_mps2)
+        pos, vel = rollout(self.pos, self.vel, u, ts_s=self.ts)
+        return PredictionResult(status=SolveStatus.CONVERGED, cost=float("nan"), iterations=0,
+                                solve_time_s=0.0, positions_m=pos, velocities_mps=vel,
+                                inputs_mps2=u, slack_max=0.0, violation=0.0, fallback=True)

@@ -1,0 +1,507 @@
+"""Prediction (Algorithm 1, step 1): one agent's trajectory optimisation, two backends.
+
+Both backends solve the same problem over the inputs u_0..u_{N-1} (and the slacks s_1..s_N):
+
+    minimise   eta * sum_k (k+1)^2 |u_k|^2                         (the paper's input cost)
+             + sum_{k=1..N} ( W_k |p_k|^2 - 2 m_k . p_k + c_k )     (goal and ADMM terms)
+             + slack_weight * sum_k (s_k^2 + s_k)
+    subject to the double integrator from (p0, v0), |a| <= a_max and |v| <= v_max (inscribed
+    octagons), obstacle avoidance and linearised separation from the other vehicles, both
+    relaxed by s_k >= 0.
+
+The quadratic (W, m, c) is assembled by the ADMM agent: goal stage cost, terminal cost and the
+augmented-Lagrangian terms of z_i and every z_{j->i}. Avoidance differs between backends:
+
+- ``QpPredictor`` (default): for each obstacle and step the separating hyperplane is fixed
+  from the linearisation plan (:func:`geometry.hyperplanes`), so the problem is a convex QP on
+  a fixed sparsity, solved by CasADi ``conic`` with PIQP (OSQP / proxqp selectable). It may
+  re-linearise ``hyperplane_updates`` times.
+- ``IpoptPredictor``: the paper's formulation, hyperplane normals and offsets are decision
+  variables (|a| <= 1, every corner on the far side, the disc on the near side), IPOPT.
+
+Both are built once (structure fixed, parameters change) and never raise on solver failure.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from onboard.errors import SolverError
+from onboard.planner import geometry
+from onboard.planner.dynamics import condensed_matrices
+from onboard.planner.types import PredictionResult, SolveStatus
+from onboard.world import Obstacle
+
+log = logging.getLogger(__name__)
+
+_OCT = np.array([[1.0, 0.0], [math.sqrt(0.5), math.sqrt(0.5)], [0.0, 1.0],
+                 [-math.sqrt(0.5), math.sqrt(0.5)]])
+_OCT_SCALE = math.cos(math.pi / 8.0)  # inscribed octagon: speed never exceeds the bound
+_INF = float("inf")
+
+
+@dataclass
+class PredictionProblem:
+    """Numeric data of one prediction. Arrays: W (N,), m (N, 2), const (float).
+
+    ``sep_normals`` (S, N, 2) and ``sep_rhs`` (S, N) encode n . p_k >= rhs for the other
+    vehicles; ``sep_active`` (S,) masks unused slots. ``obstacles`` has at most the
+    predictor's number of obstacle slots; ``t0_s`` is the time of row 0; ``clearance_m`` is
+    the required obstacle clearance (radius + margin); ``destination_m`` sets the headings of
+    the escape tilt.
+    """
+
+    p0: np.ndarray
+    v0: np.ndarray
+    W: np.ndarray
+    m: np.ndarray
+    const: float
+    t0_s: float
+    obstacles: tuple[Obstacle, ...]
+    clearance_m: float
+    sep_normals: np.ndarray
+    sep_rhs: np.ndarray
+    sep_active: np.ndarray
+    destination_m: np.ndarray
+
+
+class _Base:
+    def __init__(self, *, horizon: int, ts_s: float, max_speed_mps: float,
+                 max_accel_mps2: float, eta: float, slack_weight: float,
+                 obstacle_slots: int, separation_slots: int,
+                 escape_tilt_rad: float = 0.0) -> None:
+        self.N = int(horizon)
+        self.ts = float(ts_s)
+        self.vmax = float(max_speed_mps)
+        self.amax = float(max_accel_mps2)
+        self.eta = float(eta)
+        self.slack_weight = float(slack_weight)
+        self.O = int(obstacle_slots)
+        self.S = int(separation_slots)
+        self.tilt = float(escape_tilt_rad)
+        self.Bp, self.Bv = condensed_matrices(self.N, self.ts)
+        self.kts = self.ts * np.arange(1, self.N + 1)
+        self.r_in = self.eta * (np.arange(1, self.N + 1) ** 2)  # input weights (N,)
+        self.times_rel = self.ts * np.arange(1, self.N + 1)
+
+    # ---- helpers shared by both backends
+    def free_response(self, p0: np.ndarray, v0: np.ndarray) -> np.ndarray:
+        """Positions (N, 2) at k = 1..N with zero input."""
+        return p0[None, :] + self.kts[:, None] * v0[None, :]
+
+    def plan_from_inputs(self, p0, v0, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        pos = np.empty((self.N + 1, 2))
+        vel = np.empty((self.N + 1, 2))
+        pos[0], vel[0] = p0, v0
+        pos[1:] = self.free_response(p0, v0) + np.column_stack([self.Bp @ u[:, 0], self.Bp @ u[:, 1]])
+        vel[1:] = v0[None, :] + np.column_stack([self.Bv @ u[:, 0], self.Bv @ u[:, 1]])
+        return pos, vel
+
+    def objective(self, prob: PredictionProblem, u: np.ndarray, s: np.ndarray) -> float:
+        pos, _ = self.plan_from_inputs(prob.p0, prob.v0, u)
+        p = pos[1:]
+        val = float(np.sum(self.r_in * np.sum(u * u, axis=1)))
+        val += float(np.sum(prob.W * np.sum(p * p, axis=1)) - 2.0 * np.sum(prob.m * p))
+        val += prob.const
+        val += self.slack_weight * float(np.sum(s * s + s))
+        return val
+
+    def hard_violation(self, prob: PredictionProblem, u: np.ndarray, vel: np.ndarray) -> float:
+        ah = self.amax * _OCT_SCALE
+        vh = self.vmax * _OCT_SCALE
+        va = np.max(np.abs(u @ _OCT.T)) - ah
+        vv = np.max(np.abs(vel[1:] @ _OCT.T)) - vh
+        return float(max(va, vv, 0.0))
+
+    def avoidance_planes(self, prob: PredictionProblem, lin_pos: np.ndarray):
+        """Planes (O, N, 2), offsets (O, N) and the active mask (O,) from a plan (N+1, 2)."""
+        normals = np.zeros((self.O, self.N, 2))
+        offsets = np.zeros((self.O, self.N))
+        active = np.zeros(self.O, dtype=bool)
+        times = prob.t0_s + self.times_rel
+        pts = lin_pos[1:]
+        heading = prob.destination_m[None, :] - pts
+        for o, ob in enumerate(prob.obstacles[: self.O]):
+            n, b = geometry.hyperplanes(ob, times, pts, heading=heading, tilt_rad=self.tilt)
+            normals[o], offsets[o] = n, b
+            active[o] = True
+        return normals, offsets, active
+
+
+class QpPredictor(_Base):
+    """Convexified prediction: fixed hyperplanes, one QP per linearisation (CasADi conic).
+
+    Sparse formulation (measured faster than the condensed one with PIQP): the decision
+    vector is [u_x, u_y, p_x, p_y, v_x, v_y, s] over k (p and v at k = 1..N), the dynamics are
+    equality rows, the Hessian is diagonal. Only the avoidance rows' coefficients and the
+    bounds change between solves.
+    """
+
+    def __init__(self, *, solver: str = "piqp", hyperplane_updates: int = 1, **kw) -> None:
+        super().__init__(**kw)
+        N, O, S = self.N, self.O, self.S  # noqa: E741
+        ts = self.ts
+        self.updates = int(hyperplane_updates)
+        self.nv = 8 * N  # [u_x, u_y, p_x, p_y, v_x, v_y, s_obstacles, s_vehicles]
+        U = lambda k, ax: ax * N + k  # noqa: E731
+        P = lambda k, ax: 2 * N + ax * N + k  # noqa: E731
+        V = lambda k, ax: 4 * N + ax * N + k  # noqa: E731
+        SL = lambda k: 6 * N + k  # noqa: E731
+        SV = lambda k: 7 * N + k  # noqa: E731
+        rows: list[int] = []
+        cols: list[int] = []
+        vals: list[float] = []
+
+        def put(r: int, c: int, v: float) -> int:
+            rows.append(r)
+            cols.append(c)
+            vals.append(v)
+            return len(vals) - 1
+
+        r = 0
+        for ax in (0, 1):  # dynamics, 4N equality rows
+            for k in range(N):
+                put(r, P(k, ax), 1.0)
+                put(r, U(k, ax), -0.5 * ts * ts)
+                if k > 0:
+                    put(r, P(k - 1, ax), -1.0)
+                    put(r, V(k - 1, ax), -ts)
+                r += 1
+                put(r, V(k, ax), 1.0)
+                put(r, U(k, ax), -ts)
+                if k > 0:
+                    put(r, V(k - 1, ax), -1.0)
+                r += 1
+        self.n_dyn = r
+        for d in range(4):  # acceleration octagon
+            for k in range(N):
+                put(r, U(k, 0), _OCT[d, 0])
+                put(r, U(k, 1), _OCT[d, 1])
+                r += 1
+        for d in range(4):  # speed octagon
+            for k in range(N):
+                put(r, V(k, 0), _OCT[d, 0])
+                put(r, V(k, 1), _OCT[d, 1])
+                r += 1
+        self._obs_row0 = r
+        self._obs_idx = np.zeros((O, N, 2), dtype=int)
+        for o in range(O):
+            for k in range(N):
+                self._obs_idx[o, k, 0] = put(r, P(k, 0), 0.0)
+                self._obs_idx[o, k, 1] = put(r, P(k, 1), 0.0)
+                put(r, SL(k), -1.0)
+                r += 1
+        self._sep_row0 = r
+        self._sep_idx = np.zeros((S, N, 2), dtype=int)
+        for j in range(S):
+            for k in range(N):
+                self._sep_idx[j, k, 0] = put(r, P(k, 0), 0.0)
+                self._sep_idx[j, k, 1] = put(r, P(k, 1), 0.0)
+                put(r, SV(k), 1.0)
+                r += 1
+        self.nr = r
+        rows_a, cols_a = np.array(rows), np.array(cols)
+        self._vals = np.array(vals)
+        self._perm = np.lexsort((rows_a, cols_a))
+        self._a_sp = ca.Sparsity.triplet(self.nr, self.nv, rows_a[self._perm].tolist(),
+                                         cols_a[self._perm].tolist())
+        self._h_sp = ca.Sparsity.diag(self.nv)
+        self._lba = np.zeros(self.nr)
+        self._uba = np.zeros(self.nr)
+        ah = self.amax * _OCT_SCALE
+        vh = self.vmax * _OCT_SCALE
+        a0 = self.n_dyn
+        self._lba[a0:a0 + 8 * N] = -np.concatenate([np.full(4 * N, ah), np.full(4 * N, vh)])
+        self._uba[a0:a0 + 8 * N] = -self._lba[a0:a0 + 8 * N]
+        self._lbx = np.full(self.nv, -_INF)
+        self._lbx[6 * N:] = 0.0
+        self._ubx = np.full(self.nv, _INF)
+        self._hdiag = np.zeros(self.nv)
+        self._hdiag[0:N] = 2.0 * self.r_in
+        self._hdiag[N:2 * N] = 2.0 * self.r_in
+        self._hdiag[6 * N:] = 2.0 * self.slack_weight
+        self._g = np.zeros(self.nv)
+        self._g[6 * N:] = self.slack_weight
+        self.solver_name = solver
+        opts: dict = {"error_on_fail": False}
+        if solver == "piqp":
+            opts["piqp"] = {"max_iter": 250, "verbose": False}
+        elif solver == "osqp":
+            opts["osqp"] = {"verbose": False, "eps_abs": 1e-7, "eps_rel": 1e-7,
+                            "max_iter": 20000, "polish": True}
+        elif solver == "proxqp":
+            opts["proxqp"] = {"eps_abs": 1e-8, "max_iter": 2000}
+        try:
+            self._solver = ca.conic("prediction_qp", solver,
+                                    {"h": self._h_sp, "a": self._a_sp}, opts)
+        except RuntimeError as e:
+            raise SolverError(f"cannot build the QP solver {solver!r}: {e}") from e
+
+    def solve(self, prob: PredictionProblem, lin_pos: np.ndarray,
+              warm_u: np.ndarray | None = None, *, updates: int | None = None
+              ) -> PredictionResult:
+        """Solve from the linearisation plan ``lin_pos`` (N+1, 2) (the previous plan),
+        re-linearising ``updates`` (default ``hyperplane_updates``) times."""
+        t_start = time.perf_counter()
+        result: PredictionResult | None = None
+        iters = 0
+        lin = lin_pos
+        for _ in range(self.updates if updates is None else max(1, int(updates))):
+            try:
+                result, it = self._solve_once(prob, lin, warm_u)
+            except RuntimeError as e:  # CasADi call failures surface as RuntimeError
+                log.warning("QP solver raised: %s", e)
+                result, it = None, 0
+            iters += it
+            if result is None or not result.ok:
+                break
+            lin = result.positions_m
+            warm_u = result.inputs_mps2
+        elapsed = time.perf_counter() - t_start
+        if result is None:
+            return _failed(self.N, elapsed)
+        return _with(result, iterations=iters, solve_time_s=elapsed)
+
+    def _solve_once(self, prob: PredictionProblem, lin_pos: np.ndarray,
+                    warm_u: np.ndarray | None) -> tuple[PredictionResult, int]:
+        N = self.N
+        ts = self.ts
+        p0, v0 = prob.p0, prob.v0
+        lba, uba, vals = self._lba, self._uba, self._vals
+        # dynamics right-hand sides (only k = 0 rows are non-zero)
+        for ax in (0, 1):
+            r0 = ax * 2 * N
+            lba[r0] = uba[r0] = p0[ax] + ts * v0[ax]
+            lba[r0 + 1] = uba[r0 + 1] = v0[ax]
+        normals, offsets, active = self.avoidance_planes(prob, lin_pos)
+        r = self._obs_row0
+        for o in range(self.O):
+            blk = slice(r, r + N)
+            if active[o]:
+                vals[self._obs_idx[o, :, 0]] = normals[o, :, 0]
+                vals[self._obs_idx[o, :, 1]] = normals[o, :, 1]
+                uba[blk] = offsets[o] - prob.clearance_m
+                lba[blk] = -_INF
+            else:  # unused slot: an empty row with finite bounds (0 in [-1, 1])
+                vals[self._obs_idx[o]] = 0.0
+                lba[blk] = -_INF
+                uba[blk] = 1.0
+            r += N
+        for j in range(self.S):
+            blk = slice(r, r + N)
+            if prob.sep_active[j]:
+                vals[self._sep_idx[j, :, 0]] = prob.sep_normals[j, :, 0]
+                vals[self._sep_idx[j, :, 1]] = prob.sep_normals[j, :, 1]
+                lba[blk] = prob.sep_rhs[j]
+            else:
+                vals[self._sep_idx[j]] = 0.0
+                lba[blk] = -1.0
+            uba[blk] = _INF
+            r += N
+        hd = self._hdiag
+        hd[2 * N:3 * N] = 2.0 * prob.W
+        hd[3 * N:4 * N] = 2.0 * prob.W
+        g = self._g
+        g[2 * N:3 * N] = -2.0 * prob.m[:, 0]
+        g[3 * N:4 * N] = -2.0 * prob.m[:, 1]
+        x0 = np.zeros(self.nv)
+        if warm_u is not None and warm_u.shape == (N, 2) and np.all(np.isfinite(warm_u)):
+            x0[0:N] = warm_u[:, 0]
+            x0[N:2 * N] = warm_u[:, 1]
+            wp, wv = self.plan_from_inputs(p0, v0, warm_u)
+            x0[2 * N:3 * N], x0[3 * N:4 * N] = wp[1:, 0], wp[1:, 1]
+            x0[4 * N:5 * N], x0[5 * N:6 * N] = wv[1:, 0], wv[1:, 1]
+        out = self._solver(h=ca.DM(self._h_sp, hd), g=g, a=ca.DM(self._a_sp, vals[self._perm]),
+                           lba=lba, uba=uba, lbx=self._lbx, ubx=self._ubx, x0=x0)
+        stats = self._solver.stats()
+        w = np.asarray(out["x"]).reshape(-1)
+        iters = int(stats.get("iter_count", 0) or 0)
+        status_text = str(stats.get("return_status", ""))
+        if not np.all(np.isfinite(w)):
+            return _failed(N, 0.0, SolveStatus.ERROR), iters
+        u = np.column_stack([w[0:N], w[N:2 * N]])
+        s_all = np.maximum(w[6 * N:], 0.0)
+        s, sv = s_all[:N], s_all[N:]
+        pos, vel = self.plan_from_inputs(p0, v0, u)
+        # our own residual check (the status alone is not trusted): rows evaluated on the
+        # rollout of u, with the solver's slacks
+        viol = self.hard_violation(prob, u, vel)
+        p = pos[1:]
+        for o in range(self.O):
+            if active[o]:
+                ex = np.einsum("ki,ki->k", normals[o], p) - s - (offsets[o] - prob.clearance_m)
+                viol = max(viol, float(np.max(ex)))
+        for j in range(self.S):
+            if prob.sep_active[j]:
+                ex = prob.sep_rhs[j] - np.einsum("ki,ki->k", prob.sep_normals[j], p) - sv
+                viol = max(viol, float(np.max(ex)))
+        if stats.get("success", False):
+            status = SolveStatus.CONVERGED
+        elif "infeas" in status_text.lower():
+            status = SolveStatus.INFEASIBLE
+        elif "iter" in status_text.lower():
+            status = SolveStatus.MAX_ITERATIONS
+        else:
+            status = SolveStatus.ERROR if viol > 1e-3 else SolveStatus.MAX_ITERATIONS
+        cost = self.objective(prob, u, s_all)
+        res = PredictionResult(status=status, cost=cost, iterations=iters, solve_time_s=0.0,
+                               positions_m=pos, velocities_mps=vel, inputs_mps2=u,
+                               slack_max=float(np.max(s_all)), violation=viol)
+        return res, iters
+
+
+class IpoptPredictor(_Base):
+    """The paper's formulation: hyperplanes (a, b) per obstacle and step are decision variables."""
+
+    def __init__(self, *, max_iter: int = 200, tol: float = 1e-8, **kw) -> None:
+        super().__init__(**kw)
+        N, O, S = self.N, self.O, self.S  # noqa: E741
+        u = ca.SX.sym("u", N, 2)
+        s = ca.SX.sym("s", N)
+        sv = ca.SX.sym("sv", N)
+        a = ca.SX.sym("a", O * N, 2)
+        b = ca.SX.sym("b", O * N)
+        p0 = ca.SX.sym("p0", 2)
+        v0 = ca.SX.sym("v0", 2)
+        W = ca.SX.sym("W", N)
+        m = ca.SX.sym("m", N, 2)
+        corners = ca.SX.sym("corners", O * N, 8)  # 4 corners (x, y) per obstacle and step
+        omask = ca.SX.sym("omask", O)
+        clear = ca.SX.sym("clear")
+        sepn = ca.SX.sym("sepn", S * N, 2)
+        seprhs = ca.SX.sym("seprhs", S * N)
+        smask = ca.SX.sym("smask", S)
+        Bp = ca.DM(self.Bp)
+        Bv = ca.DM(self.Bv)
+        kts = ca.DM(self.kts)
+        px = p0[0] + kts * v0[0] + ca.mtimes(Bp, u[:, 0])
+        py = p0[1] + kts * v0[1] + ca.mtimes(Bp, u[:, 1])
+        vx = v0[0] + ca.mtimes(Bv, u[:, 0])
+        vy = v0[1] + ca.mtimes(Bv, u[:, 1])
+        f = ca.sum1(ca.DM(self.r_in) * (u[:, 0] ** 2 + u[:, 1] ** 2))
+        f += ca.sum1(W * (px ** 2 + py ** 2)) - 2.0 * ca.sum1(m[:, 0] * px + m[:, 1] * py)
+        f += self.slack_weight * (ca.sum1(s ** 2 + s) + ca.sum1(sv ** 2 + sv))
+        g, lbg, ubg = [], [], []
+        ah, vh = self.amax * _OCT_SCALE, self.vmax * _OCT_SCALE
+        for d in range(4):
+            g.append(_OCT[d, 0] * u[:, 0] + _OCT[d, 1] * u[:, 1])
+            lbg += [-ah] * N
+            ubg += [ah] * N
+            g.append(_OCT[d, 0] * vx + _OCT[d, 1] * vy)
+            lbg += [-vh] * N
+            ubg += [vh] * N
+        for o in range(O):
+            for k in range(N):
+                row = o * N + k
+                ao = a[row, :]
+                for c in range(4):
+                    g.append(omask[o] * (ao[0] * corners[row, 2 * c] + ao[1] * corners[row, 2 * c + 1]
+                                         - b[row]))
+                    lbg.append(0.0)
+                    ubg.append(_INF)
+                g.append(omask[o] * (ao[0] * px[k] + ao[1] * py[k] - b[row] + clear - s[k]))
+                lbg.append(-_INF)
+                ubg.append(0.0)
+                g.append(ao[0] ** 2 + ao[1] ** 2)
+                lbg.append(-_INF)
+                ubg.append(1.0)
+        for j in range(S):
+            for k in range(N):
+                row = j * N + k
+                g.append(smask[j] * (sepn[row, 0] * px[k] + sepn[row, 1] * py[k] + sv[k]
+                                     - seprhs[row]))
+                lbg.append(0.0)
+                ubg.append(_INF)
+        x = ca.vertcat(ca.vec(u), s, sv, ca.vec(a), b)
+        par = ca.vertcat(p0, v0, W, ca.vec(m), ca.vec(corners), omask, clear, ca.vec(sepn),
+                         seprhs, smask)
+        self.nx = int(x.shape[0])
+        self._lbg = np.array(lbg)
+        self._ubg = np.array(ubg)
+        self._lbx = np.full(self.nx, -_INF)
+        self._lbx[2 * N:4 * N] = 0.0
+        self._ubx = np.full(self.nx, _INF)
+        opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
+                "ipopt.max_iter": int(max_iter), "ipopt.tol": float(tol),
+                "ipopt.warm_start_init_point": "yes", "ipopt.mu_init": 1e-3,
+                "ipopt.warm_start_bound_push": 1e-6, "ipopt.warm_start_mult_bound_push": 1e-6,
+                "error_on_fail": False}
+        try:
+            self._solver = ca.nlpsol("prediction_nlp", "ipopt",
+                                     {"x": x, "p": par, "f": f, "g": ca.vertcat(*g)}, opts)
+        except RuntimeError as e:
+            raise SolverError(f"cannot build the IPOPT prediction: {e}") from e
+        self._lam_g: np.ndarray | None = None
+
+    def solve(self, prob: PredictionProblem, lin_pos: np.ndarray,
+              warm_u: np.ndarray | None = None, *, updates: int | None = None
+              ) -> PredictionResult:
+        del updates  # the hyperplanes are decision variables here
+        t_start = time.perf_counter()
+        N, O, S = self.N, self.O, self.S  # noqa: E741
+        try:
+            normals, offsets, active = self.avoidance_planes(prob, lin_pos)
+            corners = np.zeros((O * N, 8))
+            times = prob.t0_s + self.times_rel
+            for o, ob in enumerate(prob.obstacles[:O]):
+                base = ob.corners_at(ob.t_ref_s) - ob.center_m  # (4, 2)
+                cen = ob.center_m[None, :] + ob.velocity_mps[None, :] * (times[:, None] - ob.t_ref_s)
+                corners[o * N:(o + 1) * N] = (cen[:, None, :] + base[None]).reshape(N, 8)
+            par = np.concatenate([
+                prob.p0, prob.v0, prob.W, prob.m.reshape(-1, order="F"),
+                corners.reshape(-1, order="F"), active.astype(float), [prob.clearance_m],
+                prob.sep_normals.reshape(S * N, 2).reshape(-1, order="F"),
+                prob.sep_rhs.reshape(-1), prob.sep_active.astype(float)])
+            x0 = np.zeros(self.nx)
+            if warm_u is not None:
+                x0[0:2 * N] = warm_u.reshape(-1, order="F")
+            x0[4 * N:4 * N + 2 * O * N] = normals.reshape(O * N, 2).reshape(-1, order="F")
+            x0[4 * N + 2 * O * N:] = offsets.reshape(-1) - 1e-3
+            out = self._solver(x0=x0, p=par, lbx=self._lbx, ubx=self._ubx, lbg=self._lbg,
+                               ubg=self._ubg)
+            stats = self._solver.stats()
+        except RuntimeError as e:
+            log.warning("IPOPT raised: %s", e)
+            return _failed(N, time.perf_counter() - t_start)
+        w = np.asarray(out["x"]).reshape(-1)
+        elapsed = time.perf_counter() - t_start
+        if not np.all(np.isfinite(w)):
+            return _failed(N, elapsed)
+        u = w[0:2 * N].reshape(N, 2, order="F")
+        s = np.maximum(w[2 * N:4 * N], 0.0)
+        pos, vel = self.plan_from_inputs(prob.p0, prob.v0, u)
+        gval = np.asarray(out["g"]).reshape(-1)
+        viol = float(max(np.max(self._lbg - gval), np.max(gval - self._ubg), 0.0))
+        text = str(stats.get("return_status", ""))
+        if stats.get("success", False):
+            status = SolveStatus.CONVERGED
+        elif "Infeasible" in text:
+            status = SolveStatus.INFEASIBLE
+        elif "Maximum" in text:
+            status = SolveStatus.MAX_ITERATIONS
+        else:
+            status = SolveStatus.ERROR if viol > 1e-3 else SolveStatus.MAX_ITERATIONS
+        return PredictionResult(status=status, cost=self.objective(prob, u, s),
+                                iterations=int(stats.get("iter_count", 0)),
+                                solve_time_s=elapsed, positions_m=pos, velocities_mps=vel,
+                                inputs_mps2=u, slack_max=float(np.max(s)), violation=viol)
+
+
+def _with(res: PredictionResult, **changes) -> PredictionResult:
+    from dataclasses import replace
+
+    return replace(res, **changes)
+
+
+def _failed(N: int, elapsed: float, status: SolveStatus = SolveStatus.ERROR) -> PredictionResult:
+    nan = np.full((N + 1, 2), np.nan)
+    return PredictionResult(status=status, cost=float("inf"), iterations=0, solve_time_s=elapsed,
+                            positions_m=nan, velocities_mps=nan.copy(),
+                            inputs_mps2=np.full((N, 2), np.nan), slack_max=float("inf"),
+                            violation=float("inf"))

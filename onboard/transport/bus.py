@@ -1,0 +1,549 @@
+"""SwarmBus: the wire contract over a Transport, for the control loop and the ground station.
+
+Outbound, :meth:`SwarmBus.publish` encodes (and signs) a message with this process's sequence
+number and publishes it on its key. Inbound, every sample passes, in this order:
+
+1. key parse and decode (size, type, shape, finiteness) -> counter ``malformed.<reason>``;
+2. authentication: tag (``rejected_auth.bad_tag`` / ``rejected_auth.unsigned``), the
+   sender/receiver in the payload must match the key (``rejected_auth.sender_mismatch``),
+   replay guard (``rejected_auth.replay``);
+3. link emulation when a :class:`LinkFilter` is given -> ``dropped_link.<reason>``, then the
+   configured latency;
+4. storage (latest per sender, ADMM buffers per (step, iteration)), waiters are woken,
+   optional callbacks run.
+
+Nothing raised by a malformed or hostile message escapes a transport callback.
+
+Sequence numbers start at the wall-clock time in microseconds (or ``seq_start``) and increase
+by one per message, so a restarted process is not taken for a replay by its peers.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import defaultdict
+from collections.abc import Callable, Iterable
+
+import numpy as np
+
+from onboard import wire
+from onboard.auth import ReplayGuard, SwarmKey
+from onboard.errors import DecodeError
+from onboard.transport.base import Subscription, Token, Transport
+from onboard.transport.linkfilter import DelayLine, LinkFilter
+from onboard.wire import (
+    AdmmDual,
+    AdmmX,
+    AgentState,
+    Assignment,
+    GroupReport,
+    Telemetry,
+    WorldMsg,
+)
+
+log = logging.getLogger(__name__)
+
+KEEP_STEPS = 4  # ADMM buffers keep this many steps behind the newest seen
+MAX_BUFFERED_ROUNDS = 64  # (step, iteration) entries at most, whatever the steps claim
+
+
+class SwarmBus:
+    """Typed publish/subscribe for one process of swarm ``swarm_id`` with id ``self_id``."""
+
+    def __init__(
+        self,
+        transport: Transport,
+        swarm_id: str,
+        self_id: int,
+        *,
+        key: SwarmKey | None = None,
+        link: LinkFilter | None = None,
+        subscribe_admm: bool = True,
+        subscribe_telemetry: bool = True,
+        seq_start: int | None = None,
+    ) -> None:
+        self.transport = transport
+        self.swarm_id = wire.check_swarm_id(swarm_id)
+        self.self_id = int(self_id)
+        self.key = key
+        self.link = link
+        self.subscribe_admm = subscribe_admm
+        self.subscribe_telemetry = subscribe_telemetry
+        self._seq = int(time.time() * 1e6) if seq_start is None else int(seq_start)
+        self._seq_lock = threading.Lock()
+        self._cv = threading.Condition()
+        self._guard = ReplayGuard()
+        self._delay = DelayLine(link.latency_s) if link is not None and link.latency_s > 0 else None
+        self._states: dict[int, AgentState] = {}
+        self._groups: dict[int, GroupReport] = {}
+        self._telemetry: dict[int, Telemetry] = {}
+        self._world: WorldMsg | None = None
+        self._assignment: Assignment | None = None
+        self._x: dict[tuple[int, int], dict[int, AdmmX]] = {}
+        self._dual: dict[tuple[int, int], dict[int, AdmmDual]] = {}
+        # newest (step, iteration) the link filter dropped, per (message type, sender): a wait
+        # need not run into its deadline for a message the emulated radio is known to have lost
+        self._link_dropped: dict[tuple[type, int], tuple[int, int]] = {}
+        self._newest_step = -1
+        self._alive: set[int | str] = set()
+        self._callbacks: dict[type, list[Callable[[object], None]]] = defaultdict(list)
+        self._alive_callbacks: list[Callable[[int | str, bool], None]] = []
+        self._subs: list[Subscription] = []
+        self._token: Token | None = None
+        self._started = False
+        self._closed = False
+        self._counters: dict[str, object] = {
+            "sent": 0,
+            "received": 0,
+            "consumed": 0,
+            "malformed": defaultdict(int),
+            "rejected_auth": defaultdict(int),
+            "dropped_link": defaultdict(int),
+        }
+        self._counter_lock = threading.Lock()
+
+    # ------------------------------------------------------------ lifecycle
+
+    def start(self) -> None:
+        """Declare the subscriptions and this process's liveliness token ``alive/<self_id>``."""
+        if self._started:
+            return
+        self._started = True
+        keys = wire.sub_keys(self.swarm_id)
+        kinds = [wire.KIND_STATE, wire.KIND_GROUP, wire.KIND_WORLD]
+        if self.subscribe_telemetry:
+            kinds.append(wire.KIND_TELEMETRY)
+        for kind in kinds:
+            self._subs.append(self.transport.subscribe(keys[kind], self._on_sample))
+        if self.subscribe_admm:
+            root = wire.key_root(self.swarm_id)
+            self._subs.append(self.transport.subscribe(keys[wire.KIND_ADMM_X], self._on_sample))
+            self._subs.append(
+                self.transport.subscribe(
+                    f"{root}/agent/*/admm/dual/{self.self_id}", self._on_sample
+                )
+            )
+        root = wire.key_root(self.swarm_id)
+        assign_expr = (
+            keys[wire.KIND_ASSIGN]
+            if self.self_id in wire.SERVICE_IDS
+            else f"{root}/gs/assign/{self.self_id}"
+        )
+        self._subs.append(self.transport.subscribe(assign_expr, self._on_sample))
+        self._subs.append(
+            self.transport.subscribe_liveliness(keys[wire.KIND_ALIVE], self._on_alive)
+        )
+        self._token = self.transport.declare_liveliness(wire.key_alive(self.swarm_id, self.self_id))
+
+    def close(self) -> None:
+        """Withdraw the liveliness token and subscriptions; wake every waiter. Idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        for sub in self._subs:
+            _quiet(sub.close)
+        self._subs.clear()
+        if self._token is not None:
+            _quiet(self._token.close)
+            self._token = None
+        if self._delay is not None:
+            self._delay.close()
+        with self._cv:
+            self._cv.notify_all()
+
+    def __enter__(self) -> SwarmBus:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # ------------------------------------------------------------ outbound
+
+    def next_seq(self) -> int:
+        with self._seq_lock:
+            self._seq += 1
+            return self._seq
+
+    def publish(self, msg: object) -> None:
+        """Encode (sign) ``msg`` and publish it on its key. EncodeError for an invalid message."""
+        payload = wire.encode(msg, seq=self.next_seq(), key=self.key)
+        if self.link is not None:
+            pos = _carried_position(msg)
+            if pos is not None and getattr(msg, "sender", None) == self.self_id:
+                self.link.set_own_position(pos)
+        self.transport.publish(wire.key_for(self.swarm_id, msg), payload)
+        with self._counter_lock:
+            self._counters["sent"] += 1  # type: ignore[operator]
+
+    # ------------------------------------------------------------ inbound
+
+    def _count(self, group: str, reason: str) -> None:  # group: one of the drop groups
+        with self._counter_lock:
+            self._counters[group][reason] += 1  # type: ignore[index]
+
+    def _on_sample(self, key: str, payload: bytes) -> None:
+        try:
+            self._handle(key, payload)
+        except Exception:  # never into the transport's thread
+            log.exception("inbound sample on %s could not be handled", key)
+            self._count("malformed", "internal")
+
+    def _handle(self, key: str, payload: bytes) -> None:
+        if self._closed:
+            return
+        with self._counter_lock:
+            self._counters["received"] += 1  # type: ignore[operator]
+        try:
+            parsed = wire.parse_key(key)
+            if parsed.swarm_id != self.swarm_id:
+                raise DecodeError(f"key {key!r} is of another swarm", reason="key")
+            dec = wire.decode(payload, key=self.key)
+        except DecodeError as e:
+            if e.reason in wire.AUTH_REASONS:
+                self._count("rejected_auth", e.reason)
+            else:
+                self._count("malformed", e.reason)
+            log.debug("dropped sample on %s: %s", key, e)
+            return
+        msg = dec.msg
+        if not wire.key_matches_message(parsed, msg):
+            self._count("rejected_auth", "sender_mismatch")
+            return
+        if isinstance(msg, AdmmDual) and msg.receiver != self.self_id:
+            return  # not addressed to us (only reachable with broad subscriptions)
+        if not self._guard.accept(dec.sender, dec.seq):
+            self._count("rejected_auth", "replay")
+            return
+        if self.link is not None:
+            if isinstance(msg, WorldMsg):
+                self.link.update_world(msg)
+            pos = _carried_position(msg)
+            if pos is not None:
+                self.link.observe(dec.sender, pos)
+            reason = self.link.allows(dec.sender, dec.seq, t_s=dec.t_s, ident=_ident(msg))
+            if reason is not None:
+                self._count("dropped_link", reason)
+                self._note_link_drop(msg)
+                return
+            radio = dec.sender not in wire.SERVICE_IDS and dec.sender != self.self_id
+            if self._delay is not None and radio:
+                self._delay.submit(lambda: self._store(msg))
+                return
+        self._store(msg)
+
+    def _store(self, msg: object) -> None:
+        with self._cv:
+            if isinstance(msg, AgentState):
+                self._states[msg.sender] = msg
+            elif isinstance(msg, AdmmX):
+                self._put_round(self._x, msg)
+            elif isinstance(msg, AdmmDual):
+                self._put_round(self._dual, msg)
+            elif isinstance(msg, GroupReport):
+                self._groups[msg.sender] = msg
+            elif isinstance(msg, Telemetry):
+                self._telemetry[msg.sender] = msg
+            elif isinstance(msg, WorldMsg):
+                if self._world is None or msg.t_s >= self._world.t_s:
+                    self._world = msg
+            elif isinstance(msg, Assignment):
+                self._store_assignment(msg)
+            self._cv.notify_all()
+        with self._counter_lock:
+            self._counters["consumed"] += 1  # type: ignore[operator]
+        for cb in list(self._callbacks.get(type(msg), ())):
+            try:
+                cb(msg)
+            except Exception:
+                log.exception("callback for %s raised", type(msg).__name__)
+
+    def _note_link_drop(self, msg: object) -> None:
+        step = getattr(msg, "step", -1)
+        if not isinstance(msg, (AgentState, GroupReport, AdmmX, AdmmDual)) or step < 0:
+            return
+        mark = (int(step), int(getattr(msg, "iteration", 0)))
+        with self._cv:
+            k = (type(msg), msg.sender)
+            if mark > self._link_dropped.get(k, (-1, -1)):
+                self._link_dropped[k] = mark
+            self._cv.notify_all()
+
+    def _lost(self, cls: type, j: int, step: int, iteration: int = 0) -> bool:
+        """True if the link filter dropped ``j``'s message of this (step, iteration) or later."""
+        return self._link_dropped.get((cls, j), (-1, -1)) >= (step, iteration)
+
+    def _store_assignment(self, msg: Assignment) -> None:
+        mine = msg.receiver == self.self_id or self.self_id in wire.SERVICE_IDS
+        newer = self._assignment is None or msg.epoch > self._assignment.epoch
+        if mine and newer:
+            self._assignment = msg
+
+    def _put_round(self, buf: dict, msg: AdmmX | AdmmDual) -> None:
+        if msg.step > self._newest_step:
+            self._newest_step = msg.step
+            self._prune()
+        if msg.step < self._newest_step - KEEP_STEPS:
+            return
+        buf.setdefault((msg.step, msg.iteration), {})[msg.sender] = msg
+        if len(buf) > MAX_BUFFERED_ROUNDS:
+            for k in sorted(buf)[: len(buf) - MAX_BUFFERED_ROUNDS]:
+                del buf[k]
+
+    def _prune(self) -> None:
+        floor = self._newest_step - KEEP_STEPS
+        for buf in (self._x, self._dual):
+            for k in [k for k in buf if k[0] < floor]:
+                del buf[k]
+
+    def _on_alive(self, key: str, alive: bool) -> None:
+        try:
+            parsed = wire.parse_key(key)
+        except DecodeError:
+            return
+        if parsed.swarm_id != self.swarm_id:
+            return
+        ident: int | str = parsed.agent_id if parsed.agent_id is not None else parsed.name
+        with self._cv:
+            if alive:
+                self._alive.add(ident)
+            else:
+                self._alive.discard(ident)
+            self._cv.notify_all()
+        for cb in list(self._alive_callbacks):
+            try:
+                cb(ident, alive)
+            except Exception:
+                log.exception("liveliness callback raised")
+
+    # ------------------------------------------------------------ views
+
+    def latest_states(self) -> dict[int, AgentState]:
+        with self._cv:
+            return dict(self._states)
+
+    def latest_world(self) -> WorldMsg | None:
+        with self._cv:
+            return self._world
+
+    def latest_group_reports(self) -> dict[int, GroupReport]:
+        with self._cv:
+            return dict(self._groups)
+
+    def latest_telemetry(self) -> dict[int, Telemetry]:
+        with self._cv:
+            return dict(self._telemetry)
+
+    def latest_assignment(self) -> Assignment | None:
+        with self._cv:
+            return self._assignment
+
+    def alive(self) -> set[int]:
+        """Agent ids (0 .. MAX_AGENTS-1) whose liveliness token is alive now."""
+        with self._cv:
+            return {i for i in self._alive if wire.is_agent_id(i)}
+
+    def alive_all(self) -> set[int | str]:
+        """Every live token's id, the ground station's and the simulator's included."""
+        with self._cv:
+            return set(self._alive)
+
+    def on(self, msg_type: type, callback: Callable[[object], None]) -> None:
+        """Call ``callback(msg)`` for every consumed message of ``msg_type`` (on a transport
+        thread; exceptions are logged, not raised)."""
+        if msg_type not in wire.MESSAGE_TYPES:
+            raise TypeError(f"not a wire message type: {msg_type!r}")
+        self._callbacks[msg_type].append(callback)
+
+    def on_liveliness(self, callback: Callable[[int | str, bool], None]) -> None:
+        """Call ``callback(id, alive)`` on every liveliness change (ids as in alive_all)."""
+        self._alive_callbacks.append(callback)
+
+    @property
+    def counters(self) -> Counters:
+        """A snapshot of the message counters as one flat dict: ``sent``, ``received``,
+        ``consumed`` and one ``<group>.<reason>`` entry per drop reason seen, for the groups
+        ``malformed``, ``rejected_auth`` and ``dropped_link`` (e.g. ``"dropped_link.range"``).
+        Totals are not included, so summing every key with a group prefix gives the total."""
+        out = Counters()
+        with self._counter_lock:
+            for k, v in self._counters.items():
+                if isinstance(v, dict):
+                    for r, n in sorted(v.items()):
+                        out[f"{k}.{r}"] = int(n)
+                else:
+                    out[k] = int(v)  # type: ignore[arg-type]
+        return out
+
+    def counters_flat(self) -> dict[str, int]:
+        """Same as :attr:`counters`."""
+        return self.counters
+
+    def drops(self, group: str) -> dict[str, int]:
+        """Counts per reason of one group: ``"malformed"``, ``"rejected_auth"``, ``"dropped_link"``."""
+        if group not in COUNTER_GROUPS:
+            raise ValueError(f"unknown counter group {group!r}")
+        with self._counter_lock:
+            return dict(self._counters[group])  # type: ignore[arg-type]
+
+    # ------------------------------------------------------------ waits
+
+    def _wait(self, ready: Callable[[], bool], timeout_s: float) -> None:
+        deadline = time.monotonic() + max(0.0, float(timeout_s))
+        with self._cv:
+            while not ready() and not self._closed:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0.0:
+                    return
+                self._cv.wait(remaining)
+
+    def wait_states(
+        self, step: int, peers: Iterable[int], timeout_s: float
+    ) -> tuple[dict[int, AgentState], set[int]]:
+        """States with ``state.step >= step`` from ``peers``; returns (got, missed).
+
+        Every wait returns at the deadline at the latest, and earlier once each peer has either
+        arrived or had that message dropped by the link emulation (which is then "missed")."""
+        want = set(peers)
+
+        def ready() -> bool:
+            return all(
+                (j in self._states and self._states[j].step >= step)
+                or self._lost(AgentState, j, step)
+                for j in want
+            )
+
+        self._wait(ready, timeout_s)
+        with self._cv:
+            got = {
+                j: self._states[j]
+                for j in want
+                if j in self._states and self._states[j].step >= step
+            }
+        return got, want - set(got)
+
+    def wait_group_reports(
+        self, step: int, peers: Iterable[int], timeout_s: float
+    ) -> tuple[dict[int, GroupReport], set[int]]:
+        """Group reports with ``report.step >= step`` from ``peers``; returns (got, missed)."""
+        want = set(peers)
+
+        def ready() -> bool:
+            return all(
+                (j in self._groups and self._groups[j].step >= step)
+                or self._lost(GroupReport, j, step)
+                for j in want
+            )
+
+        self._wait(ready, timeout_s)
+        with self._cv:
+            got = {
+                j: self._groups[j]
+                for j in want
+                if j in self._groups and self._groups[j].step >= step
+            }
+        return got, want - set(got)
+
+    def _wait_round(
+        self,
+        cls: type,
+        buf: dict,
+        step: int,
+        iteration: int,
+        peers: Iterable[int],
+        timeout_s: float,
+    ) -> tuple[dict, set[int]]:
+        want = set(peers)
+
+        def ready() -> bool:
+            have = buf.get((step, iteration), {})
+            return all(j in have or self._lost(cls, j, step, iteration) for j in want)
+
+        self._wait(ready, timeout_s)
+        with self._cv:
+            have = buf.get((step, iteration), {})
+            got = {j: have[j] for j in want if j in have}
+        return got, want - set(got)
+
+    def wait_admm_x(
+        self, step: int, iteration: int, peers: Iterable[int], timeout_s: float
+    ) -> tuple[dict[int, AdmmX], set[int]]:
+        """AdmmX of (step, iteration) from ``peers`` until they all came or the deadline."""
+        return self._wait_round(AdmmX, self._x, step, iteration, peers, timeout_s)
+
+    def wait_admm_dual(
+        self, step: int, iteration: int, peers: Iterable[int], timeout_s: float
+    ) -> tuple[dict[int, AdmmDual], set[int]]:
+        """AdmmDual addressed to self of (step, iteration) from ``peers``."""
+        return self._wait_round(AdmmDual, self._dual, step, iteration, peers, timeout_s)
+
+    def wait_assignment(self, min_epoch: int, timeout_s: float) -> Assignment | None:
+        """The newest assignment if its epoch >= ``min_epoch`` (waiting up to timeout_s)."""
+
+        def ready() -> bool:
+            return self._assignment is not None and self._assignment.epoch >= min_epoch
+
+        self._wait(ready, timeout_s)
+        with self._cv:
+            a = self._assignment
+        return a if a is not None and a.epoch >= min_epoch else None
+
+    def wait_alive(self, ids: Iterable[int | str], timeout_s: float) -> bool:
+        """True once every id in ``ids`` has a live token (bounded wait)."""
+        want = set(ids)
+        self._wait(lambda: want.issubset(self._alive), timeout_s)
+        with self._cv:
+            return want.issubset(self._alive)
+
+    def wait_gone(self, ids: Iterable[int | str], timeout_s: float) -> bool:
+        """True once none of ``ids`` has a live token (bounded wait)."""
+        want = set(ids)
+        self._wait(lambda: not (want & self._alive), timeout_s)
+        with self._cv:
+            return not (want & self._alive)
+
+    def wait_for(self, predicate: Callable[[], bool], timeout_s: float) -> bool:
+        """Wait until ``predicate()`` (evaluated on every inbound message) holds; bounded."""
+        self._wait(predicate, timeout_s)
+        with self._cv:
+            return bool(predicate())
+
+
+COUNTER_GROUPS = ("malformed", "rejected_auth", "dropped_link")
+
+
+class Counters(dict):
+    """A flat ``dict[str, int]`` of counters; indexing a group name (``c["dropped_link"]``)
+    returns that group's ``{reason: count}`` (empty if none), for convenience."""
+
+    def __missing__(self, key: str) -> dict[str, int]:
+        if key in COUNTER_GROUPS:
+            prefix = key + "."
+            return {k[len(prefix) :]: v for k, v in self.items() if k.startswith(prefix)}
+        raise KeyError(key)
+
+
+def _carried_position(msg: object) -> np.ndarray | None:
+    if isinstance(msg, (AgentState, Telemetry)):
+        return msg.pos_m
+    if isinstance(msg, AdmmX):
+        return msg.positions_m[0]
+    return None
+
+
+def _ident(msg: object) -> tuple[int, ...] | None:
+    """Identity of a message for the deterministic loss draw, independent of seq."""
+    step = getattr(msg, "step", -1)
+    if step is None or step < 0:
+        return None
+    code = wire.TYPE_CODES[type(msg)]
+    return (code, int(step), int(getattr(msg, "iteration", 0)))
+
+
+def _quiet(fn: Callable[[], object]) -> None:
+    try:
+        fn()
+    except Exception as e:
+        log.debug("bus cleanup: %s", e)

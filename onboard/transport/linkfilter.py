@@ -1,0 +1,197 @@
+"""Radio-link emulation for simulation: which inbound messages a vehicle may consume.
+
+A message from vehicle j is consumed by vehicle i only if j is within ``radio.range_m`` of i,
+the straight segment between them crosses no obstacle with ``blocks_radio`` (at the time the
+message refers to, moving obstacles included), and a seeded pseudo-random draw does not lose
+it. Positions are those the messages carry (AgentState and Telemetry ``pos_m``, AdmmX
+``positions_m[0]``), the receiver's own position is set by its control loop. Messages from the
+ground station or the simulator are never filtered: they do not travel over vehicle radios.
+
+The loss draw is a hash of (seed, sender, receiver, message identity), so the same message is
+lost in every run whatever the arrival order. Added latency is applied by :class:`DelayLine`.
+On a real vehicle the radio does all this and the filter is off.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import heapq
+import itertools
+import logging
+import struct
+import threading
+import time
+from collections.abc import Callable, Iterable
+
+import numpy as np
+
+from onboard.scenario import RadioConfig
+from onboard.wire import SERVICE_IDS, WorldMsg
+from onboard.world import Obstacle
+
+log = logging.getLogger(__name__)
+
+DROP_REASONS = ("range", "blocked", "loss", "unknown_position")
+
+
+def segment_hits_box(p0_m: np.ndarray, p1_m: np.ndarray, obstacle: Obstacle, t_s: float) -> bool:
+    """True iff the closed segment p0-p1 [m] meets the closed rectangle of ``obstacle`` at t_s."""
+    c, s = np.cos(obstacle.rotation_rad), np.sin(obstacle.rotation_rad)
+    centre = obstacle.center_at(t_s)
+    half = 0.5 * obstacle.size_m
+
+    def to_local(p: np.ndarray) -> np.ndarray:
+        d = np.asarray(p, dtype=float) - centre
+        return np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1]])
+
+    a, b = to_local(p0_m), to_local(p1_m)
+    d = b - a
+    t0, t1 = 0.0, 1.0
+    for axis in (0, 1):  # Liang-Barsky clipping against |x| <= hx, |y| <= hy
+        for sign in (-1.0, 1.0):
+            # constraint: sign * (a + t d)[axis] <= half[axis]
+            p = sign * d[axis]
+            q = half[axis] - sign * a[axis]
+            if p == 0.0:
+                if q < 0.0:
+                    return False
+                continue
+            r = q / p
+            if p < 0.0:
+                t0 = max(t0, r)
+            else:
+                t1 = min(t1, r)
+            if t0 > t1:
+                return False
+    return True
+
+
+def loss_draw(seed: int, sender: int, receiver: int, ident: Iterable[int]) -> float:
+    """A uniform number in [0, 1) fixed by its arguments (SHA-256 based)."""
+    h = hashlib.sha256()
+    h.update(struct.pack("<qqq", int(seed), int(sender), int(receiver)))
+    for v in ident:
+        h.update(struct.pack("<q", int(v) & 0x7FFFFFFFFFFFFFFF))
+    return int.from_bytes(h.digest()[:8], "little") / 2.0**64
+
+
+class LinkFilter:
+    """Decides, per inbound message, whether vehicle ``self_id`` hears it. Thread-safe."""
+
+    def __init__(self, self_id: int, radio: RadioConfig, *, seed: int) -> None:
+        if radio.range_m <= 0.0:
+            raise ValueError(f"radio.range_m must be positive, got {radio.range_m}")
+        if not 0.0 <= radio.loss_probability <= 1.0:
+            raise ValueError(
+                f"radio.loss_probability must be in [0, 1], got {radio.loss_probability}"
+            )
+        if radio.latency_s < 0.0:
+            raise ValueError(f"radio.latency_s must be >= 0, got {radio.latency_s}")
+        self.self_id = int(self_id)
+        self.radio = radio
+        self.seed = int(seed)
+        self._lock = threading.Lock()
+        self._own_pos: np.ndarray | None = None
+        self._positions: dict[int, np.ndarray] = {}
+        self._blockers: tuple[Obstacle, ...] = ()
+        self.counters: dict[str, int] = dict.fromkeys(("consumed", *DROP_REASONS), 0)
+
+    @property
+    def latency_s(self) -> float:
+        return float(self.radio.latency_s)
+
+    def set_own_position(self, pos_m: np.ndarray) -> None:
+        p = np.asarray(pos_m, dtype=float).reshape(2)
+        if np.all(np.isfinite(p)):
+            with self._lock:
+                self._own_pos = p.copy()
+
+    def update_world(self, world: WorldMsg) -> None:
+        with self._lock:
+            self._blockers = tuple(o for o in world.obstacles if o.blocks_radio)
+
+    def observe(self, sender: int, pos_m: np.ndarray) -> None:
+        p = np.asarray(pos_m, dtype=float).reshape(2)
+        if np.all(np.isfinite(p)):
+            with self._lock:
+                self._positions[int(sender)] = p.copy()
+
+    def position_of(self, sender: int) -> np.ndarray | None:
+        with self._lock:
+            p = self._positions.get(sender)
+            return None if p is None else p.copy()
+
+    def judge(self, sender: int, t_s: float = 0.0) -> str | None:
+        """The geometric verdict alone (no loss, no counting): None, "range", "blocked", ..."""
+        if sender in SERVICE_IDS or sender == self.self_id:
+            return None
+        with self._lock:
+            own, other, blockers = self._own_pos, self._positions.get(sender), self._blockers
+        if own is None or other is None:
+            return "unknown_position"
+        if float(np.hypot(*(other - own))) > self.radio.range_m:
+            return "range"
+        for ob in blockers:
+            if segment_hits_box(own, other, ob, t_s):
+                return "blocked"
+        return None
+
+    def allows(
+        self, sender: int, seq: int, *, t_s: float = 0.0, ident: Iterable[int] | None = None
+    ) -> str | None:
+        """None if the message is consumed, else the drop reason (and it is counted).
+
+        ``ident`` identifies the message for the loss draw independently of ``seq`` (the bus
+        passes (type, step, iteration) when the message has a step, so that runs repeat).
+        """
+        if sender in SERVICE_IDS or sender == self.self_id:
+            return None
+        reason = self.judge(sender, t_s)
+        if reason is None and self.radio.loss_probability > 0.0:
+            key = tuple(ident) if ident is not None else (seq,)
+            if loss_draw(self.seed, sender, self.self_id, key) < self.radio.loss_probability:
+                reason = "loss"
+        with self._lock:
+            self.counters["consumed" if reason is None else reason] += 1
+        return reason
+
+
+class DelayLine:
+    """Runs callbacks after a fixed wall-clock delay, in order, on one daemon thread."""
+
+    def __init__(self, delay_s: float, name: str = "link-delay") -> None:
+        self.delay_s = float(delay_s)
+        self._heap: list[tuple[float, int, Callable[[], None]]] = []
+        self._cv = threading.Condition()
+        self._count = itertools.count()
+        self._closed = False
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+        self._thread.start()
+
+    def submit(self, fn: Callable[[], None]) -> None:
+        with self._cv:
+            if self._closed:
+                return
+            heapq.heappush(self._heap, (time.monotonic() + self.delay_s, next(self._count), fn))
+            self._cv.notify()
+
+    def _run(self) -> None:
+        while True:
+            with self._cv:
+                while not self._closed and (not self._heap or self._heap[0][0] > time.monotonic()):
+                    timeout = self._heap[0][0] - time.monotonic() if self._heap else None
+                    self._cv.wait(timeout)
+                if self._closed:
+                    return
+                _, _, fn = heapq.heappop(self._heap)
+            try:
+                fn()
+            except Exception:
+                log.exception("delayed delivery raised")
+
+    def close(self) -> None:
+        with self._cv:
+            self._closed = True
+            self._heap.clear()
+            self._cv.notify_all()
+        self._thread.join(timeout=1.0)

@@ -1,0 +1,274 @@
+"""Zenoh implementation of :class:`~onboard.transport.base.Transport`.
+
+Peer mode. Without a configuration file the defaults work on one machine without multicast:
+multicast scouting off, explicit TCP endpoints on loopback (see :func:`mesh_endpoints`), and a
+short transport lease (1 s) so that liveliness notices a dead peer quickly. A standard Zenoh
+JSON5 file (``--zenoh-config FILE``) replaces the defaults; explicit ``listen``/``connect``
+endpoints, when given, are applied on top of it.
+
+Quality of service is chosen per key: ADMM exchanges and assignments are *express* (sent at
+once, not batched) at interactive priority; states, group reports and the world at data-high
+priority, telemetry at low priority. All use congestion control DROP: with BLOCK a peer that
+stops reading (frozen, its socket full) stalled every ``put`` for 5 s in a measurement here,
+which would freeze the control loop; a message dropped under congestion is handled by the
+bounded waits like any other loss.
+
+Port plan on one machine (:func:`mesh_endpoints`, default base 7447): agent i listens on
+base + i, the ground station on base + 100, the simulator on base + 101, the recorder on
+base + 102, the monitor on base + 103, further tools on base + 104 + k. Every process connects
+to every agent, the ground station and the simulator (a full mesh over the core processes);
+a connect to a process that is not up yet is retried by Zenoh in the background.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from collections.abc import Callable, Sequence
+
+import zenoh
+
+from onboard.errors import ConfigError
+from onboard.transport.base import Closer, DataCallback, LivelinessCallback, Subscription, Token
+
+log = logging.getLogger(__name__)
+
+DEFAULT_BASE_PORT = 7447
+MAX_MESH_AGENTS = 100
+ROLE_OFFSETS = {"gs": 100, "ground": 100, "sim": 101, "recorder": 102, "monitor": 103}
+
+
+def endpoint(port: int) -> str:
+    """The loopback TCP endpoint of ``port``: ``"tcp/127.0.0.1:<port>"``."""
+    if isinstance(port, bool) or not isinstance(port, int) or not 1 <= port <= 65535:
+        raise ConfigError(f"zenoh port {port!r}: expected an integer in 1..65535")
+    return f"tcp/127.0.0.1:{port}"
+
+
+def role_port(base_port: int, role: str | int) -> int:
+    """The port a role listens on (agent id, "gs", "sim", "recorder", "monitor", "extra<k>")."""
+    if isinstance(role, int) and not isinstance(role, bool):
+        if not 0 <= role < MAX_MESH_AGENTS:
+            raise ConfigError(f"mesh role {role}: agent ids 0..{MAX_MESH_AGENTS - 1} have ports")
+        return base_port + role
+    if isinstance(role, str):
+        if role.isdigit():
+            return role_port(base_port, int(role))
+        if role in ROLE_OFFSETS:
+            return base_port + ROLE_OFFSETS[role]
+        if role.startswith("extra") and role[5:].lstrip(":").isdigit():
+            return base_port + 104 + int(role[5:].lstrip(":"))
+    raise ConfigError(
+        f"mesh role {role!r}: expected an agent id, 'gs', 'sim', 'recorder', 'monitor' or 'extra<k>'"
+    )
+
+
+def mesh_endpoints(
+    base_port: int = DEFAULT_BASE_PORT,
+    n_agents: int = 0,
+    role: str | int = "monitor",
+    *,
+    include_services: bool = True,
+) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """``(listen, connect)`` endpoints of ``role`` in the one-machine full mesh described above.
+
+    ``include_services=False`` leaves the ground station's and the simulator's endpoints out of
+    ``connect`` (a swarm of agents alone, as in tests).
+    """
+    if not 0 <= n_agents <= MAX_MESH_AGENTS:
+        raise ConfigError(f"mesh n_agents {n_agents}: expected 0..{MAX_MESH_AGENTS}")
+    own = role_port(base_port, role)
+    core = [base_port + i for i in range(n_agents)]
+    if include_services:
+        core += [base_port + ROLE_OFFSETS["gs"], base_port + ROLE_OFFSETS["sim"]]
+    connect = tuple(endpoint(p) for p in core if p != own)
+    return (endpoint(own),), connect
+
+
+def default_config(
+    listen: Sequence[str] = (), connect: Sequence[str] = (), lease_ms: int = 1000
+) -> zenoh.Config:
+    """Peer mode, no multicast scouting, explicit endpoints, short lease."""
+    cfg = zenoh.Config()
+    cfg.insert_json5("mode", '"peer"')
+    cfg.insert_json5("scouting/multicast/enabled", "false")
+    cfg.insert_json5("transport/link/tx/lease", str(int(lease_ms)))
+    # keep-alives: 4 per lease (Zenoh's default ratio), so a dead peer is seen within the lease
+    cfg.insert_json5("transport/link/tx/keep_alive", "4")
+    # open() waits this long for connections (Zenoh's default 500 ms); callers wait for peers
+    # on a condition anyway, so do not stall every process start
+    cfg.insert_json5("scouting/delay", "100")
+    # a process that is not up yet is retried soon (default starts at 1 s, up to 4 s)
+    cfg.insert_json5(
+        "connect/retry", "{period_init_ms: 100, period_max_ms: 1000, period_increase_factor: 2}"
+    )
+    _apply_endpoints(cfg, listen, connect)
+    return cfg
+
+
+def _apply_endpoints(cfg: zenoh.Config, listen: Sequence[str], connect: Sequence[str]) -> None:
+    if listen:
+        cfg.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    if connect:
+        cfg.insert_json5("connect/endpoints", json.dumps(list(connect)))
+
+
+def _qos(key: str) -> dict:
+    """Publisher options by key. Everything uses congestion control DROP: with BLOCK, a peer that
+    stops reading (frozen process, full socket) stalled ``put`` for 5 s here, which would freeze
+    the control loop; a dropped message is what the bounded ADMM wait already tolerates."""
+    drop = zenoh.CongestionControl.DROP
+    if "/admm/" in key or "/gs/assign/" in key:
+        return {
+            "express": True,
+            "congestion_control": drop,
+            "priority": zenoh.Priority.INTERACTIVE_HIGH,
+        }
+    if key.endswith("/telemetry"):
+        return {"congestion_control": drop, "priority": zenoh.Priority.DATA_LOW}
+    return {"congestion_control": drop, "priority": zenoh.Priority.DATA_HIGH}
+
+
+class ZenohTransport:
+    """A Zenoh peer session behind the :class:`Transport` interface. Thread-safe."""
+
+    def __init__(self, session: zenoh.Session, description: str = "") -> None:
+        self._session = session
+        self.description = description
+        self._lock = threading.Lock()
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._entities: list[Closer] = []
+        self._closed = False
+        self.publish_errors = 0
+
+    @classmethod
+    def open(
+        cls,
+        *,
+        config_file: str | None = None,
+        listen: Sequence[str] = (),
+        connect: Sequence[str] = (),
+        lease_ms: int = 1000,
+    ) -> ZenohTransport:
+        """Open a peer session (see the module docstring); ConfigError if it cannot be opened."""
+        if config_file:
+            try:
+                cfg = zenoh.Config.from_file(str(config_file))
+            except Exception as e:
+                raise ConfigError(f"{config_file}: not a usable Zenoh configuration: {e}") from e
+            try:
+                _apply_endpoints(cfg, listen, connect)
+            except Exception as e:
+                raise ConfigError(f"{config_file}: cannot set endpoints: {e}") from e
+        else:
+            if lease_ms < 100:
+                raise ConfigError(f"zenoh lease_ms {lease_ms}: expected >= 100")
+            cfg = default_config(listen, connect, lease_ms)
+        desc = f"listen={list(listen)} connect={len(connect)} endpoints"
+        try:
+            session = zenoh.open(cfg)
+        except Exception as e:
+            raise ConfigError(f"zenoh: cannot open a session ({desc}): {e}") from e
+        log.debug("zenoh session open: %s", desc)
+        return cls(session, desc)
+
+    # ------------------------------------------------------------ Transport
+
+    def publish(self, key: str, payload: bytes) -> None:
+        if self._closed:
+            return
+        try:
+            pub = self._publishers.get(key)
+            if pub is None:
+                with self._lock:
+                    pub = self._publishers.get(key)
+                    if pub is None:
+                        pub = self._session.declare_publisher(key, **_qos(key))
+                        self._publishers[key] = pub
+            pub.put(payload)
+        except Exception as e:  # closed session, bad key: count and log, never raise into loops
+            self.publish_errors += 1
+            if self._closed:
+                return
+            log.warning("zenoh publish on %s failed: %s", key, e)
+
+    def subscribe(self, key_expr: str, callback: DataCallback) -> Subscription:
+        def on_sample(sample: zenoh.Sample) -> None:
+            try:
+                callback(str(sample.key_expr), sample.payload.to_bytes())
+            except Exception:
+                log.exception("subscriber callback for %s raised", key_expr)
+
+        sub = self._session.declare_subscriber(key_expr, on_sample)
+        return self._track(sub.undeclare)
+
+    def declare_liveliness(self, key: str) -> Token:
+        tok = self._session.liveliness().declare_token(key)
+        return self._track(tok.undeclare)
+
+    def subscribe_liveliness(self, key_expr: str, callback: LivelinessCallback) -> Subscription:
+        def on_sample(sample: zenoh.Sample) -> None:
+            try:
+                callback(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+            except Exception:
+                log.exception("liveliness callback for %s raised", key_expr)
+
+        sub = self._session.liveliness().declare_subscriber(key_expr, on_sample, history=True)
+        return self._track(sub.undeclare)
+
+    def close(self) -> None:
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            entities, self._entities = self._entities, []
+            pubs, self._publishers = list(self._publishers.values()), {}
+        for ent in entities:
+            _quiet(ent.close)
+        for pub in pubs:
+            _quiet(pub.undeclare)
+        _quiet(self._session.close)
+
+    # ------------------------------------------------------------ extras
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def peer_count(self) -> int:
+        """Number of Zenoh peers this session is connected to now."""
+        try:
+            return len(self._session.info.peers_zid())
+        except Exception:
+            return 0
+
+    def wait_for_peers(self, n: int, timeout_s: float) -> bool:
+        """Poll until at least ``n`` peers are connected or ``timeout_s`` passes."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            if self.peer_count() >= n:
+                return True
+            if time.monotonic() >= deadline:
+                return False
+            time.sleep(0.01)
+
+    def _track(self, fn: Callable[[], None]) -> Closer:
+        closer = Closer(lambda: _quiet(fn))
+        with self._lock:
+            self._entities.append(closer)
+        return closer
+
+    def __enter__(self) -> ZenohTransport:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _quiet(fn: Callable[[], object]) -> None:
+    try:
+        fn()
+    except Exception as e:
+        log.debug("zenoh cleanup: %s", e)

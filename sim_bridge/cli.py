@@ -1,0 +1,179 @@
+"""``swarm-sim``: run the MAVLink point-mass simulator, or launch a whole mission.
+
+    swarm-sim run --scenario S [-n N] [--set k=v ...] [--lockstep] [--speed X] [--out DIR]
+                  [--base-port P] [--duration S] [--no-zenoh] [--zenoh-base-port P]
+    swarm-sim launch ...   (see ``swarm-sim launch --help``)
+
+``run`` simulates the scenario's vehicles, each a MAVLink endpoint like a PX4 SITL instance
+(vehicle i sends to 127.0.0.1:base_port+i), and publishes the world on Zenoh. Exit codes:
+0 done, 1 the simulator failed, 2 invalid arguments or scenario.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+from onboard.errors import ConfigError
+from onboard.scenario import Scenario, load_scenario
+
+log = logging.getLogger(__name__)
+
+
+def _build_run_parser(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scenario", default="empty", help="built-in scenario name or TOML file")
+    p.add_argument("-n", "--count", type=int, default=None, help="override vehicles.count")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a scenario field, e.g. --set sim.autopilot=ardupilot")
+    p.add_argument("--lockstep", action="store_true",
+                   help="advance time only when every vehicle in offboard answered the tick")
+    p.add_argument("--speed", type=float, default=1.0,
+                   help="real-time factor (lockstep: pace used only while no vehicle gates the clock)")
+    p.add_argument("--out", type=Path, default=None, help="folder for tlogs and ground truth")
+    p.add_argument("--base-port", type=int, default=None,
+                   help="MAVLink base UDP port (default sim.base_port, 14540)")
+    p.add_argument("--duration", type=float, default=None,
+                   help="stop after this many simulated seconds (default: until interrupted)")
+    p.add_argument("--no-zenoh", action="store_true", help="do not publish the world on Zenoh")
+    p.add_argument("--zenoh-base-port", type=int, default=7447,
+                   help="base port of the one-machine Zenoh mesh (simulator listens on base+101)")
+    p.add_argument("--zenoh-config", default=None, help="Zenoh JSON5 configuration file")
+    p.add_argument("--key", default=None, help="pre-shared swarm key file (else $SWARM_KEY)")
+    p.add_argument("--log-level", default="INFO")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="swarm-sim", description=__doc__.split("\n\n")[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    _build_run_parser(sub.add_parser("run", help="run the simulator"))
+    sub.add_parser("launch", help="launch a whole mission (sim + onboard + ground station)",
+                   add_help=False)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args_list = list(sys.argv[1:] if argv is None else argv)
+    if args_list and args_list[0] == "launch":
+        return _cmd_launch(args_list[1:])
+    parser = build_parser()
+    try:
+        args = parser.parse_args(args_list)
+    except SystemExit as e:  # argparse already printed its one-line message
+        return int(e.code) if isinstance(e.code, int) else 2
+    if args.command == "run":
+        return _cmd_run(args)
+    parser.print_usage(sys.stderr)
+    return 2
+
+
+def entry() -> None:
+    sys.exit(main())
+
+
+# ---------------------------------------------------------------- run
+
+
+def _validate_args(args: argparse.Namespace) -> None:
+    import math
+
+    if not (math.isfinite(args.speed) and 0 < args.speed <= 1000):
+        raise ConfigError(f"--speed {args.speed!r}: expected a factor in (0, 1000]")
+    if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
+        raise ConfigError(f"--duration {args.duration!r}: expected a number of seconds > 0")
+    if args.base_port is not None and not 1024 <= args.base_port <= 65000:
+        raise ConfigError(f"--base-port {args.base_port!r}: expected a UDP port in [1024, 65000]")
+
+
+def _world_publisher(args: argparse.Namespace, scenario: Scenario) -> tuple[Callable | None, Callable[[], None]]:
+    """The Zenoh world publisher and a closer (both no-ops with --no-zenoh)."""
+    if args.no_zenoh:
+        return None, lambda: None
+    from onboard import wire
+    from onboard.auth import SwarmKey
+    from onboard.transport.bus import SwarmBus
+    from onboard.transport.zenoh_transport import ZenohTransport, mesh_endpoints
+
+    key = SwarmKey.load(args.key)
+    listen, connect = mesh_endpoints(args.zenoh_base_port, scenario.vehicles.count, "sim")
+    if args.zenoh_config:
+        transport = ZenohTransport.open(config_file=args.zenoh_config)
+    else:
+        transport = ZenohTransport.open(listen=listen, connect=connect)
+    bus = SwarmBus(transport, scenario.swarm_id, wire.SIM_ID, key=key, subscribe_admm=False,
+                   subscribe_telemetry=False)
+    bus.start()
+
+    def close() -> None:
+        bus.close()
+        transport.close()
+
+    return bus.publish, close
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    logging.basicConfig(level=getattr(logging, str(args.log_level).upper(), logging.INFO),
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    from sim_bridge.simulator import Simulator
+
+    try:
+        _validate_args(args)
+        scenario = load_scenario(args.scenario, count=args.count, overrides=args.overrides)
+        publisher, close_pub = _world_publisher(args, scenario)
+    except ConfigError as e:
+        print(f"swarm-sim: error: {e}", file=sys.stderr)
+        return 2
+    stop = threading.Event()
+
+    def on_signal(signum: int, _frame: object) -> None:
+        log.info("signal %d: stopping", signum)
+        stop.set()
+
+    previous = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            previous[sig] = signal.signal(sig, on_signal)
+    try:
+        sim = Simulator(scenario, lockstep=args.lockstep, speed=args.speed, out_dir=args.out,
+                        world_publisher=publisher, base_port=args.base_port)
+    except OSError as e:
+        close_pub()
+        print(f"swarm-sim: error: cannot open the vehicles' UDP sockets: {e}", file=sys.stderr)
+        return 2
+    rc = 0
+    sim.start()  # the simulator logs its progress every 5 s
+    try:
+        while not stop.is_set():
+            if sim.error is not None:
+                rc = 1
+                break
+            if args.duration is not None and sim.time_s >= args.duration:
+                break
+            sim.wait_until(stop.is_set, 0.1)
+    finally:
+        sim.stop()
+        close_pub()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    ref = sim.referee
+    log.info("done: t=%.1f s, %d collision(s), min separation %.2f m, late ticks %d",
+             sim.time_s, len(ref.collisions), ref.min_separation_m, sum(sim.late_counts))
+    return rc
+
+
+# ---------------------------------------------------------------- launch
+
+
+def _cmd_launch(argv: Sequence[str]) -> int:
+    """``swarm-sim launch``: the whole mission (the launcher's own parser and logic)."""
+    from sim_bridge.launcher import main as launch_main
+
+    return int(launch_main(list(argv)))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

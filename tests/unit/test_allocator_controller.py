@@ -1,0 +1,200 @@
+"""The controller's decision logic (ControllerCore) driven by synthetic reports, no I/O."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from groundstation.controller import ControllerCore, mutual_components, views_agree
+from onboard import wire
+from onboard.scenario import load_scenario
+
+pytestmark = pytest.mark.unit
+
+
+def state(i: int, step: int, pos) -> wire.AgentState:
+    return wire.AgentState(sender=i, t_s=step * 0.2, pos_m=np.asarray(pos, float),
+                           vel_mps=np.zeros(2), mode="flying", step=step)
+
+
+def report(i: int, step: int, members, epoch: int = 0) -> wire.GroupReport:
+    members = tuple(sorted(members))
+    return wire.GroupReport(sender=i, t_s=step * 0.2, step=step, hclass=(), visible=members,
+                            members=members, group_id=min(members), epoch=epoch)
+
+
+def feed_step(core: ControllerCore, step: int, partition, positions, epoch=0, skip=()):
+    group_of = {i: g for g in partition for i in g}
+    for i in sorted(group_of):
+        if i in skip:
+            continue
+        core.on_state(state(i, step, positions[i]))
+        core.on_group_report(report(i, step, group_of[i], epoch if isinstance(epoch, int) else epoch[i]))
+
+
+@pytest.fixture
+def tower():
+    return load_scenario("tower")
+
+
+def _positions(sc, shift_x: float):
+    return {i: p for i, p in enumerate(sc.start_positions() + np.array([shift_x, 0.0]))}
+
+
+def test_mutual_components_and_agreement() -> None:
+    assert mutual_components({0: (0, 1), 1: (0, 1), 2: (2,)}) == ((0, 1), (2,))
+    # 0 claims 2 but 2 does not claim 0
+    assert mutual_components({0: (0, 1, 2), 1: (0, 1), 2: (2, 3), 3: (2, 3)}) == ((0, 1), (2, 3))
+    assert views_agree({0: (0, 1), 1: (0, 1), 2: (2,)})
+    assert not views_agree({0: (0, 1, 2), 1: (0, 1), 2: (2,)})
+
+
+def test_no_assignment_while_the_swarm_stays_whole(tower) -> None:
+    core = ControllerCore(tower, views_from="group")
+    pos = _positions(tower, 0.0)
+    for k in range(5):
+        feed_step(core, k, [range(6)], pos)
+        assert core.process() == []
+    assert core.epoch == 0 and core.stats.steps_complete == 5
+
+
+def test_split_bumps_epoch_once_and_answers_every_vehicle(tower) -> None:
+    core = ControllerCore(tower, views_from="group")
+    pos = _positions(tower, 8.0)
+    left = [i for i, p in pos.items() if p[1] > 0]
+    right = [i for i, p in pos.items() if p[1] <= 0]
+    feed_step(core, 0, [range(6)], pos)
+    assert core.process() == []
+    feed_step(core, 1, [left, right], pos)
+    out = core.process()
+    assert core.epoch == 1
+    assert sorted(a.receiver for a in out) == list(range(6))
+    assert all(a.epoch == 1 and a.sender == wire.GROUND_ID for a in out)
+    for a in out:
+        assert a.members == tuple(sorted(left if a.receiver in left else right))
+        assert a.group_id == min(a.members)
+        assert set(a.offsets_m) == set(a.members) - {a.receiver}
+    # the same partition again does not bump
+    feed_step(core, 2, [left, right], pos, epoch=1)
+    assert core.process() == []
+    assert [e.kind for e in core.events] == ["split"]
+
+
+def test_incomplete_step_waits_for_every_live_vehicle(tower) -> None:
+    core = ControllerCore(tower, views_from="group")
+    pos = _positions(tower, 8.0)
+    feed_step(core, 0, [range(6)], pos)
+    core.process()
+    feed_step(core, 1, [[0, 1, 2], [3, 4, 5]], pos, skip=(4,))
+    assert core.process() == []  # 4 has not reported step 1 yet
+    core.on_state(state(4, 1, pos[4]))
+    core.on_group_report(report(4, 1, [3, 4, 5]))
+    assert len(core.process()) == 6
+
+
+def test_allocation_uses_the_positions_of_that_step(tower) -> None:
+    """Deterministic: later states do not change the answer to a step."""
+    outs = []
+    for late_shift in (0.0, 3.0):
+        core = ControllerCore(tower, views_from="group")
+        pos = _positions(tower, 8.0)
+        feed_step(core, 0, [range(6)], pos)
+        core.process()
+        feed_step(core, 1, [[0, 1, 2], [3, 4, 5]], pos)
+        for i in range(6):  # states between control updates (same step number) come later
+            core.on_state(state(i, 1, pos[i] + late_shift))
+        outs.append(core.process())
+    for a, b in zip(*outs, strict=True):
+        assert np.array_equal(a.destination_m, b.destination_m)
+
+
+def test_resend_until_acknowledged(tower) -> None:
+    core = ControllerCore(tower, views_from="group", resend_s=0.5)
+    pos = _positions(tower, 8.0)
+    feed_step(core, 0, [range(6)], pos)
+    core.process()
+    feed_step(core, 1, [[0, 1, 2], [3, 4, 5]], pos)
+    out = core.process()
+    core.sent(out, now_s=10.0)
+    assert core.due_resends(10.2) == []
+    assert sorted(a.receiver for a in core.due_resends(10.5)) == list(range(6))
+    # vehicles 0..3 apply it
+    feed_step(core, 2, [[0, 1, 2], [3, 4, 5]], pos, epoch={0: 1, 1: 1, 2: 1, 3: 1, 4: 0, 5: 0})
+    assert core.process() == []
+    assert sorted(a.receiver for a in core.due_resends(11.0)) == [4, 5]
+    assert core.due_resends(11.1) == []
+
+
+def test_merge_restores_full_formation_at_goal(tower) -> None:
+    core = ControllerCore(tower, views_from="group")
+    pos = _positions(tower, 8.0)
+    feed_step(core, 0, [[0, 1, 2], [3, 4, 5]], pos)
+    split = core.process()
+    assert core.epoch == 1 and len(split) == 6
+    pos2 = _positions(tower, 22.0)
+    feed_step(core, 5, [range(6)], pos2, epoch=1)
+    merged = core.process()
+    assert core.epoch == 2
+    dest = np.array([a.destination_m for a in sorted(merged, key=lambda a: a.receiver)])
+    assert np.allclose(dest, tower.goal_positions())
+    assert [e.kind for e in core.events] == ["split", "merge"]
+
+
+def test_lost_vehicle_leads_to_new_formation_once_views_drop_it(tower) -> None:
+    core = ControllerCore(tower, views_from="group")
+    pos = _positions(tower, 4.0)
+    core.set_alive(range(6))
+    feed_step(core, 0, [range(6)], pos)
+    core.process()
+    core.set_alive([0, 1, 2, 3, 4], t_s=0.2)
+    assert [e.kind for e in core.events] == ["lost"]
+    # the others still list 5 until their hysteresis drops it: nothing to do
+    feed_step(core, 1, [range(6)], pos, skip=(5,))
+    assert core.process() == []
+    feed_step(core, 2, [range(5)], pos, skip=(5,))
+    out = core.process()
+    assert core.epoch == 1 and sorted(a.receiver for a in out) == [0, 1, 2, 3, 4]
+    assert all(a.members == (0, 1, 2, 3, 4) for a in out)
+
+
+def test_restart_adopts_a_consistent_picture(tower) -> None:
+    core = ControllerCore(tower, views_from="group")
+    pos = _positions(tower, 10.0)
+    feed_step(core, 40, [[0, 1, 2], [3, 4, 5]], pos, epoch=3)
+    assert core.process() == []
+    assert core.epoch == 3 and core.partition == ((0, 1, 2), (3, 4, 5))
+    # and goes on: the next change is epoch 4
+    feed_step(core, 41, [range(6)], pos, epoch=3)
+    out = core.process()
+    assert core.epoch == 4 and len(out) == 6
+
+
+def test_restart_in_transition_issues_next_epoch(tower) -> None:
+    core = ControllerCore(tower, views_from="group")
+    pos = _positions(tower, 10.0)
+    feed_step(core, 40, [[0, 1, 2], [3, 4, 5]], pos, epoch={0: 3, 1: 3, 2: 3, 3: 2, 4: 2, 5: 2})
+    out = core.process()
+    assert core.epoch == 4 and len(out) == 6
+
+
+def test_startup_waits_for_every_vehicle_even_before_liveliness_arrives(tower) -> None:
+    """Tokens may arrive after the first reports: one vehicle's view is not a partition."""
+    core = ControllerCore(tower, views_from="group")
+    core.set_alive(set())  # liveliness known, nothing heard yet
+    pos = _positions(tower, 8.0)
+    feed_step(core, 0, [[0, 4, 5], [1, 2, 3]], pos, skip=(0, 2, 3, 4, 5))
+    assert core.process() == [] and core.epoch == 0
+    feed_step(core, 0, [[0, 4, 5], [1, 2, 3]], pos, skip=(1,))
+    out = core.process()
+    assert core.epoch == 1 and sorted(a.receiver for a in out) == list(range(6))
+
+
+def test_a_vehicle_that_never_reports_stops_blocking_after_stale_steps(tower) -> None:
+    core = ControllerCore(tower, views_from="group", stale_steps=3)
+    pos = _positions(tower, 8.0)
+    for k in range(3):
+        feed_step(core, k, [[0, 1, 2, 3, 4]], pos, skip=(5,))
+        assert core.process() == []
+    feed_step(core, 4, [[0, 1, 2, 3, 4]], pos, skip=(5,))
+    out = core.process()  # 5 never came up: the five get a formation of their own
+    assert core.epoch == 1 and sorted(a.receiver for a in out) == [0, 1, 2, 3, 4]

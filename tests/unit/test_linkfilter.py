@@ -1,0 +1,282 @@
+"""Link emulation drops exactly what the geometry says (range, radio-blocking tower), nothing else."""
+
+from __future__ import annotations
+
+import dataclasses
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from onboard import wire
+from onboard.recording import ReplayTransport
+from onboard.scenario import RadioConfig, load_scenario
+from onboard.transport.bus import SwarmBus
+from onboard.transport.linkfilter import LinkFilter, loss_draw, segment_hits_box
+from onboard.world import Obstacle
+
+pytestmark = pytest.mark.unit
+
+
+# ---------------------------------------------------------------- an independent oracle
+
+
+def _orient(a, b, c) -> float:
+    return (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0])
+
+
+def _segments_cross(p, q, r, s) -> bool:
+    d1, d2 = _orient(r, s, p), _orient(r, s, q)
+    d3, d4 = _orient(p, q, r), _orient(p, q, s)
+    return (d1 * d2 < 0) and (d3 * d4 < 0)
+
+
+def _inside(poly: np.ndarray, p) -> bool:
+    return all(_orient(poly[k], poly[(k + 1) % 4], p) > 0 for k in range(4))  # CCW corners
+
+
+def oracle_blocked(p0, p1, ob: Obstacle, t_s: float) -> bool:
+    poly = ob.corners_at(t_s)
+    if _inside(poly, p0) or _inside(poly, p1):
+        return True
+    return any(_segments_cross(p0, p1, poly[k], poly[(k + 1) % 4]) for k in range(4))
+
+
+def oracle(own, other, blockers, range_m: float, t_s: float) -> str | None:
+    if np.linalg.norm(np.asarray(other) - own) > range_m:
+        return "range"
+    if any(oracle_blocked(own, other, ob, t_s) for ob in blockers):
+        return "blocked"
+    return None
+
+
+def _clear_of_boundaries(p0, p1, obstacles, t_s: float, margin: float = 1e-6) -> bool:
+    """Skip configurations that graze a corner or an edge, where 'touching' is a convention."""
+    for ob in obstacles:
+        poly = ob.corners_at(t_s)
+        for k in range(4):
+            a, b = poly[k], poly[(k + 1) % 4]
+            for p in (p0, p1):
+                if abs(_orient(a, b, p)) / np.linalg.norm(b - a) < margin:
+                    return False
+            if abs(_orient(p0, p1, a)) / max(np.linalg.norm(p1 - p0), 1e-12) < margin:
+                return False
+    return True
+
+
+# ---------------------------------------------------------------- geometry
+
+
+def test_segment_box_basic_cases() -> None:
+    box = Obstacle(0, np.array([0.0, 0.0]), np.array([2.0, 2.0]))
+    assert segment_hits_box(np.array([-5.0, 0.0]), np.array([5.0, 0.0]), box, 0.0)
+    assert not segment_hits_box(np.array([-5.0, 1.5]), np.array([5.0, 1.5]), box, 0.0)
+    assert segment_hits_box(np.array([0.0, 0.0]), np.array([0.1, 0.1]), box, 0.0)  # inside
+    assert not segment_hits_box(np.array([-5.0, 0.0]), np.array([-2.0, 0.0]), box, 0.0)  # short
+    rotated = Obstacle(1, np.array([0.0, 0.0]), np.array([2.0, 2.0]), rotation_rad=np.pi / 4)
+    # 45-degree box reaches sqrt(2) along the axes
+    assert segment_hits_box(np.array([-5.0, 1.3]), np.array([5.0, 1.3]), rotated, 0.0)
+    assert not segment_hits_box(np.array([-5.0, 1.3]), np.array([5.0, 1.3]), box, 0.0)
+    moving = Obstacle(
+        2, np.array([0.0, 10.0]), np.array([2.0, 2.0]), velocity_mps=np.array([0.0, -1.0])
+    )
+    seg = (np.array([-5.0, 0.0]), np.array([5.0, 0.0]))
+    assert not segment_hits_box(*seg, moving, 0.0)
+    assert segment_hits_box(*seg, moving, 10.0)
+
+
+def test_segment_box_matches_oracle_on_random_cases() -> None:
+    rng = np.random.default_rng(7)
+    checked = 0
+    for _ in range(3000):
+        ob = Obstacle(
+            0,
+            rng.uniform(-3, 3, 2),
+            rng.uniform(0.5, 4, 2),
+            rotation_rad=float(rng.uniform(-np.pi, np.pi)),
+            velocity_mps=rng.uniform(-1, 1, 2),
+        )
+        t_s = float(rng.uniform(0, 2))
+        p0, p1 = rng.uniform(-8, 8, 2), rng.uniform(-8, 8, 2)
+        if not _clear_of_boundaries(p0, p1, [ob], t_s):
+            continue
+        assert segment_hits_box(p0, p1, ob, t_s) == oracle_blocked(p0, p1, ob, t_s)
+        checked += 1
+    assert checked > 2900
+
+
+# ---------------------------------------------------------------- through the bus
+
+
+def tower_world() -> tuple[wire.WorldMsg, RadioConfig]:
+    sc = load_scenario("tower")
+    obstacles = (
+        *sc.obstacles_at_start(),
+        # a non-blocking obstacle must never cut a link
+        Obstacle(9, np.array([5.0, -6.0]), np.array([4.0, 4.0]), blocks_radio=False),
+    )
+    world = wire.WorldMsg(
+        wire.SIM_ID,
+        0.0,
+        np.array(sc.world.bottom_left),
+        np.array(sc.world.top_right),
+        obstacles,
+    )
+    return world, sc.radio
+
+
+def test_bus_link_filter_drops_exactly_what_geometry_says() -> None:
+    world, radio = tower_world()
+    radio = dataclasses.replace(radio, loss_probability=0.0, latency_s=0.0)
+    blockers = [o for o in world.obstacles if o.blocks_radio]
+    assert blockers, "the tower scenario has a radio-blocking tower"
+    rng = np.random.default_rng(11)
+    t = ReplayTransport(samples=[])
+    link = LinkFilter(0, radio, seed=3)
+    bus = SwarmBus(t, "tower", 0, link=link, seq_start=0)
+    bus.start()
+    t.publish(wire.key_world("tower"), wire.encode(world, seq=1))
+    assert bus.latest_world() is not None
+
+    expected: dict[str, int] = {"range": 0, "blocked": 0}
+    consumed = 0
+    seq = 1
+    step = 0
+    while step < 400:
+        own = rng.uniform([-8, -15], [40, 15])
+        other = rng.uniform([-8, -15], [40, 15])
+        if not _clear_of_boundaries(own, other, blockers, 0.0):
+            continue
+        step += 1
+        bus.publish(wire.AgentState(0, 0.0, own, np.zeros(2), "flying", step=step))
+        sender = 1 + step % 5
+        seq += 1
+        payload = wire.encode(
+            wire.AgentState(sender, 0.0, other, np.zeros(2), "flying", step=step), seq=seq
+        )
+        t.publish(wire.key_state("tower", sender), payload)
+        verdict = oracle(own, other, blockers, radio.range_m, 0.0)
+        got = bus.latest_states().get(sender)
+        if verdict is None:
+            consumed += 1
+            assert got is not None and got.step == step, (own, other)
+        else:
+            expected[verdict] += 1
+            assert got is None or got.step != step, (own, other, verdict)
+    assert bus.drops("dropped_link") == {k: v for k, v in expected.items() if v}
+    assert expected["range"] > 20 and expected["blocked"] > 5 and consumed > 100
+    assert link.counters["consumed"] >= consumed
+
+
+def test_positions_come_from_admm_x_and_unknown_is_dropped() -> None:
+    world, radio = tower_world()
+    t = ReplayTransport(samples=[])
+    link = LinkFilter(0, dataclasses.replace(radio, loss_probability=0.0), seed=0)
+    bus = SwarmBus(t, "tower", 0, link=link)
+    bus.start()
+    t.publish(wire.key_world("tower"), wire.encode(world, seq=1))
+    dual = wire.AdmmDual(2, 0, 0.0, 1, 0, np.zeros((3, 2)), np.zeros((3, 2)))
+    t.publish(wire.key_admm_dual("tower", 2, 0), wire.encode(dual, seq=1))
+    assert bus.drops("dropped_link") == {"unknown_position": 1}
+    bus.publish(wire.AgentState(0, 0.0, np.array([10.0, 0.0]), np.zeros(2), "flying"))
+    plan = np.array([[18.0, 0.0], [19.0, 0.0], [20.0, 0.0]])  # first point behind the tower
+    t.publish(wire.key_admm_x("tower", 2), wire.encode(wire.AdmmX(2, 0.0, 1, 0, plan), seq=2))
+    t.publish(wire.key_admm_dual("tower", 2, 0), wire.encode(dual, seq=3))
+    assert bus.drops("dropped_link")["blocked"] == 2  # x and the dual that followed it
+    plan2 = plan + np.array([0.0, 5.0])  # beside the tower: visible
+    t.publish(wire.key_admm_x("tower", 2), wire.encode(wire.AdmmX(2, 0.0, 1, 1, plan2), seq=4))
+    got, missed = bus.wait_admm_x(1, 1, {2}, 0.0)
+    assert set(got) == {2} and not missed
+
+
+def test_service_senders_and_self_are_never_filtered() -> None:
+    link = LinkFilter(0, RadioConfig(range_m=1.0), seed=0)
+    assert link.allows(wire.GROUND_ID, 1) is None
+    assert link.allows(wire.SIM_ID, 1) is None
+    assert link.allows(0, 1) is None
+    assert link.allows(5, 1) == "unknown_position"
+
+
+def test_loss_is_deterministic_and_order_independent() -> None:
+    radio = RadioConfig(range_m=100.0, loss_probability=0.3)
+    idents = [(2, step, it) for step in range(200) for it in range(3)]
+
+    def run(order: list[tuple[int, int, int]]) -> dict[tuple[int, int, int], str | None]:
+        f = LinkFilter(0, radio, seed=42)
+        f.set_own_position(np.zeros(2))
+        f.observe(1, np.array([1.0, 0.0]))
+        return {i: f.allows(1, 0, ident=i) for i in order}
+
+    a = run(idents)
+    b = run(list(reversed(idents)))
+    assert a == b
+    lost = sum(1 for v in a.values() if v == "loss")
+    assert 0.25 < lost / len(a) < 0.35
+    assert loss_draw(42, 1, 0, (2, 3, 0)) == loss_draw(42, 1, 0, (2, 3, 0))
+    assert loss_draw(42, 1, 0, (2, 3, 0)) != loss_draw(43, 1, 0, (2, 3, 0))
+
+
+def test_latency_delays_delivery() -> None:
+    radio = RadioConfig(range_m=100.0, latency_s=0.15)
+    t = ReplayTransport(samples=[])
+    bus = SwarmBus(t, "s", 0, link=LinkFilter(0, radio, seed=0))
+    bus.start()
+    bus.publish(wire.AgentState(0, 0.0, np.zeros(2), np.zeros(2), "flying"))
+    arrived = threading.Event()
+    bus.on(wire.AgentState, lambda m: arrived.set() if m.sender == 1 else None)
+    t0 = time.monotonic()
+    t.publish(
+        wire.key_state("s", 1),
+        wire.encode(wire.AgentState(1, 0.0, np.ones(2), np.zeros(2), "x"), seq=1),
+    )
+    assert 1 not in bus.latest_states()
+    assert arrived.wait(2.0)
+    assert time.monotonic() - t0 >= 0.15
+    bus.close()
+
+
+def test_bad_radio_config_is_refused() -> None:
+    with pytest.raises(ValueError, match="range_m"):
+        LinkFilter(0, RadioConfig(range_m=0.0), seed=0)
+    with pytest.raises(ValueError, match="loss_probability"):
+        LinkFilter(0, RadioConfig(loss_probability=1.5), seed=0)
+
+
+def test_waits_do_not_run_into_the_deadline_for_link_dropped_messages() -> None:
+    world, radio = tower_world()
+    t = ReplayTransport(samples=[])
+    bus = SwarmBus(
+        t, "tower", 0, link=LinkFilter(0, dataclasses.replace(radio, loss_probability=0.0), seed=0)
+    )
+    bus.start()
+    t.publish(wire.key_world("tower"), wire.encode(world, seq=1))
+    bus.publish(wire.AgentState(0, 0.0, np.array([10.0, 0.0]), np.zeros(2), "flying", step=4))
+    behind = np.array([18.0, 0.0])  # the tower (14, 0) is between
+    visible = np.array([10.0, 5.0])
+    t.publish(
+        wire.key_state("tower", 2),
+        wire.encode(wire.AgentState(2, 0.0, behind, np.zeros(2), "f", step=4), seq=1),
+    )
+    t.publish(
+        wire.key_state("tower", 3),
+        wire.encode(wire.AgentState(3, 0.0, visible, np.zeros(2), "f", step=4), seq=1),
+    )
+    t.publish(
+        wire.key_admm_x("tower", 2), wire.encode(wire.AdmmX(2, 0.0, 4, 1, behind[None, :]), seq=2)
+    )
+    t0 = time.monotonic()
+    got, missed = bus.wait_states(4, {2, 3}, 5.0)
+    assert set(got) == {3} and missed == {2}
+    got, missed = bus.wait_admm_x(4, 1, {2}, 5.0)
+    assert got == {} and missed == {2}
+    got, missed = bus.wait_group_reports(4, {2}, 0.05)  # nothing known: the deadline applies
+    assert missed == {2}
+    assert time.monotonic() - t0 < 1.0
+    # (4, 0) precedes the dropped (4, 1): lost at once; (5, 0) is unknown: the deadline applies
+    t1 = time.monotonic()
+    assert bus.wait_admm_x(4, 0, {2}, 5.0)[1] == {2}
+    assert time.monotonic() - t1 < 1.0
+    t1 = time.monotonic()
+    assert bus.wait_admm_x(5, 0, {2}, 0.1)[1] == {2}
+    assert time.monotonic() - t1 >= 0.1

@@ -1,0 +1,106 @@
+"""Scenario loading: built-ins, one-line errors naming the field, -n and --set overrides."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from onboard.errors import ConfigError
+from onboard.scenario import builtin_scenarios, load_scenario
+
+pytestmark = pytest.mark.unit
+
+MINIMAL = """
+name = "mini"
+[vehicles]
+count = 3
+"""
+
+
+@pytest.mark.parametrize("name", ["empty", "corridor", "tower", "paper"])
+def test_every_builtin_loads(name):
+    assert name in builtin_scenarios()
+    s = load_scenario(name)
+    assert s.name == name
+    n = s.vehicles.count
+    assert s.start_positions().shape == (n, 2)
+    assert s.goal_positions().shape == (n, 2)
+    assert np.all(np.isfinite(s.start_positions()))
+
+
+def test_paper_scenario_numbers():
+    s = load_scenario("paper")
+    assert s.vehicles.count == 12 and s.vehicles.radius_m == 0.3
+    assert s.goal.center == (60.0, 0.0)
+    tower = [o for o in s.obstacles if o.blocks_radio]
+    assert len(tower) == 1 and tower[0].center == (46.0, 0.0)
+    assert any(o.velocity != (0.0, 0.0) for o in s.obstacles)
+    assert s.radio.range_m == 20.0
+
+
+def _write(tmp_path, text: str):
+    p = tmp_path / "s.toml"
+    p.write_text(text)
+    return p
+
+
+def _one_line_error(path_or_name, **kw) -> str:
+    with pytest.raises(ConfigError) as err:
+        load_scenario(path_or_name, **kw)
+    msg = str(err.value)
+    assert "\n" not in msg
+    return msg
+
+
+def test_unknown_key_is_named(tmp_path):
+    p = _write(tmp_path, MINIMAL + "speed_of_light = 3\n")
+    msg = _one_line_error(p)
+    assert "vehicles.speed_of_light" in msg and str(p) in msg
+    p = _write(tmp_path, "bogus = 1\n" + MINIMAL)
+    assert "'bogus'" in _one_line_error(p)
+
+
+def test_wrong_type_is_named(tmp_path):
+    p = _write(tmp_path, MINIMAL.replace("count = 3", 'count = "three"'))
+    msg = _one_line_error(p)
+    assert "vehicles.count" in msg and "'three'" in msg and "integer" in msg
+    p = _write(tmp_path, MINIMAL + '[sim]\nautopilot = 4\n')
+    assert "sim.autopilot" in _one_line_error(p)
+    p = _write(tmp_path, MINIMAL + "[[obstacles]]\ncenter = [1, 2, 3]\nsize = [1, 1]\n")
+    assert "obstacles[0].center" in _one_line_error(p)
+
+
+def test_bad_range_is_named(tmp_path):
+    p = _write(tmp_path, MINIMAL + "[sim]\nphysics_rate_hz = 10.0\n")
+    msg = _one_line_error(p)
+    assert "sim.physics_rate_hz" in msg and "10.0" in msg
+    p = _write(tmp_path, MINIMAL + '[sim]\nautopilot = "inav"\n')
+    assert "sim.autopilot" in _one_line_error(p)
+    p = _write(tmp_path, MINIMAL + "[sim]\nstart_timeout_s = -1.0\n")
+    assert "sim.start_timeout_s" in _one_line_error(p)
+    p = _write(tmp_path, MINIMAL + "[sim]\ntick_s = 0.03\n")
+    assert "sim.tick_s" in _one_line_error(p)  # must divide planner.ts_s
+
+
+def test_not_toml_and_missing_file(tmp_path):
+    p = _write(tmp_path, "this is = = not toml")
+    assert "not valid TOML" in _one_line_error(p)
+    assert "cannot read" in _one_line_error(tmp_path / "missing.toml")
+
+
+def test_unknown_builtin_lists_the_builtins():
+    msg = _one_line_error("nope")
+    for name in ("empty", "corridor", "tower", "paper"):
+        assert name in msg
+
+
+def test_count_and_set_overrides():
+    s = load_scenario("empty", count=7, overrides=["sim.autopilot=ardupilot", "planner.rho=2.5",
+                                                   'sim.seed=11', "sim.disturbance_std_mps2=0.2"])
+    assert s.vehicles.count == 7 and s.start_positions().shape == (7, 2)
+    assert s.sim.autopilot == "ardupilot" and s.planner.rho == 2.5 and s.sim.seed == 11
+    assert s.sim.disturbance_std_mps2 == 0.2
+    assert "vehicles.count" in _one_line_error("empty", count=0)
+    assert "sim.nonsense" in _one_line_error("empty", overrides=["sim.nonsense=1"])
+    assert "expected section.key=value" in _one_line_error("empty", overrides=["sim.seed"])
+    assert "sim.seed" in _one_line_error("empty", overrides=["sim.seed=-3"])

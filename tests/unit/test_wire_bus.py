@@ -1,0 +1,145 @@
+"""SwarmBus semantics on an in-process transport: waits, buffers, assignments, callbacks."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from onboard import wire
+from onboard.recording import ReplayTransport
+from onboard.transport import bus as bus_mod
+from onboard.transport.bus import SwarmBus
+
+pytestmark = pytest.mark.unit
+
+
+def x(i: int, step: int, it: int) -> wire.AdmmX:
+    return wire.AdmmX(i, 0.0, step, it, np.full((3, 2), float(i)))
+
+
+def setup(self_id: int = 0) -> tuple[ReplayTransport, SwarmBus, dict[int, SwarmBus]]:
+    t = ReplayTransport(samples=[])
+    me = SwarmBus(t, "s", self_id)
+    me.start()
+    peers = {j: SwarmBus(t, "s", j, subscribe_admm=False) for j in (1, 2, 3)}
+    return t, me, peers
+
+
+def test_wait_admm_x_returns_what_came_and_who_missed_by_the_deadline() -> None:
+    _, me, peers = setup()
+    peers[1].publish(x(1, 5, 0))
+    peers[2].publish(x(2, 5, 1))  # other iteration
+    t0 = time.monotonic()
+    got, missed = me.wait_admm_x(5, 0, {1, 2, 3}, 0.2)
+    waited = time.monotonic() - t0
+    assert set(got) == {1} and missed == {2, 3}
+    assert 0.2 <= waited < 0.5
+    assert np.array_equal(got[1].positions_m, np.full((3, 2), 1.0))
+
+
+def test_wait_wakes_as_soon_as_the_last_peer_arrives() -> None:
+    _, me, peers = setup()
+    peers[1].publish(x(1, 7, 0))
+    timer = threading.Timer(0.05, lambda: peers[2].publish(x(2, 7, 0)))
+    timer.start()
+    t0 = time.monotonic()
+    got, missed = me.wait_admm_x(7, 0, {1, 2}, 5.0)
+    assert set(got) == {1, 2} and not missed
+    assert time.monotonic() - t0 < 1.0
+    timer.join()
+
+
+def test_duals_only_for_self_and_buffers_stay_bounded() -> None:
+    _t, me, peers = setup()
+    for step in range(50):
+        for j, b in peers.items():
+            b.publish(wire.AdmmDual(j, 0, 0.0, step, 0, np.ones((2, 2)), np.zeros((2, 2))))
+            b.publish(wire.AdmmDual(j, 9, 0.0, step, 0, np.ones((2, 2)), np.zeros((2, 2))))
+            b.publish(x(j, step, 0))
+    assert len(me._dual) <= bus_mod.KEEP_STEPS + 1
+    assert len(me._x) <= bus_mod.KEEP_STEPS + 1
+    got, missed = me.wait_admm_dual(49, 0, {1, 2, 3}, 0.0)
+    assert set(got) == {1, 2, 3} and not missed
+    assert all(m.receiver == 0 for m in got.values())
+    assert me.wait_admm_dual(10, 0, {1}, 0.0) == ({}, {1})  # pruned long ago
+    # a hostile peer claiming far-future steps cannot grow the buffers without bound
+    for k in range(200):
+        peers[1].publish(x(1, 10_000 + 7 * k, k % 3))
+    assert len(me._x) <= bus_mod.MAX_BUFFERED_ROUNDS
+
+
+def test_wait_states_and_group_reports_by_step() -> None:
+    _, me, peers = setup()
+    peers[1].publish(wire.AgentState(1, 0.0, np.zeros(2), np.zeros(2), "flying", step=3))
+    peers[2].publish(wire.AgentState(2, 0.0, np.zeros(2), np.zeros(2), "flying", step=2))
+    got, missed = me.wait_states(3, {1, 2}, 0.05)
+    assert set(got) == {1} and missed == {2}
+    peers[2].publish(wire.GroupReport(2, 0.0, 4, (), (0,), (0, 2), 0, 0))
+    got, missed = me.wait_group_reports(4, {2, 3}, 0.05)
+    assert set(got) == {2} and missed == {3}
+
+
+def test_assignments_newest_epoch_only_and_wait() -> None:
+    t = ReplayTransport(samples=[])
+    me = SwarmBus(t, "s", 2)
+    me.start()
+    gs = SwarmBus(t, "s", wire.GROUND_ID, subscribe_admm=False)
+
+    def assign(receiver: int, epoch: int) -> wire.Assignment:
+        return wire.Assignment(
+            wire.GROUND_ID, 0.0, receiver, epoch, 0, (2,), np.array([epoch, 0.0]), np.zeros(2), {}
+        )
+
+    assert me.wait_assignment(1, 0.01) is None
+    gs.publish(assign(2, 2))
+    gs.publish(assign(2, 1))  # older epoch: ignored
+    gs.publish(assign(3, 9))  # for someone else: not even subscribed
+    a = me.latest_assignment()
+    assert a is not None and a.epoch == 2
+    assert me.wait_assignment(3, 0.01) is None
+    threading.Timer(0.05, lambda: gs.publish(assign(2, 3))).start()
+    a = me.wait_assignment(3, 5.0)
+    assert a is not None and a.epoch == 3 and a.destination_m[0] == 3.0
+
+
+def test_callbacks_that_raise_are_contained_and_liveliness_is_tracked() -> None:
+    _t, me, peers = setup()
+    seen: list[int] = []
+
+    def bad(msg: object) -> None:
+        raise RuntimeError("consumer bug")
+
+    me.on(wire.AgentState, bad)
+    me.on(wire.AgentState, lambda m: seen.append(m.sender))
+    changes: list[tuple[object, bool]] = []
+    me.on_liveliness(lambda i, alive: changes.append((i, alive)))
+    peers[1].start()
+    peers[1].publish(wire.AgentState(1, 0.0, np.zeros(2), np.zeros(2), "flying"))
+    assert seen == [1]
+    assert me.alive() == {0, 1}
+    peers[1].close()
+    assert me.alive() == {0}
+    assert changes == [(1, True), (1, False)]
+    with pytest.raises(TypeError):
+        me.on(int, bad)
+
+
+def test_publish_refuses_invalid_messages_and_close_wakes_waiters() -> None:
+    _, me, _ = setup()
+    with pytest.raises(wire.EncodeError):
+        me.publish(wire.AgentState(0, 0.0, np.array([np.nan, 0.0]), np.zeros(2), "x"))
+    assert me.counters["sent"] == 0
+    threading.Timer(0.05, me.close).start()
+    t0 = time.monotonic()
+    assert me.wait_admm_x(1, 0, {1}, 10.0) == ({}, {1})
+    assert time.monotonic() - t0 < 2.0
+
+
+def test_counters_flat() -> None:
+    t, me, _ = setup()
+    t.publish(wire.key_state("s", 1), b"junk")
+    flat = me.counters_flat()
+    assert flat["received"] == 1 and flat["malformed.msgpack"] == 1

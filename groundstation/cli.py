@@ -63,6 +63,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     rp = sub.add_parser("replay", help="republish a recording, or --verify the controller on it")
     _common(rp)
+    rp.set_defaults(scenario=None)  # default: from summary.json beside FILE or its swarm id
     rp.add_argument("file", help="MCAP recording (traffic.mcap of a run)")
     rp.add_argument("--speed", type=float, default=1.0, help="replay speed factor")
     rp.add_argument("--verify", action="store_true",
@@ -199,9 +200,16 @@ def cmd_record(args: argparse.Namespace) -> int:
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
-    scenario = _scenario(args)
     if not Path(args.file).exists():
         raise ConfigError(f"{args.file}: no such recording")
+    if args.scenario is None:
+        from groundstation.replay import infer_scenario
+
+        if args.count is not None or args.overrides:
+            raise ConfigError("-n/--set need --scenario (else the recording's own is used)")
+        scenario = infer_scenario(args.file)
+    else:
+        scenario = _scenario(args)
     if args.verify:
         from groundstation.replay import verify_recording
         from onboard.auth import SwarmKey

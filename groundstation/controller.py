@@ -1,18 +1,26 @@
 """The ground station's higher-level controller: new formations after splits and merges.
 
 The vehicles decide for themselves (with hysteresis) when their group splits or merges and report
-their view of their group every control step. The controller:
+their view of their group every control step (``Telemetry.members``, the view confirmed at that
+step; or ``GroupReport.members``, one step later). The controller:
 
-1. collects, per control step, every vehicle's view (``members``, the epoch it flies) and its
+1. collects, per control step, every vehicle's view (members, the epoch it flies) and its
    position at that step;
-2. takes the most recent step for which every live vehicle has reported; if any view differs
-   from the partition of the current epoch, derives the new partition (the views themselves when
-   they agree, else the components of mutual membership), bumps the epoch, runs the allocator
-   and publishes one :class:`onboard.wire.Assignment` per vehicle to ``gs/assign/<i>``;
-3. re-sends each assignment about every ``resend_s`` until that vehicle reports (telemetry or
+2. takes the most recent step for which every live vehicle has reported (if vehicles drifted
+   apart and no step has been complete for a few steps, everyone's latest view instead);
+3. if a vehicle that flies the current epoch reports a view different from its group in the
+   current partition (it confirmed a split or a merge), derives the new partition as the
+   components of mutual membership (i lists j and j lists i; equal to the views when they
+   agree), bumps the epoch, runs the allocator and publishes one :class:`onboard.wire.Assignment`
+   per vehicle to ``gs/assign/<i>``. It answers even when the groups come out unchanged (a
+   one-sided view): the vehicle that confirmed a change is waiting for an answer;
+4. re-sends each assignment about every ``resend_s`` until that vehicle reports (telemetry or
    group report) an epoch at least as new.
 
-Everything that decides an assignment is a deterministic function of the reports of one step and
+Live vehicles are those of the scenario (and any other that reports) except the ones whose
+liveliness token went away and those silent for ``stale_s`` seconds of the controller clock.
+
+Everything that decides an assignment is a deterministic function of the views of one step and
 the scenario, so a recording replayed through :class:`ControllerCore` reproduces it.
 
 A restarted controller rebuilds its picture: the current epoch is the highest epoch the vehicles
@@ -135,7 +143,8 @@ class ControllerCore:
         scenario: Scenario,
         *,
         resend_s: float = 0.5,
-        stale_steps: int = 10,
+        stale_s: float = 10.0,
+        sync_steps: int = 5,
         keep_steps: int = 64,
         views_from: str = "auto",
     ) -> None:
@@ -145,7 +154,9 @@ class ControllerCore:
         self.scenario = scenario
         self.n = scenario.vehicles.count
         self.resend_s = resend_s
-        self.stale_steps = stale_steps
+        self.stale_s = stale_s
+        self.sync_steps = sync_steps
+        self.now_s = 0.0  # controller clock [s], advanced by set_time()
         self.keep_steps = keep_steps
         self.epoch = 0
         self.partition: Partition = (tuple(range(self.n)),)
@@ -157,13 +168,15 @@ class ControllerCore:
         self.last_step_of: dict[int, int] = {}  # vehicle -> newest step it reported a view for
         self.last_done_step = -(10**9)
         self.pending: dict[int, _Pending] = {}
+        self.last_sent: dict[int, wire.Assignment] = {}  # newest assignment of each vehicle
         self.alive: set[int] | None = None  # None: liveliness unknown (treat reporters as live)
         self.world: wire.WorldMsg | None = None
         self.events: list[GroupEvent] = []
         self.history: list[tuple[int, Partition]] = [(0, self.partition)]
         self.stats = ControllerStats()
         self._lost: set[int] = set()
-        self._first_step: int | None = None
+        self._first_view_s: float | None = None
+        self.last_view_s: dict[int, float] = {}  # vehicle -> controller time of its newest view
 
     # ------------------------------------------------------------ inputs
 
@@ -220,6 +233,16 @@ class ControllerCore:
     # ------------------------------------------------------------ bookkeeping
 
     def _ack(self, sender: int, epoch: int) -> None:
+        if epoch < self.acked.get(sender, -1) and sender in self.last_sent:
+            # it flies an older epoch than it once acknowledged: a restarted vehicle process.
+            # Give it its current assignment again (due at once).
+            a = self.last_sent[sender]
+            log.warning("vehicle %d reports epoch %d after acknowledging %d: re-sending epoch %d",
+                        sender, epoch, self.acked[sender], a.epoch)
+            self.acked[sender] = epoch
+            self.pending[sender] = _Pending(a, -float("inf"), 0)
+            self.stats.extra["restarted_vehicles"] = self.stats.extra.get("restarted_vehicles", 0) + 1
+            return
         if epoch > self.acked.get(sender, -1):
             self.acked[sender] = epoch
         p = self.pending.get(sender)
@@ -230,8 +253,9 @@ class ControllerCore:
         if v.step <= self.last_done_step:
             return  # a step already decided (or older)
         self.views.setdefault(v.step, {})[v.sender] = v
-        if self._first_step is None:
-            self._first_step = v.step
+        if self._first_view_s is None:
+            self._first_view_s = self.now_s
+        self.last_view_s[v.sender] = self.now_s
         if v.step > self.last_step_of.get(v.sender, -(10**9)):
             self.last_step_of[v.sender] = v.step
         if len(self.views) > self.keep_steps:
@@ -251,45 +275,64 @@ class ControllerCore:
             del self.events[:100]
         log.info("%s at t=%.2f s: %s", kind, t_s, text)
 
+    def set_time(self, now_s: float) -> None:
+        """Advance the controller clock [s] (monotonic in flight, recorded time in a replay)."""
+        self.now_s = max(self.now_s, float(now_s))
+
     def live_reporters(self) -> set[int]:
         """Vehicles that must have reported for a step to count as complete.
 
         Every vehicle of the scenario (and any other that reports) unless it is known lost
-        (its liveliness token was seen and went away), has not reported for ``stale_steps``
-        steps, or has never reported although ``stale_steps`` steps have passed since the first
-        report seen. Liveliness only ever removes vehicles: at start-up the tokens may arrive
-        after the first reports, and deciding on a step before every vehicle had its say would
-        split the swarm for nothing.
+        (its liveliness token was seen and went away), has sent no view for ``stale_s`` seconds,
+        or has never sent one although ``stale_s`` seconds have passed since the first view
+        seen. Liveliness only ever removes vehicles: at start-up the tokens may arrive after the
+        first reports, and deciding on a step before every vehicle had its say would split the
+        swarm for nothing. Staleness is judged on the clock, not on step numbers, because
+        vehicles that fall behind skip steps.
         """
-        if not self.last_step_of:
+        if self._first_view_s is None:
             return set()
-        newest = max(self.last_step_of.values())
         live: set[int] = set()
-        for i in set(range(self.n)) | set(self.last_step_of):
+        for i in set(range(self.n)) | set(self.last_view_s):
             if i in self._lost:
                 continue
-            k = self.last_step_of.get(i)
-            if k is not None:
-                if newest - k <= self.stale_steps:
-                    live.add(i)
-            elif newest - self._first_step <= self.stale_steps:
+            seen = self.last_view_s.get(i, self._first_view_s)
+            if self.now_s - seen <= self.stale_s:
                 live.add(i)
         return live
 
     # ------------------------------------------------------------ decisions
 
     def process(self) -> list[wire.Assignment]:
-        """Decide on the most recent complete step not yet decided; return new assignments."""
+        """Decide on the most recent complete step not yet decided; return new assignments.
+
+        A step is complete when every live vehicle has reported it. If vehicles have drifted
+        apart so that no step has been complete for ``sync_steps`` steps although every live
+        vehicle reported since the last decision, each vehicle's latest view is used instead.
+        """
         live = self.live_reporters()
         if not live:
             return []
         complete = [k for k, vs in self.views.items()
                     if k > self.last_done_step and live <= set(vs)]
-        if not complete:
-            return []
-        k = max(complete)
+        if complete:
+            k = max(complete)
+            views = {i: self.views[k][i] for i in sorted(live)}
+        else:
+            newest = max(self.views, default=self.last_done_step)
+            latest: dict[int, View] = {}
+            for step in sorted(self.views):
+                for i, v in self.views[step].items():
+                    if i in live:
+                        latest[i] = v
+            if newest - max(self.last_done_step, min(self.views, default=newest)) < self.sync_steps \
+                    or set(latest) != live:
+                return []
+            k = newest
+            views = {i: latest[i] for i in sorted(live)}
+            self.stats.extra["unsynchronised_decisions"] = (
+                self.stats.extra.get("unsynchronised_decisions", 0) + 1)
         self.last_done_step = k
-        views = {i: self.views[k][i] for i in sorted(live)}
         for old in [s for s in self.views if s <= k]:
             del self.views[old]
         for key in [key for key in self.step_pos if key[1] < k - self.keep_steps]:
@@ -298,7 +341,6 @@ class ControllerCore:
         return self._decide(k, views)
 
     def _decide(self, k: int, views: Mapping[int, View]) -> list[wire.Assignment]:
-        t_s = max(v.t_s for v in views.values())
         member_views = {i: v.members for i, v in views.items()}
         if not self.rebuilt:
             self.rebuilt = True
@@ -312,23 +354,19 @@ class ControllerCore:
                     log.info("rebuilt: epoch %d, groups %s", top, list(self.partition))
                     return []
                 log.info("rebuilt: epoch %d with views in transition; issuing the next epoch", top)
-                return self._issue(k, t_s, mutual_components(member_views))
+                return self._issue(k, views, mutual_components(member_views))
         group_of = {i: g for g in self.partition for i in g}
-        if all(set(v) | {i} == set(group_of.get(i, ())) for i, v in member_views.items()):
+        # a change confirmed by a vehicle that flies the current epoch (older views predate it)
+        confirmed = [i for i, v in views.items()
+                     if v.epoch >= self.epoch and set(v.members) | {i} != set(group_of.get(i, ()))]
+        if not confirmed:
             return []
-        new = mutual_components(member_views)
-        current_live = normalise_partition(
-            [[i for i in g if i in member_views] for g in self.partition]
-        )
-        if new == current_live and set(member_views) == {i for g in self.partition for i in g}:
-            log.debug("step %d: views disagree with epoch %d but the groups are the same", k,
-                      self.epoch)
-            return []
-        return self._issue(k, t_s, new)
+        return self._issue(k, views, mutual_components(member_views))
 
-    def _positions_at(self, k: int, ids: Iterable[int]) -> dict[int, np.ndarray] | None:
+    def _positions_at(self, steps: Mapping[int, int]) -> dict[int, np.ndarray] | None:
+        """Each vehicle's position at the step of its view (else its latest)."""
         out: dict[int, np.ndarray] = {}
-        for i in ids:
+        for i, k in steps.items():
             p = self.step_pos.get((i, k))
             if p is None:
                 p = self.latest_pos.get(i)
@@ -342,9 +380,10 @@ class ControllerCore:
         obstacles = self.world.obstacles if self.world is not None else self.scenario.obstacles_at_start()
         return tuple(o.at(t_s) for o in obstacles)
 
-    def _issue(self, k: int, t_s: float, partition: Partition) -> list[wire.Assignment]:
+    def _issue(self, k: int, views: Mapping[int, View], partition: Partition) -> list[wire.Assignment]:
+        t_s = max(v.t_s for v in views.values())
         ids = [i for g in partition for i in g]
-        pos = self._positions_at(k, ids)
+        pos = self._positions_at({i: views[i].step if i in views else k for i in ids})
         if pos is None:
             log.warning("step %d: no positions for every vehicle of %s; not allocating", k,
                         list(partition))
@@ -364,7 +403,12 @@ class ControllerCore:
         self.partition = partition
         self.history.append((self.epoch, partition))
         self.stats.epochs_issued += 1
-        kind = "split" if len(partition) > len(old) else "merge" if len(partition) < len(old) else "regroup"
+        if len(partition) > len(old):
+            kind = "split"
+        elif len(partition) < len(old):
+            kind = "merge"
+        else:
+            kind = "regroup" if partition != old else "confirm"
         self._event(t_s, kind, f"epoch {self.epoch}: groups {[list(g) for g in partition]}")
         out = []
         for i in sorted(plans):
@@ -385,6 +429,7 @@ class ControllerCore:
     def sent(self, assignments: Iterable[wire.Assignment], now_s: float) -> None:
         """Record that ``assignments`` went out at ``now_s`` (controller clock)."""
         for a in assignments:
+            self.last_sent[a.receiver] = a
             if self.acked.get(a.receiver, -1) >= a.epoch:
                 continue
             self.pending[a.receiver] = _Pending(a, now_s)
@@ -395,7 +440,7 @@ class ControllerCore:
         out = []
         for i in sorted(self.pending):
             p = self.pending[i]
-            if self.alive is not None and i not in self.alive and i in self.last_step_of:
+            if i in self._lost:
                 continue  # lost: keep it pending in case it comes back
             if now_s - p.last_sent_s >= self.resend_s:
                 p.last_sent_s = now_s
@@ -462,6 +507,7 @@ class Controller:
 
     def _on_state(self, msg: wire.AgentState) -> None:
         with self._lock:
+            self.core.set_time(self.clock())
             self.core.on_state(msg)
 
     def _on_world(self, msg: wire.WorldMsg) -> None:
@@ -471,6 +517,7 @@ class Controller:
     def _on_report(self, msg: wire.GroupReport) -> None:
         out: list[wire.Assignment] = []
         with self._lock:
+            self.core.set_time(self.clock())
             self.core.on_group_report(msg)
             if self.inline:
                 out = self._decide()
@@ -480,6 +527,7 @@ class Controller:
     def _on_telemetry(self, msg: wire.Telemetry) -> None:
         out: list[wire.Assignment] = []
         with self._lock:
+            self.core.set_time(self.clock())
             self.core.on_telemetry(msg)
             if self.inline:
                 out = self._decide()
@@ -523,6 +571,7 @@ class Controller:
         Publishing happens outside the lock, so that a slow put never holds up the bus
         callbacks."""
         with self._lock:
+            self.core.set_time(self.clock())
             out = self._decide()
             out += self.core.due_resends(self.clock())
         self._publish(out)

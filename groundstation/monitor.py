@@ -323,7 +323,7 @@ def snapshot_lines(model: MonitorModel) -> list[str]:
 
 def ascii_map(model: MonitorModel, width: int = 34, height: int = 9) -> list[str]:
     """A character map of the world: x to the right, y up; obstacles ``#`` (radio-blocking
-    ``X``), vehicles by the last digit of their id."""
+    ``X``), the goal ``G``, travelled tracks ``.``, vehicles by the last digit of their id."""
     sc = model.scenario
     bl = np.asarray(sc.world.bottom_left, float)
     tr = np.asarray(sc.world.top_right, float)
@@ -348,6 +348,13 @@ def ascii_map(model: MonitorModel, width: int = 34, height: int = 9) -> list[str
                 rc = cell(np.array([x, y]))
                 if rc is not None:
                     grid[rc[0]][rc[1]] = "X" if o.blocks_radio else "#"
+    with model._lock:
+        trails = [list(tr) for tr in model.track.values()]
+    for trail in trails:
+        for p in trail[:-1]:
+            rc = cell(p)
+            if rc is not None and grid[rc[0]][rc[1]] == " ":
+                grid[rc[0]][rc[1]] = "."
     g = cell(np.asarray(sc.goal.center, float))
     if g is not None:
         grid[g[0]][g[1]] = "G"
@@ -363,6 +370,7 @@ def ascii_map(model: MonitorModel, width: int = 34, height: int = 9) -> list[str
 # ---------------------------------------------------------------- rich dashboard
 
 
+_BOTTOM_LINES = 9  # the map's height: groups and events share it, so 12 vehicles fit in 24 lines
 _GROUP_STYLES = ("cyan", "magenta", "green", "yellow", "blue", "red", "bright_white")
 
 
@@ -404,12 +412,17 @@ def render(model: MonitorModel):
         )
     side = Text()
     side.append("groups\n", style="bold")
-    for gid, members, classes in model.groups():
+    groups = model.groups()
+    shown = groups[:5]
+    for gid, members, classes in shown:
         cls = "; ".join(hclass_text(c, obstacles) for c in classes)
         side.append(f" {gid}: {','.join(map(str, members))}"[:22], style=style_of.get(gid, ""))
         side.append(f"  [{cls}]"[:20] + "\n")
+    if len(groups) > len(shown):
+        side.append(f" ... {len(groups) - len(shown)} more\n")
     side.append("events\n", style="bold")
-    for t_s, text in model.recent_events(4):
+    room = max(1, _BOTTOM_LINES - 2 - min(len(groups), len(shown) + 1))
+    for t_s, text in model.recent_events(room):
         side.append(f" {t_s:6.1f} {text}"[:42] + "\n")
     bottom = Table.grid(padding=(0, 2))
     bottom.add_column(width=42, no_wrap=True)

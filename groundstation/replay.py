@@ -157,6 +157,36 @@ def replay_controller(
     return published
 
 
+def infer_scenario(path: str | os.PathLike[str]) -> Scenario:
+    """The scenario of a recording: the parameters in a ``summary.json`` beside it (a launcher
+    run folder), else the built-in scenario named like the swarm id of its keys."""
+    import json
+    from pathlib import Path
+
+    from onboard.errors import ConfigError
+    from onboard.scenario import builtin_scenarios, load_scenario
+
+    p = Path(path)
+    summary = p.parent / "summary.json"
+    if summary.exists():
+        from groundstation.report import scenario_from_summary
+
+        try:
+            sc = scenario_from_summary(json.loads(summary.read_text(encoding="utf-8")))
+        except (OSError, ValueError) as e:
+            raise ConfigError(f"{summary}: not readable JSON: {e}") from e
+        if sc is not None:
+            return sc
+    for s in read_recording(p):
+        parts = s.key.split("/")
+        if len(parts) > 1 and parts[0] == "swarm":
+            if parts[1] in builtin_scenarios():
+                return load_scenario(parts[1])
+            break
+    raise ConfigError(f"{p}: cannot tell its scenario (no summary.json beside it and its swarm id "
+                      "is not a built-in scenario): pass --scenario")
+
+
 def verify_recording(
     path: str | os.PathLike[str],
     scenario: Scenario,

@@ -453,7 +453,7 @@ class OnboardAgent:
             for j, m in xs.items():
                 self.last_plans[j] = np.asarray(m.positions_m, dtype=float)
             if it == 0:
-                self._set_neighbours(proposal, xs, members)
+                self._set_neighbours(proposal, xs)
             t0 = time.perf_counter()
             self.planner.receive_x({j: m for j, m in xs.items() if j in self.neighbours})
             duals = self.planner.coordinate()
@@ -504,7 +504,7 @@ class OnboardAgent:
         view = self.groups.update(
             self.hclass, {j: (r.hclass, set(r.visible)) for j, r in reports.items()}, self.heard
         )
-        if view.changed:
+        if view.changed and tuple(view.members) != self.group_members:
             log.info(
                 "agent %d step %d: group %s -> %s", self.id, k, self.group_members, view.members
             )
@@ -575,15 +575,11 @@ class OnboardAgent:
         cands.sort(key=lambda j: (float(np.hypot(*(self.last_positions[j] - p))), j))
         return tuple(sorted(cands[: self.cfg.max_neighbours]))
 
-    def _set_neighbours(self, proposal: tuple[int, ...], xs: Mapping[int, wire.AdmmX],
-                        members: set[int]) -> None:
+    def _set_neighbours(self, proposal: tuple[int, ...], xs: Mapping[int, wire.AdmmX]) -> None:
+        # the pair (i, j) is decided from both proposals alone, so both sides agree even while
+        # their group views differ for a period or two (hysteresis)
         mine = set(proposal)
-        nbrs = set()
-        for j, m in xs.items():
-            if j not in members:
-                continue
-            if j in mine or self.id in set(m.proposed_neighbours):
-                nbrs.add(j)
+        nbrs = {j for j, m in xs.items() if j in mine or self.id in set(m.proposed_neighbours)}
         new = tuple(sorted(nbrs))
         if new != self.neighbours:
             self.neighbours = new

@@ -9,6 +9,12 @@ Codec. A payload is a msgpack array ``[signed, tag]``: ``signed`` is the msgpack
 ``[shape, little-endian float64 bytes]``. ``decode`` checks everything (type, shape, finiteness,
 ranges, sizes) and raises only :class:`~onboard.errors.DecodeError` whose ``reason`` names what
 was wrong, for drop counters.
+
+A body is a msgpack array of the message's fields in a fixed order (sender and t_s travel in
+the envelope). A field added later, with a default, is appended at the end and the decoder also
+accepts the shorter body of an older sender (AdmmX neighbour proposal and group, Telemetry
+members). ``encode`` refuses (EncodeError) anything ``decode`` would refuse: nothing non-finite
+or mis-shaped is ever sent.
 """
 
 from __future__ import annotations

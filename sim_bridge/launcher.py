@@ -469,8 +469,8 @@ class Launcher:
             "arrived": arrived,
             "killed": sorted(self.killed),
             "collisions": collisions,
-            "min_separation_m": float(ref.min_separation_m),
-            "min_obstacle_clearance_m": float(ref.min_obstacle_clearance_m),
+            "min_separation_m": _finite_or_none(ref.min_separation_m),
+            "min_obstacle_clearance_m": _finite_or_none(ref.min_obstacle_clearance_m),
             "time_to_destination_s": self.arrival_time,
             "fitness_deg": float(sum(m.fitness_deg for m in tel)),
             "control_effort": float(sum(ref.control_effort[i] for i in range(self.n))),
@@ -489,6 +489,11 @@ class Launcher:
             "per_agent": per_agent,
             "parameters": scenario_to_dict(self.scenario),
         }
+
+
+def _finite_or_none(x: float) -> float | None:
+    x = float(x)
+    return x if math.isfinite(x) else None
 
 
 def _json_default(o):

@@ -28,7 +28,7 @@ import numpy as np
 
 from onboard.planner import geometry
 from onboard.planner.coordination import Coordinator
-from onboard.planner.dynamics import brake_inputs, rollout
+from onboard.planner.dynamics import brake_inputs
 from onboard.planner.prediction import IpoptPredictor, PredictionProblem, QpPredictor
 from onboard.planner.types import PredictionResult, SolveStatus
 from onboard.scenario import PlannerConfig, VehiclesConfig
@@ -38,22 +38,23 @@ from onboard.world import Obstacle
 log = logging.getLogger(__name__)
 
 #: obstacle and separation row slots of the prediction problem (nearest ones are used)
-DEFAULT_OBSTACLE_SLOTS = 4
-DEFAULT_SEPARATION_SLOTS = 6
+DEFAULT_OBSTACLE_SLOTS = 3
+DEFAULT_SEPARATION_SLOTS = 4
 
 
 def _shift_rows(arr: np.ndarray, s: int, *, extrapolate: bool) -> np.ndarray:
-    """Drop the first ``s`` rows, fill the tail linearly (or by repetition)."""
+    """Drop the first ``s`` rows and fill the tail linearly (or by repeating the last row)."""
     H = arr.shape[0]
     if s <= 0:
         return arr.copy()
+    s = min(s, H - 1)
     out = np.empty_like(arr)
-    keep = max(H - s, 1)
-    out[:keep] = arr[H - keep:]
-    last = arr[-1]
-    step = arr[-1] - arr[-2] if (extrapolate and H >= 2) else np.zeros_like(last)
-    for i in range(keep, H):
-        out[i] = last + step * (i - keep + 1 + max(s - H + 1, 0))
+    out[: H - s] = arr[s:]
+    if extrapolate and H >= 2:
+        step = arr[-1] - arr[-2]
+        out[H - s:] = arr[-1] + np.arange(1, s + 1)[:, None] * step
+    else:
+        out[H - s:] = arr[-1]
     return out
 
 
@@ -220,8 +221,8 @@ class AdmmAgent:
             prev = self._plan
             u = np.zeros((self.N, 2))
             u[: self.N - shift] = prev.inputs_mps2[shift:]
-            ppos, pvel = rollout(prev.positions_m[shift], prev.velocities_mps[shift], u,
-                                 ts_s=self.ts)
+            ppos, pvel = self.predictor.plan_from_inputs(prev.positions_m[shift],
+                                                         prev.velocities_mps[shift], u)
             self._shifted = PredictionResult(
                 status=prev.status, cost=prev.cost, iterations=0, solve_time_s=0.0,
                 positions_m=ppos, velocities_mps=pvel, inputs_mps2=u, slack_max=prev.slack_max,
@@ -261,39 +262,46 @@ class AdmmAgent:
 
     def _select_obstacles(self, obstacles: Sequence[Obstacle]) -> None:
         slots = self.predictor.O
-        reach = self.cruise_mps / 0.8 * self.N * self.ts + 2.0 + self.obstacle_clearance_m
+        reach = self.veh.max_speed_mps * self.N * self.ts + 2.0 + self.obstacle_clearance_m
+        ks = np.arange(0, self.H, 4)
+        times = self.t_s + ks * self.ts
+        pts = self.x[ks]
         scored = []
         for ob in obstacles:
-            # distance from a few plan samples to the obstacle at the matching time
-            ks = np.arange(0, self.H, 4)
-            d = min(float(geometry.distance_to_rect(ob, self.t_s + k * self.ts, self.x[k:k + 1])[0])
-                    for k in ks)
-            if d < reach:
-                scored.append((d, ob.obstacle_id, ob))
+            # distance from a few plan samples to the obstacle at the matching times
+            c, s = math.cos(ob.rotation_rad), math.sin(ob.rotation_rad)
+            cen = ob.center_m[None, :] + ob.velocity_mps[None, :] * (times[:, None] - ob.t_ref_s)
+            d = pts - cen
+            loc = np.abs(np.column_stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]]))
+            ex = np.maximum(loc - 0.5 * ob.size_m, 0.0)
+            dist = float(np.min(np.hypot(ex[:, 0], ex[:, 1])))
+            if dist < reach:
+                scored.append((dist, ob.obstacle_id, ob))
         scored.sort(key=lambda e: (e[0], e[1]))
         self._obstacles = tuple(e[2] for e in scored[:slots])
 
     def _build_separation(self) -> None:
         self._sep_stale = False
         normals, rhs, active = self._sep
-        normals[:] = 0.0
-        rhs[:] = 0.0
         active[:] = False
+        if not self._others:
+            return
         reach = 2.0 * self.veh.max_speed_mps * self.N * self.ts + self.vehicle_clearance_m
-        cand = []
-        for j, plan in self._others.items():
-            d = float(np.min(np.linalg.norm(self.x - plan, axis=1)))
-            if d < reach:
-                cand.append((d, j))
-        cand.sort()
-        for slot, (_, j) in enumerate(cand[: normals.shape[0]]):
-            q = self._others[j][1:]
-            diff = self.x[1:] - q
-            dist = np.linalg.norm(diff, axis=1)
+        ids = list(self._others)
+        plans = np.stack([self._others[j] for j in ids])  # (M, H, 2)
+        diff = self.x[None, :, :] - plans
+        dist = np.hypot(diff[..., 0], diff[..., 1])  # (M, H)
+        dmin = dist.min(axis=1)
+        order = [k for k in np.lexsort((np.array(ids), dmin)) if dmin[k] < reach]
+        for slot, k in enumerate(order[: normals.shape[0]]):
+            j = ids[k]
+            q = plans[k, 1:]
+            dk = dist[k, 1:]
             fallback = np.array([1.0, 0.0]) if self.agent_id < j else np.array([-1.0, 0.0])
-            n = np.where(dist[:, None] > 1e-6, diff / np.maximum(dist, 1e-6)[:, None], fallback)
+            n = np.where(dk[:, None] > 1e-6, diff[k, 1:] / np.maximum(dk, 1e-6)[:, None],
+                         fallback)
             normals[slot] = n
-            rhs[slot] = np.einsum("ki,ki->k", n, q) + self.vehicle_clearance_m
+            rhs[slot] = n[:, 0] * q[:, 0] + n[:, 1] * q[:, 1] + self.vehicle_clearance_m
             active[slot] = True
 
     def _reference(self) -> np.ndarray:
@@ -305,10 +313,16 @@ class AdmmAgent:
         pts = [start]
         blocking = []
         margin = self.obstacle_clearance_m + self.guidance_margin_m
+        seg = goal - start
+        seg_len2 = max(float(seg @ seg), 1e-12)
         for ob in self._obstacles:
-            if float(geometry.segment_distance_to_rect(ob, self.t_s, start, goal)[0]) < margin \
-                    and float(geometry.distance_to_rect(ob, self.t_s, [start])[0]) > 0.0 \
-                    and float(geometry.distance_to_rect(ob, self.t_s, [goal])[0]) > margin:
+            c0 = ob.center_at(self.t_s)
+            u = min(max(float((c0 - start) @ seg) / seg_len2, 0.0), 1.0)
+            if float(np.hypot(*(start + u * seg - c0))) > 0.5 * float(np.hypot(*ob.size_m)) + margin:
+                continue  # clearly away from the straight line
+            if geometry.segment_distance_scalar(ob, self.t_s, start, goal) < margin \
+                    and geometry.segment_distance_scalar(ob, self.t_s, start, start) > 0.0 \
+                    and geometry.segment_distance_scalar(ob, self.t_s, goal, goal) > margin:
                 c = ob.center_at(self.t_s)
                 blocking.append((float(np.dot(c - start, goal - start)), ob))
         if blocking:
@@ -421,7 +435,7 @@ class AdmmAgent:
             if peer is not None:
                 peer.x_j = arr.copy()
                 self._others[int(j)] = peer.x_j  # separation re-linearised on the newest plan
-        self._sep_stale = True
+                self._sep_stale = True
 
     def coordinate(self) -> dict[int, AdmmDual]:
         """Steps 3 and 4: z_i, z_{i->j} in closed form, then the dual update."""
@@ -485,7 +499,7 @@ class AdmmAgent:
     def hold_plan(self) -> PredictionResult:
         """Safe fallback: brake at the acceleration limit along the velocity, then hold."""
         u = brake_inputs(self.vel, self.N, ts_s=self.ts, max_accel_mps2=self.veh.max_accel_mps2)
-        pos, vel = rollout(self.pos, self.vel, u, ts_s=self.ts)
+        pos, vel = self.predictor.plan_from_inputs(self.pos, self.vel, u)
         return PredictionResult(status=SolveStatus.CONVERGED, cost=float("nan"), iterations=0,
                                 solve_time_s=0.0, positions_m=pos, velocities_mps=vel,
                                 inputs_mps2=u, slack_max=0.0, violation=0.0, fallback=True)

@@ -10,6 +10,7 @@ of radius r is clear of it when ``normal . p <= offset - r``.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import numpy as np
@@ -96,11 +97,57 @@ def segment_distance_to_rect(obstacle: Obstacle, t_s: float, a_m, b_m) -> np.nda
     return np.where(hit, 0.0, out)
 
 
+def segment_distance_scalar(obstacle: Obstacle, t_s: float, a_m, b_m) -> float:
+    """:func:`segment_distance_to_rect` for one segment, in plain floats (fast for one call)."""
+    c, s = math.cos(obstacle.rotation_rad), math.sin(obstacle.rotation_rad)
+    cen = obstacle.center_at(t_s)
+    hx, hy = 0.5 * float(obstacle.size_m[0]), 0.5 * float(obstacle.size_m[1])
+    ax, ay = float(a_m[0]) - cen[0], float(a_m[1]) - cen[1]
+    bx, by = float(b_m[0]) - cen[0], float(b_m[1]) - cen[1]
+    ax, ay = c * ax + s * ay, -s * ax + c * ay
+    bx, by = c * bx + s * by, -s * bx + c * by
+    dx, dy = bx - ax, by - ay
+    t0, t1 = 0.0, 1.0
+    hit = True
+    for p, q in ((-dx, hx + ax), (dx, hx - ax), (-dy, hy + ay), (dy, hy - ay)):
+        if p == 0.0:
+            if q < 0.0:
+                hit = False
+                break
+            continue
+        r = q / p
+        if p < 0.0:
+            t0 = max(t0, r)
+        else:
+            t1 = min(t1, r)
+        if t0 > t1:
+            hit = False
+            break
+    if hit:
+        return 0.0
+
+    def box(px: float, py: float) -> float:
+        ex, ey = max(abs(px) - hx, 0.0), max(abs(py) - hy, 0.0)
+        return math.hypot(ex, ey)
+
+    best = min(box(ax, ay), box(bx, by))
+    dd = dx * dx + dy * dy
+    if dd > 0.0:
+        for cx, cy in ((hx, hy), (-hx, hy), (-hx, -hy), (hx, -hy)):
+            u = min(max(((cx - ax) * dx + (cy - ay) * dy) / dd, 0.0), 1.0)
+            best = min(best, math.hypot(ax + u * dx - cx, ay + u * dy - cy))
+    return best
+
+
 def _planes_local(local: np.ndarray, half: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Hyperplanes in the rectangle's frame for local points (K, 2): normal (K, 2), contact q."""
+    """Hyperplanes in the rectangle's frame for local points (K, 2): normal (K, 2), contact q.
+
+    ``half`` is (2,) or one half size per point (K, 2).
+    """
+    half = np.broadcast_to(half, local.shape)
     clipped = np.clip(local, -half, half)
     diff = clipped - local
-    dist = np.linalg.norm(diff, axis=1)
+    dist = np.hypot(diff[:, 0], diff[:, 1])
     outside = dist > 1e-12
     normal = np.zeros_like(local)
     normal[outside] = diff[outside] / dist[outside, None]
@@ -108,13 +155,16 @@ def _planes_local(local: np.ndarray, half: np.ndarray) -> tuple[np.ndarray, np.n
     # inside (or on the boundary): the face it is least deep behind
     ins = ~outside
     if np.any(ins):
-        depth = half - np.abs(local[ins])  # (Ki, 2)
+        li = local[ins]
+        hi = half[ins]
+        depth = hi - np.abs(li)
         axis = np.argmin(depth, axis=1)
-        sgn = np.where(local[ins, axis] >= 0.0, 1.0, -1.0)
-        n_in = np.zeros((int(ins.sum()), 2))
-        n_in[np.arange(n_in.shape[0]), axis] = -sgn  # from the vehicle into the obstacle
-        q_in = local[ins].copy()
-        q_in[np.arange(n_in.shape[0]), axis] = sgn * half[axis]
+        rows = np.arange(li.shape[0])
+        sgn = np.where(li[rows, axis] >= 0.0, 1.0, -1.0)
+        n_in = np.zeros_like(li)
+        n_in[rows, axis] = -sgn  # from the vehicle into the obstacle
+        q_in = li.copy()
+        q_in[rows, axis] = sgn * hi[rows, axis]
         normal[ins] = n_in
         q[ins] = q_in
     return normal, q
@@ -150,40 +200,74 @@ def hyperplanes(
     its far side, and it lets a plan that meets an obstacle head-on slide round it instead of
     stopping in front of it (the symmetric deadlock of a vehicle exactly behind a tower).
     """
+    normals, offsets = hyperplanes_many([obstacle], np.asarray(times_s, dtype=float).reshape(-1),
+                                        np.asarray(points_m, dtype=float).reshape(-1, 2),
+                                        heading=heading, tilt_rad=tilt_rad, tie_band=tie_band)
+    return normals[0], offsets[0]
+
+
+def hyperplanes_many(
+    obstacles: Sequence[Obstacle],
+    times_s: np.ndarray,
+    points_m: np.ndarray,
+    *,
+    heading: np.ndarray | None = None,
+    tilt_rad: float = 0.0,
+    tie_band: float = 0.1,
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`hyperplanes` for several obstacles at once: normals (O, K, 2), offsets (O, K)."""
+    n_o = len(obstacles)
     times = np.asarray(times_s, dtype=float).reshape(-1)
     pts = np.asarray(points_m, dtype=float).reshape(-1, 2)
-    c, s = np.cos(obstacle.rotation_rad), np.sin(obstacle.rotation_rad)
-    rot = np.array([[c, -s], [s, c]])
-    half = 0.5 * obstacle.size_m
-    centres = obstacle.center_m[None, :] + obstacle.velocity_mps[None, :] * (
-        times[:, None] - obstacle.t_ref_s
-    )
-    local = (pts - centres) @ rot
-    normal, q = _planes_local(local, half)
+    K = pts.shape[0]
+    if n_o == 0:
+        return np.zeros((0, K, 2)), np.zeros((0, K))
+    ang = np.array([ob.rotation_rad for ob in obstacles])
+    cs, sn = np.cos(ang), np.sin(ang)
+    half = np.array([0.5 * ob.size_m for ob in obstacles])  # (O, 2)
+    c0 = np.array([ob.center_m for ob in obstacles])
+    vel = np.array([ob.velocity_mps for ob in obstacles])
+    tref = np.array([ob.t_ref_s for ob in obstacles])
+    centres = c0[:, None, :] + vel[:, None, :] * (times[None, :, None] - tref[:, None, None])
+    d = pts[None, :, :] - centres  # (O, K, 2)
+    # local = R^T d with R = [[c, -s], [s, c]]
+    lx = cs[:, None] * d[..., 0] + sn[:, None] * d[..., 1]
+    ly = -sn[:, None] * d[..., 0] + cs[:, None] * d[..., 1]
+    local = np.stack([lx, ly], axis=-1).reshape(-1, 2)
+    half_rows = np.repeat(half, K, axis=0)
+    normal, q = _planes_local(local, half_rows)
     if heading is not None and tilt_rad > 0.0:
-        hl = np.asarray(heading, dtype=float).reshape(-1, 2) @ rot
-        hn = np.linalg.norm(hl, axis=1)
+        hw = np.asarray(heading, dtype=float).reshape(-1, 2)
+        hx = cs[:, None] * hw[None, :, 0] + sn[:, None] * hw[None, :, 1]
+        hy = -sn[:, None] * hw[None, :, 0] + cs[:, None] * hw[None, :, 1]
+        hl = np.stack([hx, hy], axis=-1).reshape(-1, 2)
+        hn = np.hypot(hl[:, 0], hl[:, 1])
         hl = hl / np.maximum(hn, 1e-12)[:, None]
         on_face = (np.abs(normal[:, 0]) == 1.0) | (np.abs(normal[:, 1]) == 1.0)
-        head_on = on_face & (hn > 1e-9) & (np.einsum("ki,ki->k", hl, normal) > 0.5)
+        head_on = on_face & (hn > 1e-9) & (hl[:, 0] * normal[:, 0] + hl[:, 1] * normal[:, 1] > 0.5)
         if np.any(head_on):
             idx = np.nonzero(head_on)[0]
             n0 = normal[idx]
             tang = np.column_stack([-n0[:, 1], n0[:, 0]])  # along the face
             along_axis = np.where(np.abs(n0[:, 0]) == 1.0, 1, 0)
-            h_t = half[along_axis]
-            s_t = np.einsum("ki,ki->k", q[idx], tang)  # contact coordinate along the face
+            h_t = half_rows[idx, along_axis]
+            qi = q[idx]
+            s_t = qi[:, 0] * tang[:, 0] + qi[:, 1] * tang[:, 1]  # contact along the face
             left = np.column_stack([-hl[idx, 1], hl[idx, 0]])
-            side = np.where(np.einsum("ki,ki->k", tang, left) >= 0.0, 1.0, -1.0)
+            side = np.where(tang[:, 0] * left[:, 0] + tang[:, 1] * left[:, 1] >= 0.0, 1.0, -1.0)
             side = np.where(np.abs(s_t) > tie_band * h_t, np.sign(s_t), side)
             esc = side[:, None] * tang  # direction of escape along the face
-            face_pt = n0 * np.einsum("ki,ki->k", q[idx], n0)[:, None]
-            pivot = face_pt + esc * h_t[:, None]
-            new_n = np.cos(tilt_rad) * n0 - np.sin(tilt_rad) * esc
-            normal[idx] = new_n
-            q[idx] = pivot
-    offsets = np.einsum("ki,ki->k", normal, q) + np.einsum("ki,ki->k", normal @ rot.T, centres)
-    return normal @ rot.T, offsets
+            face_pt = n0 * (qi[:, 0] * n0[:, 0] + qi[:, 1] * n0[:, 1])[:, None]
+            normal[idx] = np.cos(tilt_rad) * n0 - np.sin(tilt_rad) * esc
+            q[idx] = face_pt + esc * h_t[:, None]
+    normal = normal.reshape(n_o, K, 2)
+    q = q.reshape(n_o, K, 2)
+    # back to the world frame: n_w = R n, offset = n_l . q_l + n_w . centre
+    nwx = cs[:, None] * normal[..., 0] - sn[:, None] * normal[..., 1]
+    nwy = sn[:, None] * normal[..., 0] + cs[:, None] * normal[..., 1]
+    offsets = (normal[..., 0] * q[..., 0] + normal[..., 1] * q[..., 1]
+               + nwx * centres[..., 0] + nwy * centres[..., 1])
+    return np.stack([nwx, nwy], axis=-1), offsets
 
 
 def predicted_obstacles(

@@ -52,11 +52,27 @@ def _segment_angles(a: np.ndarray, b: np.ndarray, xi: np.ndarray) -> np.ndarray:
     return np.arctan2(cross, dot)
 
 
+_ARRAY_CACHE: dict[tuple, tuple] = {}
+
+
 def _rect_arrays(obstacles: Sequence[Obstacle], t_s: float | None):
-    centres = np.array([ob.center_m if t_s is None else ob.center_at(t_s) for ob in obstacles])
-    rot = np.array([ob.rotation_rad for ob in obstacles])
-    half = np.array([0.5 * ob.size_m for ob in obstacles])
-    return centres.reshape(-1, 2), rot, half.reshape(-1, 2)
+    """(centres (L, 2) at t_s, rotations (L,), half sizes (L, 2), ids (L,)), cached per
+    obstacle set (the cache holds the obstacles, so their ids stay unique)."""
+    key = tuple(map(id, obstacles))
+    hit = _ARRAY_CACHE.get(key)
+    if hit is None:
+        c0 = np.array([ob.center_m for ob in obstacles]).reshape(-1, 2)
+        vel = np.array([ob.velocity_mps for ob in obstacles]).reshape(-1, 2)
+        tref = np.array([ob.t_ref_s for ob in obstacles])
+        rot = np.array([ob.rotation_rad for ob in obstacles])
+        half = np.array([0.5 * ob.size_m for ob in obstacles]).reshape(-1, 2)
+        ids = np.array([ob.obstacle_id for ob in obstacles], dtype=int)
+        if len(_ARRAY_CACHE) > 64:
+            _ARRAY_CACHE.clear()
+        hit = _ARRAY_CACHE[key] = (tuple(obstacles), c0, vel, tref, rot, half, ids)
+    _, c0, vel, tref, rot, half, ids = hit
+    centres = c0 if t_s is None else c0 + vel * (t_s - tref)[:, None]
+    return centres, rot, half, ids
 
 
 def _segment_rect_distance(a: np.ndarray, b: np.ndarray, centres: np.ndarray, rot: np.ndarray,
@@ -121,8 +137,8 @@ def class_key(path_m, obstacles: Sequence[Obstacle] | np.ndarray, ids: Sequence[
     else:
         if len(obstacles) == 0:
             return ()
-        xi, rot, half = _rect_arrays(obstacles, t_s)
-        idarr = np.array([ob.obstacle_id for ob in obstacles]) if ids is None else np.asarray(ids)
+        xi, rot, half, own_ids = _rect_arrays(obstacles, t_s)
+        idarr = own_ids if ids is None else np.asarray(ids)
         rects = (rot, half)
     # prune obstacles outside the loop's bounding box (+ margin): their winding is zero
     lo = path.min(axis=0) - margin_m

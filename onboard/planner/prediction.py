@@ -105,6 +105,10 @@ class _Base:
 
     def objective(self, prob: PredictionProblem, u: np.ndarray, s: np.ndarray) -> float:
         pos, _ = self.plan_from_inputs(prob.p0, prob.v0, u)
+        return self._objective_at(prob, u, pos, s)
+
+    def _objective_at(self, prob: PredictionProblem, u: np.ndarray, pos: np.ndarray,
+                      s: np.ndarray) -> float:
         p = pos[1:]
         val = float(np.sum(self.r_in * np.sum(u * u, axis=1)))
         val += float(np.sum(prob.W * np.sum(p * p, axis=1)) - 2.0 * np.sum(prob.m * p))
@@ -121,39 +125,34 @@ class _Base:
 
     def avoidance_planes(self, prob: PredictionProblem, lin_pos: np.ndarray):
         """Planes (O, N, 2), offsets (O, N) and the active mask (O,) from a plan (N+1, 2)."""
+        return self._avoidance_planes(prob, lin_pos)
+
+    def _avoidance_planes(self, prob: PredictionProblem, lin_pos: np.ndarray):
         normals = np.zeros((self.O, self.N, 2))
         offsets = np.zeros((self.O, self.N))
         active = np.zeros(self.O, dtype=bool)
-        times = prob.t0_s + self.times_rel
-        pts = lin_pos[1:]
-        heading = prob.destination_m[None, :] - pts
-        for o, ob in enumerate(prob.obstacles[: self.O]):
-            n, b = geometry.hyperplanes(ob, times, pts, heading=heading, tilt_rad=self.tilt)
-            normals[o], offsets[o] = n, b
-            active[o] = True
+        obs = prob.obstacles[: self.O]
+        if obs:
+            times = prob.t0_s + self.times_rel
+            pts = lin_pos[1:]
+            heading = prob.destination_m[None, :] - pts
+            n, b = geometry.hyperplanes_many(obs, times, pts, heading=heading, tilt_rad=self.tilt)
+            normals[: len(obs)] = n
+            offsets[: len(obs)] = b
+            active[: len(obs)] = True
         return normals, offsets, active
 
 
-class QpPredictor(_Base):
-    """Convexified prediction: fixed hyperplanes, one QP per linearisation (CasADi conic).
+class _Layout:
+    """The sparse QP of one (obstacle rows, separation rows) count: pattern and solver."""
 
-    Sparse formulation (measured faster than the condensed one with PIQP): the decision
-    vector is [u_x, u_y, p_x, p_y, v_x, v_y, s] over k (p and v at k = 1..N), the dynamics are
-    equality rows, the Hessian is diagonal. Only the avoidance rows' coefficients and the
-    bounds change between solves.
-    """
-
-    def __init__(self, *, solver: str = "piqp", hyperplane_updates: int = 1, **kw) -> None:
-        super().__init__(**kw)
-        N, O, S = self.N, self.O, self.S  # noqa: E741
-        ts = self.ts
-        self.updates = int(hyperplane_updates)
-        self.nv = 8 * N  # [u_x, u_y, p_x, p_y, v_x, v_y, s_obstacles, s_vehicles]
+    def __init__(self, *, N: int, ts: float, n_obs: int, n_sep: int, amax: float, vmax: float,
+                 solver: str) -> None:
+        self.nv = 6 * N  # [u_x, u_y, p_x, p_y, s_obstacles, s_vehicles]
         U = lambda k, ax: ax * N + k  # noqa: E731
         P = lambda k, ax: 2 * N + ax * N + k  # noqa: E731
-        V = lambda k, ax: 4 * N + ax * N + k  # noqa: E731
-        SL = lambda k: 6 * N + k  # noqa: E731
-        SV = lambda k: 7 * N + k  # noqa: E731
+        SL = lambda k: 4 * N + k  # noqa: E731
+        SV = lambda k: 5 * N + k  # noqa: E731
         rows: list[int] = []
         cols: list[int] = []
         vals: list[float] = []
@@ -164,19 +163,22 @@ class QpPredictor(_Base):
             vals.append(v)
             return len(vals) - 1
 
+        # dynamics without velocity variables (exact ZOH double integrator):
+        #   p_1 - ts^2/2 u_0 = p_0 + ts v_0
+        #   p_2 - 2 p_1 - ts^2/2 (u_1 + u_0) = -p_0
+        #   p_{k+1} - 2 p_k + p_{k-1} - ts^2/2 (u_k + u_{k-1}) = 0
+        # and v_k = (p_k - p_{k-1}) / ts + ts/2 u_{k-1} for the speed rows (p_0 given).
         r = 0
-        for ax in (0, 1):  # dynamics, 4N equality rows
-            for k in range(N):
+        h2 = 0.5 * ts * ts
+        for ax in (0, 1):
+            for k in range(N):  # row for p_{k+1}
                 put(r, P(k, ax), 1.0)
-                put(r, U(k, ax), -0.5 * ts * ts)
-                if k > 0:
-                    put(r, P(k - 1, ax), -1.0)
-                    put(r, V(k - 1, ax), -ts)
-                r += 1
-                put(r, V(k, ax), 1.0)
-                put(r, U(k, ax), -ts)
-                if k > 0:
-                    put(r, V(k - 1, ax), -1.0)
+                put(r, U(k, ax), -h2)
+                if k >= 1:
+                    put(r, P(k - 1, ax), -2.0)
+                    put(r, U(k - 1, ax), -h2)
+                if k >= 2:
+                    put(r, P(k - 2, ax), 1.0)
                 r += 1
         self.n_dyn = r
         for d in range(4):  # acceleration octagon
@@ -184,51 +186,49 @@ class QpPredictor(_Base):
                 put(r, U(k, 0), _OCT[d, 0])
                 put(r, U(k, 1), _OCT[d, 1])
                 r += 1
-        for d in range(4):  # speed octagon
+        for d in range(4):  # speed octagon on v_{k+1} = (p_{k+1} - p_k) / ts + ts/2 u_k
             for k in range(N):
-                put(r, V(k, 0), _OCT[d, 0])
-                put(r, V(k, 1), _OCT[d, 1])
+                for ax in (0, 1):
+                    cd = _OCT[d, ax]
+                    if cd == 0.0:
+                        continue
+                    put(r, P(k, ax), cd / ts)
+                    if k >= 1:
+                        put(r, P(k - 1, ax), -cd / ts)
+                    put(r, U(k, ax), cd * 0.5 * ts)
                 r += 1
-        self._obs_row0 = r
-        self._obs_idx = np.zeros((O, N, 2), dtype=int)
-        for o in range(O):
+        self.obs_row0 = r
+        self.obs_idx = np.zeros((n_obs, N, 2), dtype=int)
+        for o in range(n_obs):
             for k in range(N):
-                self._obs_idx[o, k, 0] = put(r, P(k, 0), 0.0)
-                self._obs_idx[o, k, 1] = put(r, P(k, 1), 0.0)
+                self.obs_idx[o, k, 0] = put(r, P(k, 0), 0.0)
+                self.obs_idx[o, k, 1] = put(r, P(k, 1), 0.0)
                 put(r, SL(k), -1.0)
                 r += 1
-        self._sep_row0 = r
-        self._sep_idx = np.zeros((S, N, 2), dtype=int)
-        for j in range(S):
+        self.sep_row0 = r
+        self.sep_idx = np.zeros((n_sep, N, 2), dtype=int)
+        for j in range(n_sep):
             for k in range(N):
-                self._sep_idx[j, k, 0] = put(r, P(k, 0), 0.0)
-                self._sep_idx[j, k, 1] = put(r, P(k, 1), 0.0)
+                self.sep_idx[j, k, 0] = put(r, P(k, 0), 0.0)
+                self.sep_idx[j, k, 1] = put(r, P(k, 1), 0.0)
                 put(r, SV(k), 1.0)
                 r += 1
         self.nr = r
         rows_a, cols_a = np.array(rows), np.array(cols)
-        self._vals = np.array(vals)
-        self._perm = np.lexsort((rows_a, cols_a))
-        self._a_sp = ca.Sparsity.triplet(self.nr, self.nv, rows_a[self._perm].tolist(),
-                                         cols_a[self._perm].tolist())
-        self._h_sp = ca.Sparsity.diag(self.nv)
-        self._lba = np.zeros(self.nr)
-        self._uba = np.zeros(self.nr)
-        ah = self.amax * _OCT_SCALE
-        vh = self.vmax * _OCT_SCALE
+        self.vals = np.array(vals)
+        self.perm = np.lexsort((rows_a, cols_a))  # CasADi stores nonzeros column by column
+        self.a_sp = ca.Sparsity.triplet(self.nr, self.nv, rows_a[self.perm].tolist(),
+                                        cols_a[self.perm].tolist())
+        self.h_sp = ca.Sparsity.diag(self.nv)
+        self.lba = np.zeros(self.nr)
+        self.uba = np.zeros(self.nr)
+        ah = amax * _OCT_SCALE
+        vh = vmax * _OCT_SCALE
         a0 = self.n_dyn
-        self._lba[a0:a0 + 8 * N] = -np.concatenate([np.full(4 * N, ah), np.full(4 * N, vh)])
-        self._uba[a0:a0 + 8 * N] = -self._lba[a0:a0 + 8 * N]
-        self._lbx = np.full(self.nv, -_INF)
-        self._lbx[6 * N:] = 0.0
-        self._ubx = np.full(self.nv, _INF)
-        self._hdiag = np.zeros(self.nv)
-        self._hdiag[0:N] = 2.0 * self.r_in
-        self._hdiag[N:2 * N] = 2.0 * self.r_in
-        self._hdiag[6 * N:] = 2.0 * self.slack_weight
-        self._g = np.zeros(self.nv)
-        self._g[6 * N:] = self.slack_weight
-        self.solver_name = solver
+        self.lba[a0:a0 + 8 * N] = -np.concatenate([np.full(4 * N, ah), np.full(4 * N, vh)])
+        self.uba[a0:a0 + 8 * N] = -self.lba[a0:a0 + 8 * N]
+        self.lba[self.obs_row0:self.sep_row0] = -_INF
+        self.uba[self.sep_row0:] = _INF
         opts: dict = {"error_on_fail": False}
         if solver == "piqp":
             opts["piqp"] = {"max_iter": 250, "verbose": False}
@@ -238,10 +238,66 @@ class QpPredictor(_Base):
         elif solver == "proxqp":
             opts["proxqp"] = {"eps_abs": 1e-8, "max_iter": 2000}
         try:
-            self._solver = ca.conic("prediction_qp", solver,
-                                    {"h": self._h_sp, "a": self._a_sp}, opts)
+            self.solver = ca.conic("prediction_qp", solver, {"h": self.h_sp, "a": self.a_sp},
+                                   opts)
         except RuntimeError as e:
             raise SolverError(f"cannot build the QP solver {solver!r}: {e}") from e
+
+    def copy_buffers(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return self.vals.copy(), self.lba.copy(), self.uba.copy()
+
+
+_LAYOUTS: dict[tuple, _Layout] = {}
+
+
+def _layout(**key) -> _Layout:
+    """Layouts are shared by every predictor of the same shape in the process (a CasADi
+    Function holds no state between calls)."""
+    k = tuple(sorted(key.items()))
+    lay = _LAYOUTS.get(k)
+    if lay is None:
+        lay = _LAYOUTS[k] = _Layout(**key)
+    return lay
+
+
+class QpPredictor(_Base):
+    """Convexified prediction: fixed hyperplanes, one QP per linearisation (CasADi conic).
+
+    Sparse formulation (measured faster than the condensed one with PIQP): the decision
+    vector is [u_x, u_y, p_x, p_y, s_obs, s_veh] over k (p at k = 1..N), the dynamics are
+    second-order equality rows in p and u (velocities eliminated), the Hessian is diagonal. Only the avoidance rows'
+    coefficients and the bounds change between solves. One fixed sparsity (and solver) is
+    built per count of used obstacle and separation slots, lazily, so unused slots cost
+    nothing.
+    """
+
+    def __init__(self, *, solver: str = "piqp", hyperplane_updates: int = 1, **kw) -> None:
+        super().__init__(**kw)
+        N = self.N
+        self.updates = int(hyperplane_updates)
+        self.solver_name = solver
+        self.nv = 6 * N
+        lbx = np.full(self.nv, -_INF)
+        lbx[4 * N:] = 0.0
+        self._lbx = ca.DM(lbx)
+        self._ubx = ca.DM(np.full(self.nv, _INF))
+        self._hdiag = np.zeros(self.nv)
+        self._hdiag[0:N] = 2.0 * self.r_in
+        self._hdiag[N:2 * N] = 2.0 * self.r_in
+        self._hdiag[4 * N:] = 2.0 * self.slack_weight
+        self._g = np.zeros(self.nv)
+        self._g[4 * N:] = self.slack_weight
+        self._h_cache: dict[bytes, ca.DM] = {}
+        self._buffers: dict[tuple[int, int], tuple[_Layout, tuple]] = {}
+        self._get(self.O, self.S)  # build the full layout now: fail early on a bad solver
+
+    def _get(self, n_obs: int, n_sep: int):
+        hit = self._buffers.get((n_obs, n_sep))
+        if hit is None:
+            lay = _layout(N=self.N, ts=self.ts, n_obs=n_obs, n_sep=n_sep, amax=self.amax,
+                          vmax=self.vmax, solver=self.solver_name)
+            hit = self._buffers[(n_obs, n_sep)] = (lay, lay.copy_buffers())
+        return hit
 
     def solve(self, prob: PredictionProblem, lin_pos: np.ndarray,
               warm_u: np.ndarray | None = None, *, updates: int | None = None
@@ -273,74 +329,66 @@ class QpPredictor(_Base):
         N = self.N
         ts = self.ts
         p0, v0 = prob.p0, prob.v0
-        lba, uba, vals = self._lba, self._uba, self._vals
-        # dynamics right-hand sides (only k = 0 rows are non-zero)
-        for ax in (0, 1):
-            r0 = ax * 2 * N
-            lba[r0] = uba[r0] = p0[ax] + ts * v0[ax]
-            lba[r0 + 1] = uba[r0 + 1] = v0[ax]
         normals, offsets, active = self.avoidance_planes(prob, lin_pos)
-        r = self._obs_row0
-        for o in range(self.O):
-            blk = slice(r, r + N)
-            if active[o]:
-                vals[self._obs_idx[o, :, 0]] = normals[o, :, 0]
-                vals[self._obs_idx[o, :, 1]] = normals[o, :, 1]
-                uba[blk] = offsets[o] - prob.clearance_m
-                lba[blk] = -_INF
-            else:  # unused slot: an empty row with finite bounds (0 in [-1, 1])
-                vals[self._obs_idx[o]] = 0.0
-                lba[blk] = -_INF
-                uba[blk] = 1.0
-            r += N
-        for j in range(self.S):
-            blk = slice(r, r + N)
-            if prob.sep_active[j]:
-                vals[self._sep_idx[j, :, 0]] = prob.sep_normals[j, :, 0]
-                vals[self._sep_idx[j, :, 1]] = prob.sep_normals[j, :, 1]
-                lba[blk] = prob.sep_rhs[j]
-            else:
-                vals[self._sep_idx[j]] = 0.0
-                lba[blk] = -1.0
-            uba[blk] = _INF
-            r += N
+        n_o = int(np.count_nonzero(active))  # used slots come first
+        sep_on = prob.sep_active[: self.S]
+        n_s = int(np.count_nonzero(sep_on))
+        lay, (vals, lba, uba) = self._get(n_o, n_s)
+        # dynamics right-hand sides (rows of p_1 and p_2 only) and the speed rows of v_1
+        for ax in (0, 1):
+            r0 = ax * N
+            lba[r0] = uba[r0] = p0[ax] + ts * v0[ax]
+            lba[r0 + 1] = uba[r0 + 1] = -p0[ax]
+        vh = self.vmax * _OCT_SCALE
+        rv = lay.n_dyn + 4 * N
+        for d in range(4):  # v_1 = (p_1 - p_0) / ts + ts/2 u_0: move the p_0 term to the bound
+            shift = (_OCT[d, 0] * p0[0] + _OCT[d, 1] * p0[1]) / ts
+            lba[rv + d * N] = -vh + shift
+            uba[rv + d * N] = vh + shift
+        r0, r1 = lay.obs_row0, lay.sep_row0
+        if n_o:
+            vals[lay.obs_idx] = normals[:n_o]
+            uba[r0:r1] = (offsets[:n_o] - prob.clearance_m).reshape(-1)
+        if n_s:
+            vals[lay.sep_idx] = prob.sep_normals[:n_s]
+            lba[r1:] = prob.sep_rhs[:n_s].reshape(-1)
         hd = self._hdiag
         hd[2 * N:3 * N] = 2.0 * prob.W
         hd[3 * N:4 * N] = 2.0 * prob.W
         g = self._g
         g[2 * N:3 * N] = -2.0 * prob.m[:, 0]
         g[3 * N:4 * N] = -2.0 * prob.m[:, 1]
-        x0 = np.zeros(self.nv)
-        if warm_u is not None and warm_u.shape == (N, 2) and np.all(np.isfinite(warm_u)):
-            x0[0:N] = warm_u[:, 0]
-            x0[N:2 * N] = warm_u[:, 1]
-            wp, wv = self.plan_from_inputs(p0, v0, warm_u)
-            x0[2 * N:3 * N], x0[3 * N:4 * N] = wp[1:, 0], wp[1:, 1]
-            x0[4 * N:5 * N], x0[5 * N:6 * N] = wv[1:, 0], wv[1:, 1]
-        out = self._solver(h=ca.DM(self._h_sp, hd), g=g, a=ca.DM(self._a_sp, vals[self._perm]),
-                           lba=lba, uba=uba, lbx=self._lbx, ubx=self._ubx, x0=x0)
-        stats = self._solver.stats()
+        # (an interior-point solver starts from its own point: no primal warm start passed)
+        key = prob.W.tobytes()
+        h_dm = self._h_cache.get(key)
+        if h_dm is None:
+            if len(self._h_cache) > 32:
+                self._h_cache.clear()
+            h_dm = self._h_cache[key] = ca.DM(lay.h_sp, hd)
+        out = lay.solver(h=h_dm, g=g, a=ca.DM(lay.a_sp, vals[lay.perm]),
+                         lba=lba, uba=uba, lbx=self._lbx, ubx=self._ubx)
+        stats = lay.solver.stats()
         w = np.asarray(out["x"]).reshape(-1)
         iters = int(stats.get("iter_count", 0) or 0)
         status_text = str(stats.get("return_status", ""))
         if not np.all(np.isfinite(w)):
             return _failed(N, 0.0, SolveStatus.ERROR), iters
         u = np.column_stack([w[0:N], w[N:2 * N]])
-        s_all = np.maximum(w[6 * N:], 0.0)
+        s_all = np.maximum(w[4 * N:], 0.0)
         s, sv = s_all[:N], s_all[N:]
         pos, vel = self.plan_from_inputs(p0, v0, u)
         # our own residual check (the status alone is not trusted): rows evaluated on the
         # rollout of u, with the solver's slacks
         viol = self.hard_violation(prob, u, vel)
         p = pos[1:]
-        for o in range(self.O):
-            if active[o]:
-                ex = np.einsum("ki,ki->k", normals[o], p) - s - (offsets[o] - prob.clearance_m)
-                viol = max(viol, float(np.max(ex)))
-        for j in range(self.S):
-            if prob.sep_active[j]:
-                ex = prob.sep_rhs[j] - np.einsum("ki,ki->k", prob.sep_normals[j], p) - sv
-                viol = max(viol, float(np.max(ex)))
+        if np.any(active):
+            ex = (normals[..., 0] * p[None, :, 0] + normals[..., 1] * p[None, :, 1] - s[None, :]
+                  - (offsets - prob.clearance_m))
+            viol = max(viol, float(np.max(ex[active])))
+        if np.any(prob.sep_active):
+            sn = prob.sep_normals
+            ex = prob.sep_rhs - (sn[..., 0] * p[None, :, 0] + sn[..., 1] * p[None, :, 1]) - sv[None]
+            viol = max(viol, float(np.max(ex[prob.sep_active])))
         if stats.get("success", False):
             status = SolveStatus.CONVERGED
         elif "infeas" in status_text.lower():
@@ -349,7 +397,7 @@ class QpPredictor(_Base):
             status = SolveStatus.MAX_ITERATIONS
         else:
             status = SolveStatus.ERROR if viol > 1e-3 else SolveStatus.MAX_ITERATIONS
-        cost = self.objective(prob, u, s_all)
+        cost = self._objective_at(prob, u, pos, s_all)
         res = PredictionResult(status=status, cost=cost, iterations=iters, solve_time_s=0.0,
                                positions_m=pos, velocities_mps=vel, inputs_mps2=u,
                                slack_max=float(np.max(s_all)), violation=viol)

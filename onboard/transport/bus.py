@@ -46,6 +46,8 @@ from onboard.wire import (
 log = logging.getLogger(__name__)
 
 KEEP_STEPS = 4  # ADMM buffers keep this many steps behind the newest seen
+PENDING_MAX_S = 1.0  # wall seconds a message may wait for the AgentStates of its step
+MAX_PENDING = 4096
 MAX_BUFFERED_ROUNDS = 64  # (step, iteration) entries at most, whatever the steps claim
 
 
@@ -86,6 +88,9 @@ class SwarmBus:
         # newest (step, iteration) the link filter dropped, per (message type, sender): a wait
         # need not run into its deadline for a message the emulated radio is known to have lost
         self._link_dropped: dict[tuple[type, int], tuple[int, int]] = {}
+        # messages held back until the AgentStates of their step are known (link emulation)
+        self._pending: list[tuple[float, wire.Decoded, object]] = []
+        self._pending_lock = threading.Lock()
         self._newest_step = -1
         self._alive: set[int | str] = set()
         self._callbacks: dict[type, list[Callable[[object], None]]] = defaultdict(list)
@@ -170,13 +175,19 @@ class SwarmBus:
     def publish(self, msg: object) -> None:
         """Encode (sign) ``msg`` and publish it on its key. EncodeError for an invalid message."""
         payload = wire.encode(msg, seq=self.next_seq(), key=self.key)
-        if self.link is not None:
-            pos = _carried_position(msg)
-            if pos is not None and getattr(msg, "sender", None) == self.self_id:
-                self.link.set_own_position(pos)
+        own = getattr(msg, "sender", None) == self.self_id
+        if self.link is not None and own:
+            if isinstance(msg, AgentState) and msg.step >= 0:
+                self.link.record_own_state(msg.step, msg.pos_m)
+            else:
+                pos = _carried_position(msg)
+                if pos is not None:
+                    self.link.set_own_position(pos)
         self.transport.publish(wire.key_for(self.swarm_id, msg), payload)
         with self._counter_lock:
             self._counters["sent"] += 1  # type: ignore[operator]
+        if self.link is not None and isinstance(msg, AgentState):
+            self._release_pending()
 
     # ------------------------------------------------------------ inbound
 
@@ -194,6 +205,8 @@ class SwarmBus:
     def _handle(self, key: str, payload: bytes) -> None:
         if self._closed:
             return
+        if self._pending:
+            self._release_pending()
         with self._counter_lock:
             self._counters["received"] += 1  # type: ignore[operator]
         try:
@@ -217,22 +230,63 @@ class SwarmBus:
         if not self._guard.accept(dec.sender, dec.seq):
             self._count("rejected_auth", "replay")
             return
-        if self.link is not None:
-            if isinstance(msg, WorldMsg):
-                self.link.update_world(msg)
-            pos = _carried_position(msg)
-            if pos is not None:
-                self.link.observe(dec.sender, pos)
-            reason = self.link.allows(dec.sender, dec.seq, t_s=dec.t_s, ident=_ident(msg))
-            if reason is not None:
-                self._count("dropped_link", reason)
-                self._note_link_drop(msg)
-                return
-            radio = dec.sender not in wire.SERVICE_IDS and dec.sender != self.self_id
-            if self._delay is not None and radio:
-                self._delay.submit(lambda: self._store(msg))
-                return
+        link = self.link
+        if link is None:
+            self._store(msg)
+            return
+        if isinstance(msg, WorldMsg):
+            link.update_world(msg)
+        pos = _carried_position(msg)
+        if isinstance(msg, AgentState) and msg.step >= 0:
+            link.record_state(dec.sender, msg.step, msg.pos_m)
+        elif pos is not None:
+            link.observe(dec.sender, pos)
+        step = _step_of(msg)
+        if not link.ready_for(dec.sender, step):
+            with self._pending_lock:
+                if len(self._pending) < MAX_PENDING:
+                    self._pending.append((time.monotonic() + PENDING_MAX_S, dec, msg))
+                    return
+        self._through_link(dec, msg)
+        if isinstance(msg, AgentState):
+            self._release_pending()
+
+    def _through_link(self, dec: wire.Decoded, msg: object) -> None:
+        """Judge one message with the link filter, then store it (after the latency, if any)."""
+        assert self.link is not None
+        reason = self.link.allows(
+            dec.sender, dec.seq, t_s=dec.t_s, ident=_ident(msg), step=_step_of(msg)
+        )
+        if reason is not None:
+            self._count("dropped_link", reason)
+            self._note_link_drop(msg)
+            return
+        radio = dec.sender not in wire.SERVICE_IDS and dec.sender != self.self_id
+        if self._delay is not None and radio:
+            self._delay.submit(lambda: self._store(msg))
+            return
         self._store(msg)
+
+    def _release_pending(self) -> None:
+        """Judge the held-back messages whose step's positions are now known, or that waited
+        PENDING_MAX_S (then judged on the newest positions), in arrival order."""
+        if not self._pending or self.link is None:
+            return
+        now = time.monotonic()
+        with self._pending_lock:
+            ready, keep = [], []
+            for entry in self._pending:
+                deadline, dec, msg = entry
+                if now >= deadline or self.link.ready_for(dec.sender, _step_of(msg)):
+                    ready.append(entry)
+                else:
+                    keep.append(entry)
+            self._pending = keep
+        for _, dec, msg in ready:
+            try:
+                self._through_link(dec, msg)
+            except Exception:
+                log.exception("held-back message could not be handled")
 
     def _store(self, msg: object) -> None:
         with self._cv:
@@ -392,12 +446,16 @@ class SwarmBus:
 
     def _wait(self, ready: Callable[[], bool], timeout_s: float) -> None:
         deadline = time.monotonic() + max(0.0, float(timeout_s))
-        with self._cv:
-            while not ready() and not self._closed:
+        while True:
+            self._release_pending()  # held-back messages past their own deadline
+            with self._cv:
+                if ready() or self._closed:
+                    return
                 remaining = deadline - time.monotonic()
                 if remaining <= 0.0:
                     return
-                self._cv.wait(remaining)
+                # while messages are held back, look again soon: they may time out meanwhile
+                self._cv.wait(min(remaining, 0.05) if self._pending else remaining)
 
     def wait_states(
         self, step: int, peers: Iterable[int], timeout_s: float
@@ -531,6 +589,11 @@ def _carried_position(msg: object) -> np.ndarray | None:
     if isinstance(msg, AdmmX):
         return msg.positions_m[0]
     return None
+
+
+def _step_of(msg: object) -> int:
+    step = getattr(msg, "step", -1)
+    return int(step) if isinstance(step, int) else -1
 
 
 def _ident(msg: object) -> tuple[int, ...] | None:

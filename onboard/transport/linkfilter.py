@@ -32,6 +32,7 @@ from onboard.world import Obstacle
 log = logging.getLogger(__name__)
 
 DROP_REASONS = ("range", "blocked", "loss", "unknown_position")
+KEEP_STEP_POSITIONS = 32  # per vehicle, the AgentState positions of this many recent steps
 
 
 def segment_hits_box(p0_m: np.ndarray, p1_m: np.ndarray, obstacle: Obstacle, t_s: float) -> bool:
@@ -94,6 +95,10 @@ class LinkFilter:
         self._own_pos: np.ndarray | None = None
         self._positions: dict[int, np.ndarray] = {}
         self._blockers: tuple[Obstacle, ...] = ()
+        # positions from AgentStates by control step: a message of step k is judged on the two
+        # vehicles' positions at step k, whatever the order the messages arrived in
+        self._own_steps: dict[int, np.ndarray] = {}
+        self._peer_steps: dict[int, dict[int, np.ndarray]] = {}
         self.counters: dict[str, int] = dict.fromkeys(("consumed", *DROP_REASONS), 0)
 
     @property
@@ -116,17 +121,69 @@ class LinkFilter:
             with self._lock:
                 self._positions[int(sender)] = p.copy()
 
+    def record_own_state(self, step: int, pos_m: np.ndarray) -> None:
+        """Own position [m] at control step ``step`` (from the AgentState it publishes)."""
+        self._record(self._own_steps, step, pos_m)
+        self.set_own_position(pos_m)
+
+    def record_state(self, sender: int, step: int, pos_m: np.ndarray) -> None:
+        """``sender``'s position [m] at control step ``step`` (from its AgentState)."""
+        with self._lock:
+            table = self._peer_steps.setdefault(int(sender), {})
+        self._record(table, step, pos_m)
+        self.observe(sender, pos_m)
+
+    def _record(self, table: dict[int, np.ndarray], step: int, pos_m: np.ndarray) -> None:
+        p = np.asarray(pos_m, dtype=float).reshape(2)
+        if step < 0 or not np.all(np.isfinite(p)):
+            return
+        with self._lock:
+            table.setdefault(int(step), p.copy())  # the first state of a step counts
+            if len(table) > KEEP_STEP_POSITIONS:
+                for k in sorted(table)[: len(table) - KEEP_STEP_POSITIONS]:
+                    del table[k]
+
+    def ready_for(self, sender: int, step: int) -> bool:
+        """False while a message from ``sender`` should wait: a position of either vehicle is
+        not known yet, or (``step`` >= 0) the AgentState of that step of either vehicle is due
+        (it has sent step-stamped states, not yet this one)."""
+        if sender in SERVICE_IDS or sender == self.self_id:
+            return True
+        with self._lock:
+            if self._own_pos is None or sender not in self._positions:
+                return False
+            if step < 0:
+                return True
+            for table in (self._own_steps, self._peer_steps.get(sender)):
+                if table and step not in table and step > max(table):
+                    return False
+        return True
+
+    @staticmethod
+    def _at(table: dict[int, np.ndarray] | None, step: int, fallback: np.ndarray | None):
+        if not table or step < 0:
+            return fallback
+        if step in table:
+            return table[step]
+        earlier = [k for k in table if k <= step]
+        return table[max(earlier)] if earlier else fallback
+
     def position_of(self, sender: int) -> np.ndarray | None:
         with self._lock:
             p = self._positions.get(sender)
             return None if p is None else p.copy()
 
-    def judge(self, sender: int, t_s: float = 0.0) -> str | None:
-        """The geometric verdict alone (no loss, no counting): None, "range", "blocked", ..."""
+    def judge(self, sender: int, t_s: float = 0.0, step: int = -1) -> str | None:
+        """The geometric verdict alone (no loss, no counting): None, "range", "blocked", ...
+
+        With ``step`` >= 0 the positions are those of the two vehicles' AgentStates of that
+        step when known (else of the newest earlier step, else the newest seen at all)."""
         if sender in SERVICE_IDS or sender == self.self_id:
             return None
         with self._lock:
-            own, other, blockers = self._own_pos, self._positions.get(sender), self._blockers
+            own = self._at(self._own_steps, step, self._own_pos)
+            other = self._at(self._peer_steps.get(sender), step, self._positions.get(sender))
+            blockers = self._blockers
         if own is None or other is None:
             return "unknown_position"
         if float(np.hypot(*(other - own))) > self.radio.range_m:
@@ -137,7 +194,13 @@ class LinkFilter:
         return None
 
     def allows(
-        self, sender: int, seq: int, *, t_s: float = 0.0, ident: Iterable[int] | None = None
+        self,
+        sender: int,
+        seq: int,
+        *,
+        t_s: float = 0.0,
+        ident: Iterable[int] | None = None,
+        step: int = -1,
     ) -> str | None:
         """None if the message is consumed, else the drop reason (and it is counted).
 
@@ -146,7 +209,7 @@ class LinkFilter:
         """
         if sender in SERVICE_IDS or sender == self.self_id:
             return None
-        reason = self.judge(sender, t_s)
+        reason = self.judge(sender, t_s, step)
         if reason is None and self.radio.loss_probability > 0.0:
             key = tuple(ident) if ident is not None else (seq,)
             if loss_draw(self.seed, sender, self.self_id, key) < self.radio.loss_probability:

@@ -109,7 +109,8 @@ def test_monitor_dashboard_in_a_terminal(live_swarm, tmp_path, quit_key) -> None
     cfg = _zenoh_config(tmp_path, PORT_MONITOR)
     tmux = Tmux()
     cmd = (f"{sys.executable} -m groundstation.cli monitor --scenario tower --zenoh-config {cfg}"
-           f" ; echo MONITOR-EXIT=$? ; sleep 60")
+           f" ; echo MONITOR-EXIT=$? ; stty -a | tr ' ;' '\\n\\n' | grep -x -- '-\\?icanon' ;"
+           f" echo STTY-DONE ; sleep 60")
     env_cmd = f"cd {os.getcwd()} && TERM=xterm-256color {cmd}"
     tmux.start(env_cmd)
     try:
@@ -132,8 +133,11 @@ def test_monitor_dashboard_in_a_terminal(live_swarm, tmp_path, quit_key) -> None
                 group_center_m=np.zeros(2), offsets_m={}))
         tmux.wait_screen(lambda s: "epoch 7 assigned" in s, 15.0, "the assignment event")
         tmux.keys(quit_key)
-        after = tmux.wait_screen(lambda s: "MONITOR-EXIT=" in s, 15.0, "the monitor to exit")
+        after = tmux.wait_screen(lambda s: "STTY-DONE" in s, 15.0, "the monitor to exit")
         assert "MONITOR-EXIT=0" in after
+        # the terminal is back in canonical (line) mode, not left in cbreak
+        modes = [line.strip() for line in after.splitlines() if line.strip().endswith("icanon")]
+        assert modes == ["icanon"], after
         # the alternate screen is gone: the dashboard is no longer on the terminal
         assert not _rows(after)
     finally:

@@ -3,7 +3,6 @@ over Zenoh, any launcher recording kept in ``tests/data/``, and deliberately alt
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -67,7 +66,11 @@ def recording(tmp_path_factory) -> Path:
         wait_until(lambda: all(swarm.count(i, 2) for i in range(n)), what="epoch 2")
         step(whole, 22.0, 2)
         wait_until(lambda: not gs.ctl.core.pending, what="acks")
-        sent = len(gs.ctl.published)
+        # every (vehicle, epoch) recorded before the station goes (a last re-send may be lost
+        # when its session closes; the first copy is what counts)
+        sent = {(a.receiver, a.epoch) for a in gs.ctl.published}
+        wait_until(lambda: recorder.counts().per_kind.get("assign", 0) >= len(sent),
+                   what="recorder has the first station's assignments")
         # the ground station restarts: the new one rebuilds epoch 2 and answers the next split
         changes = recorder.counts().liveliness
         gs.close()
@@ -81,8 +84,8 @@ def recording(tmp_path_factory) -> Path:
         wait_until(lambda: all(swarm.count(i, 3) for i in range(n)), what="epoch 3")
         step([left, right], 28.0, 3)
         wait_until(lambda: not gs.ctl.core.pending, what="acks of epoch 3")
-        sent += len(gs.ctl.published)
-        wait_until(lambda: recorder.counts().per_kind.get("assign", 0) >= sent,
+        sent |= {(a.receiver, a.epoch) for a in gs.ctl.published}
+        wait_until(lambda: recorder.counts().per_kind.get("assign", 0) >= len(sent),
                    what="recorder has every assignment")
     finally:
         gs.close()
@@ -168,15 +171,20 @@ def _launcher_recordings() -> list[Path]:
 
 
 @pytest.mark.parametrize("path", _launcher_recordings() or [None], ids=lambda p: p.name if p else "none")
-def test_replay_verify_on_kept_recordings(path) -> None:
-    """Recordings kept in tests/data (made by the launcher), scenario from the summary beside it."""
+def test_replay_verify_on_kept_recordings(path, capsys) -> None:
+    """Recordings kept in tests/data (made by the launcher); the scenario comes from the
+    summary.json beside one, else from its swarm id."""
     if path is None:
         pytest.skip("no launcher recording in tests/data yet")
-    summary = path.parent / "summary.json"
-    from groundstation.report import scenario_from_summary
-
-    sc = scenario_from_summary(json.loads(summary.read_text())) if summary.exists() else None
-    assert sc is not None, f"{path}: needs a summary.json with the run's parameters beside it"
     assert recorded_assignments(read_recording(path)), f"{path}: no assignments recorded"
-    res = verify_recording(path, sc)
-    assert res.ok, res.first_difference
+    assert main(["replay", str(path), "--verify"]) == 0, capsys.readouterr().out
+
+
+def test_replay_verify_infers_the_scenario_from_the_swarm_id(recording, capsys) -> None:
+    assert main(["replay", str(recording), "--verify"]) == 0  # swarm "tower" -> scenario tower
+    assert "OK" in capsys.readouterr().out
+
+
+def test_replay_verify_refuses_a_missing_file(tmp_path, capsys) -> None:
+    assert main(["replay", str(tmp_path / "nope.mcap"), "--verify"]) == 2
+    assert "no such recording" in capsys.readouterr().err

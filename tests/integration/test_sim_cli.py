@@ -92,3 +92,15 @@ def test_run_publishes_the_world_on_zenoh():
     assert isinstance(msg, wire.WorldMsg) and msg.sender == wire.SIM_ID
     assert len(msg.obstacles) == 1 and msg.obstacles[0].blocks_radio
     assert np.allclose(msg.obstacles[0].center_m, [14.0, 0.0])
+
+
+def test_run_lockstep_starts_after_the_start_timeout(tmp_path):
+    out = tmp_path / "ls"
+    rc = main(["run", "--scenario", "empty", "-n", "2", "--lockstep", "--no-zenoh",
+               "--set", "sim.start_timeout_s=0.2", "--duration", "0.5", "--speed", "2",
+               "--out", str(out), "--base-port", "15520"])
+    assert rc == 0
+    rows = (out / "ground_truth.csv").read_text().splitlines()[1:]
+    times = sorted({float(r.split(",")[0]) for r in rows})
+    assert times[0] == 0.0 and times[-1] >= 0.45  # ticks of 0.05 s from t = 0
+    assert all(r.split(",")[8] == "0" for r in rows)  # nobody armed

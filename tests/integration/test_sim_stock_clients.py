@@ -27,7 +27,9 @@ def test_mavsdk_arms_starts_offboard_and_flies_a_velocity():
         mavsdk = pytest.importorskip("mavsdk")
         from mavsdk.offboard import VelocityNedYaw
 
-    sc = load_scenario("empty", count=2)
+    # a longer offboard timeout: this test is about the client, and a starved client process on
+    # a loaded machine must not trip the failsafe (tested elsewhere)
+    sc = load_scenario("empty", count=2, overrides=("sim.offboard_timeout_s=2.0",))
     sim = Simulator(sc, lockstep=False, base_port=15610)
     sim.start()
 
@@ -56,7 +58,7 @@ def test_mavsdk_arms_starts_offboard_and_flies_a_velocity():
 
     try:
         moved, mode = asyncio.run(asyncio.wait_for(fly(), 60))
-        assert 2.4 < moved < 3.3, moved
+        assert 2.4 < moved < 3.3, (moved, mode, sim.vehicle_counters(1))
         assert mode == "OFFBOARD"
         assert sim.counters.get("setpoints_refused", 0) == 0  # MAVSDK's type mask is accepted
         assert not sim.snapshot()[1].armed

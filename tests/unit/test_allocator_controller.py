@@ -189,12 +189,75 @@ def test_startup_waits_for_every_vehicle_even_before_liveliness_arrives(tower) -
     assert core.epoch == 1 and sorted(a.receiver for a in out) == list(range(6))
 
 
-def test_a_vehicle_that_never_reports_stops_blocking_after_stale_steps(tower) -> None:
-    core = ControllerCore(tower, views_from="group", stale_steps=3)
+def test_a_vehicle_that_never_reports_stops_blocking_after_stale_s(tower) -> None:
+    core = ControllerCore(tower, views_from="group", stale_s=3.0)
     pos = _positions(tower, 8.0)
     for k in range(3):
+        core.set_time(float(k))
         feed_step(core, k, [[0, 1, 2, 3, 4]], pos, skip=(5,))
         assert core.process() == []
+    core.set_time(4.0)
     feed_step(core, 4, [[0, 1, 2, 3, 4]], pos, skip=(5,))
     out = core.process()  # 5 never came up: the five get a formation of their own
     assert core.epoch == 1 and sorted(a.receiver for a in out) == [0, 1, 2, 3, 4]
+
+
+def test_vehicles_that_skip_steps_are_not_dropped(tower) -> None:
+    """Late vehicles skip steps (step numbers jump): that is not being lost."""
+    core = ControllerCore(tower, views_from="group", sync_steps=5)
+    pos = _positions(tower, 8.0)
+    feed_step(core, 0, [range(6)], pos)
+    core.process()
+    # 5 runs ahead at step 30, the others report step 12: no step is complete
+    feed_step(core, 30, [range(6)], pos, skip=(0, 1, 2, 3, 4))
+    feed_step(core, 12, [[0, 1, 2], [3, 4, 5]], pos, skip=(5,))
+    out = core.process()  # latest views of everyone, after sync_steps without a complete step
+    assert core.epoch == 1
+    assert sorted(a.receiver for a in out) == list(range(6))
+    assert core.partition == ((0, 1, 2), (3, 4, 5))
+
+
+def test_one_sided_view_is_answered_so_the_vehicle_stops_waiting(tower) -> None:
+    """4 confirmed leaving 5 while 5 still lists 4: mutual components split them; 5 later
+    confirms a merge with 4 that 4 does not share: 5 gets an answer (same groups, new epoch)."""
+    core = ControllerCore(tower, views_from="group")
+    pos = _positions(tower, 8.0)
+    feed_step(core, 0, [[0, 1, 2, 3], [4, 5]], pos)
+    core.process()
+    assert core.partition == ((0, 1, 2, 3), (4, 5)) and core.epoch == 1
+    for i, m in [(0, (0, 1, 2, 3)), (1, (0, 1, 2, 3)), (2, (0, 1, 2, 3)), (3, (0, 1, 2, 3)),
+                 (4, (4,)), (5, (4, 5))]:
+        core.on_state(state(i, 1, pos[i]))
+        core.on_group_report(report(i, 1, m, epoch=1))
+    out = core.process()
+    assert core.epoch == 2 and core.partition == ((0, 1, 2, 3), (4,), (5,))
+    assert {a.receiver: a.members for a in out}[5] == (5,)
+    for i, m in [(0, (0, 1, 2, 3)), (1, (0, 1, 2, 3)), (2, (0, 1, 2, 3)), (3, (0, 1, 2, 3)),
+                 (4, (4,)), (5, (4, 5))]:
+        core.on_state(state(i, 2, pos[i]))
+        core.on_group_report(report(i, 2, m, epoch=2))
+    out = core.process()
+    assert core.epoch == 3 and core.partition == ((0, 1, 2, 3), (4,), (5,))
+    assert core.events[-1].kind == "confirm"
+    # views that predate the current epoch do not trigger anything
+    for i, m in [(0, (0, 1, 2, 3)), (1, (0, 1, 2, 3)), (2, (0, 1, 2, 3)), (3, (0, 1, 2, 3)),
+                 (4, (4,)), (5, (4, 5))]:
+        core.on_state(state(i, 3, pos[i]))
+        core.on_group_report(report(i, 3, m, epoch=2))
+    assert core.process() == [] and core.epoch == 3
+
+
+def test_a_restarted_vehicle_gets_its_current_assignment_again(tower) -> None:
+    core = ControllerCore(tower, views_from="group", resend_s=0.5)
+    pos = _positions(tower, 8.0)
+    feed_step(core, 0, [[0, 1, 2], [3, 4, 5]], pos)
+    out = core.process()
+    core.sent(out, now_s=1.0)
+    feed_step(core, 1, [[0, 1, 2], [3, 4, 5]], pos, epoch=1)
+    assert core.process() == [] and not core.pending
+    # vehicle 4's process restarts: it flies epoch 0 again
+    feed_step(core, 2, [[0, 1, 2], [3, 4, 5]], pos, epoch={0: 1, 1: 1, 2: 1, 3: 1, 4: 0, 5: 1})
+    assert core.process() == []  # its old view is no reason for a new epoch
+    again = core.due_resends(1.1)
+    assert [(a.receiver, a.epoch) for a in again] == [(4, 1)]
+    assert again[0] is next(a for a in out if a.receiver == 4)

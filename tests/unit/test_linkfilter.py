@@ -12,6 +12,7 @@ import pytest
 from onboard import wire
 from onboard.recording import ReplayTransport
 from onboard.scenario import RadioConfig, load_scenario
+from onboard.transport import bus as bus_module
 from onboard.transport.bus import SwarmBus
 from onboard.transport.linkfilter import LinkFilter, loss_draw, segment_hits_box
 from onboard.world import Obstacle
@@ -169,7 +170,8 @@ def test_bus_link_filter_drops_exactly_what_geometry_says() -> None:
     assert link.counters["consumed"] >= consumed
 
 
-def test_positions_come_from_admm_x_and_unknown_is_dropped() -> None:
+def test_positions_come_from_admm_x_and_unknown_is_dropped(monkeypatch) -> None:
+    monkeypatch.setattr(bus_module, "PENDING_MAX_S", 0.1)
     world, radio = tower_world()
     t = ReplayTransport(samples=[])
     link = LinkFilter(0, dataclasses.replace(radio, loss_probability=0.0), seed=0)
@@ -178,6 +180,10 @@ def test_positions_come_from_admm_x_and_unknown_is_dropped() -> None:
     t.publish(wire.key_world("tower"), wire.encode(world, seq=1))
     dual = wire.AdmmDual(2, 0, 0.0, 1, 0, np.zeros((3, 2)), np.zeros((3, 2)))
     t.publish(wire.key_admm_dual("tower", 2, 0), wire.encode(dual, seq=1))
+    assert bus.drops("dropped_link") == {}  # held back: positions may still come
+    t0 = time.monotonic()
+    assert bus.wait_admm_dual(1, 0, {2}, 2.0) == ({}, {2})
+    assert 0.1 <= time.monotonic() - t0 < 1.0
     assert bus.drops("dropped_link") == {"unknown_position": 1}
     bus.publish(wire.AgentState(0, 0.0, np.array([10.0, 0.0]), np.zeros(2), "flying"))
     plan = np.array([[18.0, 0.0], [19.0, 0.0], [20.0, 0.0]])  # first point behind the tower
@@ -280,3 +286,73 @@ def test_waits_do_not_run_into_the_deadline_for_link_dropped_messages() -> None:
     t1 = time.monotonic()
     assert bus.wait_admm_x(5, 0, {2}, 0.1)[1] == {2}
     assert time.monotonic() - t1 >= 0.1
+
+
+def _tower_bus(**kw) -> tuple[ReplayTransport, SwarmBus]:
+    world, radio = tower_world()
+    t = ReplayTransport(samples=[])
+    link = LinkFilter(0, dataclasses.replace(radio, loss_probability=0.0, **kw), seed=0)
+    bus = SwarmBus(t, "tower", 0, link=link)
+    bus.start()
+    t.publish(wire.key_world("tower"), wire.encode(world, seq=1))
+    return t, bus
+
+
+def _send(t: ReplayTransport, msg: object, seq: int) -> None:
+    t.publish(wire.key_for("tower", msg), wire.encode(msg, seq=seq))
+
+
+def st(i: int, pos, step: int) -> wire.AgentState:
+    return wire.AgentState(i, 0.2 * step, np.asarray(pos, float), np.zeros(2), "flying", step=step)
+
+
+@pytest.mark.parametrize("order", ["own_first", "peer_first", "x_before_state"])
+def test_verdict_uses_positions_of_the_same_step_whatever_the_arrival_order(order: str) -> None:
+    """At step 1 the receiver sits behind the tower from the peer, at step 2 it has moved out of
+    the shadow: messages of step 2 are consumed however they interleave with its own state."""
+    t, bus = _tower_bus()
+    peer_pos = np.array([18.0, 0.0])
+    bus.publish(st(0, [10.0, 0.0], 1))  # step 1: the tower (14, 0) is in between
+    _send(t, st(2, peer_pos, 1), 1)
+    assert bus.drops("dropped_link") == {"blocked": 1}
+    x2 = wire.AdmmX(2, 0.4, 2, 0, np.vstack([peer_pos, peer_pos]))
+    if order == "own_first":
+        bus.publish(st(0, [10.0, 6.0], 2))
+        _send(t, st(2, peer_pos, 2), 2)
+        _send(t, x2, 3)
+    elif order == "peer_first":
+        _send(t, st(2, peer_pos, 2), 2)
+        _send(t, x2, 3)
+        assert 2 not in bus.latest_states() or bus.latest_states()[2].step != 2  # held back
+        bus.publish(st(0, [10.0, 6.0], 2))
+    else:
+        bus.publish(st(0, [10.0, 6.0], 2))
+        _send(t, x2, 3)  # overtook the peer's state of step 2: held until it is known
+        _send(t, st(2, peer_pos, 2), 2)
+    got, missed = bus.wait_states(2, {2}, 0.0)
+    assert set(got) == {2} and not missed
+    got, missed = bus.wait_admm_x(2, 0, {2}, 0.0)
+    assert set(got) == {2} and not missed
+    assert bus.drops("dropped_link") == {"blocked": 1}
+
+
+def test_held_back_messages_are_judged_after_a_deadline(monkeypatch) -> None:
+    monkeypatch.setattr(bus_module, "PENDING_MAX_S", 0.1)
+    t, bus = _tower_bus()
+    bus.publish(st(0, [10.0, 6.0], 1))
+    _send(t, st(2, [18.0, 0.0], 1), 1)
+    _send(t, st(2, [18.0, 0.0], 2), 2)  # our own state of step 2 never comes
+    t0 = time.monotonic()
+    got, missed = bus.wait_states(2, {2}, 2.0)
+    assert set(got) == {2} and not missed  # judged on the newest positions after 0.1 s
+    assert 0.1 <= time.monotonic() - t0 < 1.0
+
+
+def test_message_before_own_position_is_known_is_held_not_dropped() -> None:
+    t, bus = _tower_bus()
+    _send(t, st(3, [10.0, 5.0], 0), 1)  # we have not published anything yet
+    assert 3 not in bus.latest_states()
+    bus.publish(st(0, [10.0, 0.0], 0))
+    got, missed = bus.wait_states(0, {3}, 0.0)
+    assert set(got) == {3} and not missed
+    assert bus.drops("dropped_link") == {}

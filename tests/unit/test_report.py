@@ -159,3 +159,16 @@ def test_report_names_a_bad_ground_truth_line(tmp_path) -> None:
         fh.write("oops,0,1,2,0,0,0,0,1,offboard\n")
     with pytest.raises(ConfigError, match=r"ground_truth.csv: line \d+"):
         load_run(bad)
+
+
+def test_report_reads_ground_truth_npz(tmp_path) -> None:
+    run, sc, _s, _m = make_run(tmp_path, parts=("ground_truth",))
+    data_csv = load_run(run, sc)
+    rows = list(csv.DictReader((run / "ground_truth.csv").open()))
+    np.savez(run / "ground_truth.npz", **{k: np.array([float(r[k]) for r in rows])
+                                         for k in ("t", "id", "x", "y")})
+    (run / "ground_truth.csv").unlink()
+    data_npz = load_run(run, sc)
+    assert sorted(data_npz.paths) == sorted(data_csv.paths)
+    for i in data_csv.paths:
+        assert np.allclose(data_npz.paths[i][1], data_csv.paths[i][1])

@@ -29,7 +29,15 @@ def sample_messages() -> list[object]:
         wire.AgentState(
             3, 1.25, rng.normal(size=2), rng.normal(size=2), "flying", health=5, step=7
         ),
-        wire.AdmmX(2, 0.4, step=2, iteration=1, positions_m=rng.normal(size=(h, 2))),
+        wire.AdmmX(
+            2,
+            0.4,
+            step=2,
+            iteration=1,
+            positions_m=rng.normal(size=(h, 2)),
+            proposed_neighbours=(0, 3),
+            group_id=4,
+        ),
         wire.AdmmDual(
             1, 4, 0.4, step=2, iteration=0, z_m=rng.normal(size=(h, 2)), lam=rng.normal(size=(h, 2))
         ),
@@ -126,6 +134,32 @@ def assert_same(a: object, b: object) -> None:
             np.testing.assert_array_equal(np.array(va), np.array(vb))
         else:
             assert va == vb, f.name
+
+
+def test_samples_exercise_every_field() -> None:
+    """A field added to a message must reach the codec: the samples give every field with a
+    default a non-default value somewhere, so a field the codec forgets fails the round trip."""
+    samples = sample_messages()
+    for cls in wire.MESSAGE_TYPES:
+        mine = [m for m in samples if type(m) is cls]
+        assert mine, f"no sample of {cls.__name__}"
+        for f in dataclasses.fields(cls):
+            if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+                continue
+            default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+            assert any(repr(getattr(m, f.name)) != repr(default) for m in mine), (
+                f"{cls.__name__}.{f.name}: give it a non-default value in sample_messages()"
+            )
+
+
+def test_messages_of_an_older_peer_without_optional_fields_decode() -> None:
+    x = next(m for m in sample_messages() if isinstance(m, wire.AdmmX))
+
+    def old_x(h: list) -> None:
+        del h[5][3:]
+
+    dec = wire.decode(_repack(wire.encode(x, seq=1), old_x))
+    assert dec.msg.proposed_neighbours == () and dec.msg.group_id == -1
 
 
 @pytest.mark.parametrize("msg", sample_messages(), ids=lambda m: type(m).__name__)

@@ -143,3 +143,24 @@ def test_one_field_replaced_by_garbage(payload: bytes, which: int, value: object
 def test_deep_nesting_is_refused_quickly() -> None:
     deep = b"\x91" * 100_000 + b"\xc0"  # 100k nested one-element arrays
     assert decode_or_error(deep) is None
+
+
+@pytest.mark.parametrize(
+    "payload",
+    [
+        b"\xc6\x7f\xff\xff\xff" + b"x" * 16,  # bin32 claiming 2 GiB
+        b"\xdb\x7f\xff\xff\xff" + b"x" * 16,  # str32 claiming 2 GiB
+        b"\xdd\xff\xff\xff\xff" + b"\xc0" * 16,  # array32 claiming 4 G elements
+        b"\xdf\xff\xff\xff\xff" + b"\xc0" * 16,  # map32 claiming 4 G entries
+        b"\x92\xc6\x00\x10\x00\x00" + b"\x00" * 64 + b"\xc0",  # inner message claiming 1 MiB
+    ],
+)
+def test_declared_sizes_beyond_the_limits_allocate_nothing_big(payload: bytes) -> None:
+    assert decode_or_error(payload) is None
+    assert decode_or_error(payload, KEY) is None
+
+
+def test_inner_header_claiming_huge_array_allocates_nothing_big() -> None:
+    inner = b"\x96\x01\x02\x01\x01\xcb" + b"\x00" * 8 + b"\xdd\xff\xff\xff\xff"
+    payload = msgpack.packb([inner, None], use_bin_type=True)
+    assert decode_or_error(payload) is None

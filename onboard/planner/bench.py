@@ -1,0 +1,202 @@
+"""``swarm-bench planner``: timings of the planner core and its distance to the central optimum.
+
+Problem size as in the paper's setting: horizon N = 20, 5 agents (4 neighbours each) and 3
+obstacles (a corridor of two walls and a block behind it), in-process exchanges
+(:mod:`onboard.planner.harness`). Prints a table and optionally writes JSON with
+``prediction_ms.{qp,ipopt}``, ``coordination_ms``, ``control_update_ms.{m1,m2,m5}``,
+``control_update_ms_ipopt.m2``, ``hsignature_ms.{10,100,1000}``, ``admm_central_gap`` and the
+machine and library versions. Targets (checked here, reported, never asserted in tests): m=2
+control update <= 3 ms median per agent with qp and >= 4x faster than ipopt; class key with
+1000 obstacles <= 1 ms; gap <= 2 %.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import os
+import platform
+import sys
+import time
+from collections.abc import Sequence
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+
+def _stats(values: Sequence[float]) -> dict[str, float]:
+    arr = np.asarray(values, dtype=float)
+    if arr.size == 0:
+        return {"median": float("nan"), "p95": float("nan"), "n": 0}
+    return {"median": float(np.median(arr)), "p95": float(np.percentile(arr, 95)),
+            "n": int(arr.size)}
+
+
+def bench_scenario(count: int = 5):
+    """The benchmark's world: N = 20, ``count`` agents, two walls and a block."""
+    from onboard.scenario import ObstacleConfig, load_scenario
+
+    sc = load_scenario("empty", count=count)
+    obstacles = (
+        ObstacleConfig(center=(10.0, -7.0), size=(2.0, 10.0), name="wall_west"),
+        ObstacleConfig(center=(10.0, 7.0), size=(2.0, 10.0), name="wall_east"),
+        ObstacleConfig(center=(17.0, 1.0), size=(1.5, 1.5), name="block"),
+    )
+    return dataclasses.replace(sc, name="bench", obstacles=obstacles,
+                               vehicles=dataclasses.replace(sc.vehicles, count=count,
+                                                            formation=dataclasses.replace(
+                                                                sc.vehicles.formation,
+                                                                radius_m=2.0)))
+
+
+def _harness_timings(scenario, *, backend: str, iterations: int, steps: int):
+    from onboard.planner.harness import Harness
+
+    h = Harness(scenario, backend=backend, iterations=iterations)
+    res = h.run(steps, stop_on_arrival=False)
+    return res
+
+
+def _machine() -> dict[str, object]:
+    import casadi
+    import scipy
+
+    cpu = platform.processor() or ""
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    return {"platform": platform.platform(), "python": sys.version.split()[0], "cpu": cpu,
+            "cpu_count": os.cpu_count(), "numpy": np.__version__, "scipy": scipy.__version__,
+            "casadi": casadi.__version__}
+
+
+def hsignature_timings(counts=(10, 100, 1000), repeats: int = 50) -> dict[str, float]:
+    """Median time [ms] of the class key of a 50-point plan among ``count`` obstacles."""
+    from onboard.planner.hsignature import plan_class_key
+    from onboard.world import Obstacle
+
+    rng = np.random.default_rng(0)
+    out = {}
+    plan = np.c_[np.linspace(-20.0, 20.0, 48), 4.0 * np.sin(np.linspace(0.0, 3.0, 48))]
+    for n in counts:
+        obstacles = [Obstacle(i, rng.uniform([-60.0, -40.0], [60.0, 40.0]), [0.6, 0.6])
+                     for i in range(n)]
+        plan_class_key([-22.0, 0.0], plan, [25.0, 0.0], obstacles)
+        times = []
+        for _ in range(repeats):
+            t = time.perf_counter()
+            plan_class_key([-22.0, 0.0], plan, [25.0, 0.0], obstacles)
+            times.append((time.perf_counter() - t) * 1e3)
+        out[str(n)] = float(np.median(times))
+    return out
+
+
+def central_gap(scenario, iterations: int = 200, rho: float = 20.0) -> dict[str, float]:
+    """Relative gap of the distributed solution to the centralised IPOPT optimum on the
+    benchmark world's first (static) problem, after ``iterations`` ADMM iterations."""
+    from onboard.planner.admm import AdmmAgent
+    from onboard.planner.central import joint_cost, solve_central
+    from onboard.planner.metrics import neighbour_set
+
+    n = scenario.vehicles.count
+    cfg = dataclasses.replace(scenario.planner, rho=rho)
+    pos = scenario.start_positions() + np.array([4.0, 0.0])
+    dest = scenario.goal_positions()
+    heard = {i: set(range(n)) - {i} for i in range(n)}
+    nb = neighbour_set({i: pos[i] for i in range(n)}, heard, dict.fromkeys(range(n), 0))
+    agents = [AdmmAgent(i, cfg, scenario.vehicles) for i in range(n)]
+    obstacles = scenario.obstacles_at_start()
+    for i, a in enumerate(agents):
+        a.freeze_linearisation = True
+        a.set_goal(dest[i])
+        a.set_neighbours({j: dest[i] - dest[j] for j in nb[i]})
+        a.begin_step(0, 0.0, pos[i], [1.5, 0.0], obstacles, {j: pos[j] for j in range(n)})
+    for _ in range(iterations):
+        xs = {a.agent_id: a.predict() for a in agents}
+        for a in agents:
+            a.receive_x({j: xs[j] for j in a.neighbours})
+        duals = {a.agent_id: a.coordinate() for a in agents}
+        for a in agents:
+            a.receive_dual({j: duals[j][a.agent_id] for j in a.neighbours})
+    central = solve_central(agents)
+    admm = joint_cost(agents, {a.agent_id: a.plan.inputs_mps2 for a in agents})
+    return {"gap": abs(admm - central.cost) / abs(central.cost), "admm_cost": admm,
+            "central_cost": central.cost, "iterations": iterations, "rho": rho,
+            "primal_residual": max(a.residuals[0] for a in agents)}
+
+
+def run(steps: int = 80, ipopt_steps: int = 25) -> dict[str, object]:
+    sc = bench_scenario()
+    out: dict[str, object] = {"problem": {"horizon": sc.planner.horizon,
+                                          "agents": sc.vehicles.count, "neighbours": 4,
+                                          "obstacles": len(sc.obstacles)}}
+    runs = {}
+    for m in (1, 2, 5):
+        t = time.perf_counter()
+        runs[m] = _harness_timings(sc, backend="qp", iterations=m, steps=steps)
+        log.info("qp m=%d: %d steps in %.1f s", m, steps, time.perf_counter() - t)
+    ip = _harness_timings(sc, backend="ipopt", iterations=2, steps=ipopt_steps)
+    out["prediction_ms"] = {"qp": _stats(runs[2].prediction_ms),
+                            "ipopt": _stats(ip.prediction_ms)}
+    out["coordination_ms"] = _stats(runs[2].coordination_ms)
+    out["control_update_ms"] = {f"m{m}": _stats(r.update_ms) for m, r in runs.items()}
+    out["control_update_ms_ipopt"] = {"m2": _stats(ip.update_ms)}
+    out["hsignature_ms"] = hsignature_timings()
+    gap = central_gap(sc)
+    out["admm_central_gap"] = gap["gap"]
+    out["admm_central"] = gap
+    q2 = out["control_update_ms"]["m2"]["median"]
+    i2 = out["control_update_ms_ipopt"]["m2"]["median"]
+    out["targets"] = {
+        "m2_update_le_3ms": bool(q2 <= 3.0),
+        "qp_4x_faster_than_ipopt": bool(i2 >= 4.0 * q2),
+        "hsignature_1000_le_1ms": bool(out["hsignature_ms"]["1000"] <= 1.0),
+        "gap_le_2pct": bool(gap["gap"] <= 0.02),
+        "qp_speedup": i2 / q2 if q2 > 0 else float("nan"),
+    }
+    out["machine"] = _machine()
+    return out
+
+
+def _table(res: dict) -> str:
+    rows = [("prediction qp [ms]", res["prediction_ms"]["qp"]),
+            ("prediction ipopt [ms]", res["prediction_ms"]["ipopt"]),
+            ("coordination [ms]", res["coordination_ms"])]
+    rows += [(f"control update qp {k} [ms]", v) for k, v in res["control_update_ms"].items()]
+    rows.append(("control update ipopt m2 [ms]", res["control_update_ms_ipopt"]["m2"]))
+    lines = [f"{'quantity':34s} {'median':>10s} {'p95':>10s}"]
+    lines += [f"{name:34s} {v['median']:10.3f} {v['p95']:10.3f}" for name, v in rows]
+    for n, v in res["hsignature_ms"].items():
+        lines.append(f"{'class key, ' + n + ' obstacles [ms]':34s} {v:10.3f}")
+    lines.append(f"{'ADMM / central gap':34s} {res['admm_central_gap']:10.4f}")
+    for k, v in res["targets"].items():
+        lines.append(f"target {k}: {v}")
+    return "\n".join(lines)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="swarm-bench planner", description=__doc__.split("\n")[0])
+    parser.add_argument("--json", metavar="FILE", help="also write the results as JSON")
+    parser.add_argument("--steps", type=int, default=80, help="control steps per qp run")
+    parser.add_argument("--ipopt-steps", type=int, default=25, help="control steps of the ipopt run")
+    args = parser.parse_args(argv)
+    if args.steps < 2 or args.ipopt_steps < 2:
+        parser.error("--steps and --ipopt-steps must be >= 2")
+    res = run(args.steps, args.ipopt_steps)
+    sys.stdout.write(_table(res) + "\n")
+    if args.json:
+        try:
+            with open(args.json, "w", encoding="utf-8") as f:
+                json.dump(res, f, indent=2)
+        except OSError as e:
+            sys.stderr.write(f"swarm-bench planner: cannot write {args.json}: {e.strerror}\n")
+            return 1
+    return 0

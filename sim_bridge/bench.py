@@ -1,0 +1,47 @@
+"""``swarm-bench``: the product's benchmarks, one subcommand each.
+
+``swarm-bench planner [--json FILE]`` times the planner core (onboard.planner.bench).
+Further subcommands (e.g. ``tables``) register in ``_SUBCOMMANDS`` below.
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Callable, Sequence
+
+
+def _planner(argv: Sequence[str]) -> int:
+    from onboard.planner.bench import main as planner_main
+
+    return planner_main(list(argv))
+
+
+# subcommand -> (one-line help, entry taking the remaining arguments and returning an exit code)
+_SUBCOMMANDS: dict[str, tuple[str, Callable[[Sequence[str]], int]]] = {
+    "planner": ("time the planner core and its gap to the central optimum", _planner),
+    # "tables": (..., _tables),   # added by the reports work
+}
+
+
+def _usage() -> str:
+    lines = ["usage: swarm-bench <subcommand> [options]", "", "subcommands:"]
+    lines += [f"  {name:10s} {text}" for name, (text, _) in _SUBCOMMANDS.items()]
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = list(sys.argv[1:] if argv is None else argv)
+    if not args or args[0] in ("-h", "--help"):
+        sys.stdout.write(_usage())
+        return 0 if args else 2
+    name, rest = args[0], args[1:]
+    entry = _SUBCOMMANDS.get(name)
+    if entry is None:
+        sys.stderr.write(f"swarm-bench: unknown subcommand {name!r}: expected one of "
+                         f"{sorted(_SUBCOMMANDS)}\n")
+        return 2
+    return entry[1](rest)
+
+
+def entry() -> None:
+    sys.exit(main())

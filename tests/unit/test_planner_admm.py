@@ -1,0 +1,134 @@
+"""The ADMM agent: convergence to the centralised optimum, warm start, neighbour changes."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from onboard.planner.admm import AdmmAgent
+from onboard.planner.central import formation_violation, joint_cost, solve_central
+from onboard.planner.metrics import neighbour_set
+from onboard.scenario import load_scenario
+from onboard.wire import AdmmDual, AdmmX
+from onboard.world import Obstacle
+
+pytestmark = pytest.mark.unit
+
+
+def _team(n, obstacles, *, rho=20.0, warm_start=True, shift=(8.0, 0.0)):
+    sc = load_scenario("empty", count=n)
+    cfg = dataclasses.replace(sc.planner, rho=rho, warm_start=warm_start)
+    pos = sc.start_positions() + np.asarray(shift)
+    dest = sc.goal_positions()
+    heard = {i: set(range(n)) - {i} for i in range(n)}
+    nb = neighbour_set({i: pos[i] for i in range(n)}, heard, dict.fromkeys(range(n), 0))
+    agents = [AdmmAgent(i, cfg, sc.vehicles) for i in range(n)]
+    for i, a in enumerate(agents):
+        a.freeze_linearisation = True
+        a.set_goal(dest[i])
+        a.set_neighbours({j: dest[i] - dest[j] for j in nb[i]})
+    return agents, pos, obstacles
+
+
+def _begin(agents, k, t, pos, vel, obstacles):
+    for i, a in enumerate(agents):
+        a.begin_step(k, t, pos[i], vel[i], obstacles, {})
+
+
+def _iterate(agents, count, tol=None):
+    for it in range(count):
+        xs = {a.agent_id: a.predict() for a in agents}
+        for a in agents:
+            a.receive_x({j: xs[j] for j in a.neighbours})
+        duals = {a.agent_id: a.coordinate() for a in agents}
+        for a in agents:
+            a.receive_dual({j: duals[j][a.agent_id] for j in a.neighbours})
+        if tol is not None and max(a.residuals[0] for a in agents) < tol:
+            return it + 1
+    return count
+
+
+@pytest.mark.parametrize(("n", "iters"), [(4, 200), (12, 500)])
+def test_admm_converges_to_the_centralised_cost(n, iters):
+    obstacles = (Obstacle(0, [14.0, 1.0], [2.0, 2.0]),)
+    agents, pos, obs = _team(n, obstacles)
+    vel = np.tile([1.0, 0.0], (n, 1))
+    _begin(agents, 0, 0.0, pos, vel, obs)
+    _iterate(agents, iters)
+    central = solve_central(agents)
+    assert central.success
+    plans = {a.agent_id: a.plan.positions_m for a in agents}
+    admm_cost = joint_cost(agents, {a.agent_id: a.plan.inputs_mps2 for a in agents})
+    gap = abs(admm_cost - central.cost) / central.cost
+    assert gap <= 0.02, (admm_cost, central.cost)
+    assert max(a.residuals[0] for a in agents) < 5e-3  # primal residual [m] (RMS) to ~0
+    assert formation_violation(agents, plans) < 0.05
+    assert formation_violation(agents, central.positions_m) < 1e-6
+
+
+def _iterations_to_optimum(agents, target, limit=400):
+    """ADMM iterations until the plans are within 5 cm of the centralised optimum."""
+    for it in range(limit):
+        _iterate(agents, 1)
+        err = max(float(np.max(np.abs(a.plan.positions_m - target[a.agent_id])))
+                  for a in agents)
+        if err < 0.05:
+            return it + 1
+    return limit
+
+
+def test_warm_start_cuts_the_iterations():
+    counts = {}
+    for warm in (True, False):
+        agents, pos, obs = _team(4, (), warm_start=warm)
+        vel = np.tile([1.0, 0.0], (4, 1))
+        _begin(agents, 0, 0.0, pos, vel, obs)
+        _iterate(agents, 300)
+        # the next control step, from where the plans say the vehicles are
+        pos1 = np.array([a.plan.positions_m[1] for a in agents])
+        vel1 = np.array([a.plan.velocities_mps[1] for a in agents])
+        _begin(agents, 1, agents[0].ts, pos1, vel1, obs)
+        target = solve_central(agents).positions_m
+        counts[warm] = _iterations_to_optimum(agents, target)
+    assert counts[True] < counts[False], counts
+
+
+def test_neighbour_changes_and_message_handling():
+    sc = load_scenario("empty", count=3)
+    a = AdmmAgent(0, sc.planner, sc.vehicles)
+    a.set_goal([20.0, 0.0])
+    plan1 = np.c_[np.linspace(0, 4, a.H), np.full(a.H, 2.0)]
+    a.begin_step(0, 0.0, [0.0, 0.0], [0.0, 0.0], (), {1: plan1, 2: np.array([0.0, -2.0])})
+    a.set_neighbours({1: np.array([0.0, -2.0])})
+    assert a.neighbours == (1,)
+    peer = a._peers[1]
+    np.testing.assert_allclose(peer.x_j, plan1)  # a new neighbour starts from its latest plan
+    assert not np.any(peer.lam_ij) and not np.any(peer.lam_ji)
+    x = a.predict()
+    assert isinstance(x, AdmmX) and x.positions_m.shape == (a.H, 2) and x.sender == 0
+    bad = AdmmX(sender=1, t_s=0.0, step=0, iteration=0, positions_m=np.full((3, 2), np.nan))
+    a.receive_x({1: bad})  # malformed: ignored, the last x_j is kept
+    np.testing.assert_allclose(a._peers[1].x_j, plan1)
+    duals = a.coordinate()
+    assert set(duals) == {1} and isinstance(duals[1], AdmmDual) and duals[1].receiver == 1
+    a.receive_dual({})  # a neighbour that missed the exchange keeps its last values
+    a.set_neighbours({1: np.array([0.0, -2.0]), 2: np.array([0.0, 2.0])})
+    assert a.neighbours == (1, 2)
+    assert a._peers[1] is peer  # the unchanged neighbour keeps its state
+    a.set_neighbours({2: np.array([0.0, 2.0])})
+    assert a.neighbours == (2,) and 1 not in a._peers
+    # others as an AdmmX of the previous step is time-shifted onto the new step
+    prev = AdmmX(sender=1, t_s=0.0, step=0, iteration=1, positions_m=plan1)
+    a.begin_step(1, a.ts, x.positions_m[1], [0.0, 0.0], (), {1: prev})
+    np.testing.assert_allclose(a._others[1][0], plan1[1])
+    p, d = a.residuals
+    assert np.isfinite(p) and np.isfinite(d)
+
+
+def test_rejects_non_finite_state():
+    sc = load_scenario("empty", count=2)
+    a = AdmmAgent(0, sc.planner, sc.vehicles)
+    with pytest.raises(ValueError, match="finite"):
+        a.begin_step(0, 0.0, [np.nan, 0.0], [0.0, 0.0], (), {})
+    with pytest.raises(ValueError, match="backend"):
+        AdmmAgent(0, sc.planner, sc.vehicles, backend="nope")

@@ -1,0 +1,108 @@
+"""Prediction backends: qp against ipopt in a closed loop, avoidance, failure handling."""
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from onboard.planner import geometry
+from onboard.planner.admm import AdmmAgent
+from onboard.planner.prediction import IpoptPredictor
+from onboard.planner.types import SolveStatus
+from onboard.scenario import PlannerConfig, VehiclesConfig
+from onboard.world import Obstacle
+
+pytestmark = pytest.mark.unit
+
+OBSTACLES = (
+    Obstacle(0, [7.0, 0.3], [2.0, 2.0]),
+    Obstacle(1, [14.0, -1.8], [3.0, 1.2], rotation_rad=0.4),
+    Obstacle(2, [11.0, 4.0], [1.0, 1.0], velocity_mps=[0.0, -0.6]),
+)
+
+
+def _agent(backend="qp", **planner_kw):
+    cfg = dataclasses.replace(PlannerConfig(), escape_tilt_deg=0.0, hyperplane_updates=2,
+                              **planner_kw)
+    return AdmmAgent(0, cfg, VehiclesConfig(), backend=backend)
+
+
+def _clearance(plan, t0, ts):
+    worst = math.inf
+    for k in range(1, plan.shape[0]):
+        for ob in OBSTACLES:
+            worst = min(worst, float(geometry.distance_to_rect(ob, t0 + k * ts, plan[k:k + 1])[0]))
+    return worst
+
+
+def test_qp_and_ipopt_agree_in_a_closed_loop():
+    agent = _agent()
+    ip = IpoptPredictor(horizon=agent.N, ts_s=agent.ts, max_speed_mps=agent.veh.max_speed_mps,
+                        max_accel_mps2=agent.veh.max_accel_mps2, eta=agent.cfg.eta,
+                        slack_weight=agent.cfg.slack_weight, obstacle_slots=agent.predictor.O,
+                        separation_slots=agent.predictor.S)
+    agent.set_goal([22.0, 0.5])
+    pos, vel = np.array([0.0, 0.8]), np.zeros(2)
+    rel, n = [], 0
+    need = agent.obstacle_clearance_m
+    for k in range(70):
+        t = k * agent.ts
+        agent.begin_step(k, t, pos, vel, OBSTACLES, {})
+        prob = agent._problem()
+        r_ip = ip.solve(prob, agent.x.copy(), agent._warm_u.copy())
+        agent.predict()
+        agent.coordinate()
+        r_qp = agent.plan
+        assert r_qp.ok and r_ip.ok and not r_qp.fallback
+        if r_qp.slack_max < 1e-6 and r_ip.slack_max < 1e-6:
+            n += 1
+            # relative difference; costs below 1 (the plan tracks its reference almost
+            # exactly) are compared absolutely, a relative figure of ~0 / ~0 means nothing
+            rel.append((r_qp.cost - r_ip.cost) / max(abs(r_ip.cost), 1.0))
+            assert _clearance(r_qp.positions_m, t, agent.ts) >= need - 1e-6
+            assert _clearance(r_ip.positions_m, t, agent.ts) >= need - 1e-5
+        pos, vel = r_qp.positions_m[1], r_qp.velocities_mps[1]
+    rel = np.array(rel)
+    assert n >= 60
+    assert np.mean(np.abs(rel) <= 0.01) >= 0.95, np.sort(rel)[-5:]
+    assert np.linalg.norm(pos - [22.0, 0.5]) < 6.0  # it made progress past the obstacles
+
+
+def test_solver_failure_never_raises_nor_returns_nan():
+    agent = _agent()
+    agent.set_goal([10.0, 0.0])
+    agent.begin_step(0, 0.0, [0.0, 0.0], [1.0, 0.0], OBSTACLES, {})
+    agent.predict()
+    agent.coordinate()
+    good = agent.plan
+
+    def boom(*a, **k):
+        raise RuntimeError("solver crashed")
+
+    agent.predictor.solve = boom
+    agent.begin_step(1, agent.ts, good.positions_m[1], good.velocities_mps[1], OBSTACLES, {})
+    msg = agent.predict()
+    plan = agent.plan
+    assert plan.status == SolveStatus.ERROR and plan.fallback and not plan.ok
+    assert np.all(np.isfinite(msg.positions_m))
+    np.testing.assert_allclose(plan.positions_m[:-1], good.positions_m[1:], atol=1e-9)
+    # no previous plan at all: brake and hold
+    fresh = _agent()
+    fresh.predictor.solve = boom
+    fresh.begin_step(0, 0.0, [0.0, 0.0], [2.0, 0.0], OBSTACLES, {})
+    fresh.predict()
+    hold = fresh.plan
+    assert hold.fallback and np.all(np.isfinite(hold.positions_m))
+    assert np.linalg.norm(hold.velocities_mps[-1]) < 1e-9
+
+
+def test_slack_keeps_an_infeasible_start_solvable():
+    agent = _agent()
+    agent.set_goal([10.0, 0.0])
+    # starting inside the clearance band of obstacle 0, heading into it
+    agent.begin_step(0, 0.0, [5.8, 0.3], [2.0, 0.0], OBSTACLES, {})
+    agent.predict()
+    plan = agent.plan
+    assert plan.ok and plan.slack_max > 0.0
+    assert np.all(np.isfinite(plan.positions_m))

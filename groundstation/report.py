@@ -5,7 +5,8 @@ Works from whatever the run folder holds:
 - ``summary.json`` (the launcher's): scenario parameters, metrics, split/merge events;
 - ``ground_truth.csv`` (columns t,id,x,y,vx,vy,ax,ay,armed,mode) or ``ground_truth.npz`` (same
   arrays): the travelled paths;
-- ``traffic.mcap``: plans (``Telemetry.plan_m``), group views (``GroupReport`` /
+- ``traffic.mcap``: plans (``Telemetry.plan_m``), groups (the ground station's ``Assignment``
+  members; without a ground station the vehicles' views, ``GroupReport`` /
   ``Telemetry.members``), the world (``WorldMsg``: obstacles, the moving ones' tracks), and the
   vehicles' own positions when there is no ground truth.
 
@@ -53,6 +54,8 @@ class RunData:
     plans: dict[int, list[tuple[float, np.ndarray, tuple[int, ...], int]]] = field(default_factory=dict)
     # group views: id -> list of (t_s, step, members)
     views: dict[int, list[tuple[float, int, tuple[int, ...]]]] = field(default_factory=dict)
+    # ground-station assignments: id -> list of (t_s, epoch, members), first copy of each epoch
+    assignments: dict[int, list[tuple[float, int, tuple[int, ...]]]] = field(default_factory=dict)
     worlds: list[wire.WorldMsg] = field(default_factory=list)
     events: list[dict] = field(default_factory=list)  # {"t", "kind", "groups"}
     malformed: int = 0
@@ -150,10 +153,16 @@ def _read_traffic(run_dir: Path, data: RunData) -> None:
                 state_paths.setdefault(msg.sender, []).append((msg.t_s, np.asarray(msg.pos_m, float)))
         elif isinstance(msg, wire.WorldMsg):
             data.worlds.append(msg)
+        elif isinstance(msg, wire.Assignment):
+            rows = data.assignments.setdefault(msg.receiver, [])
+            if all(e != msg.epoch for _, e, _ in rows):
+                rows.append((msg.t_s, msg.epoch, tuple(msg.members)))
     for v in data.plans.values():
         v.sort(key=lambda r: r[0])
     for v in data.views.values():
         v.sort(key=lambda r: r[0])
+    for v in data.assignments.values():
+        v.sort(key=lambda r: (r[0], r[1]))
     if not data.paths:
         for i, rows in state_paths.items():
             rows.sort(key=lambda r: r[0])
@@ -243,6 +252,15 @@ def plan_at(data: RunData, i: int, t_s: float):
 
 
 def members_at(data: RunData, i: int, t_s: float) -> tuple[int, ...]:
+    """Vehicle i's group at ``t_s``: the ground station's latest assignment (the whole swarm
+    before the first one), or, in a run without ground station, its own reported view."""
+    if data.assignments:
+        rows = data.assignments.get(i, [])
+        k = int(np.searchsorted([r[0] for r in rows], t_s, side="right")) - 1
+        if k >= 0:
+            return rows[k][2]
+        n = data.scenario.vehicles.count if data.scenario is not None else len(data.paths)
+        return tuple(range(n))
     p = plan_at(data, i, t_s)
     if p is not None and p[2]:
         return p[2]

@@ -16,10 +16,16 @@ def _planner(argv: Sequence[str]) -> int:
     return planner_main(list(argv))
 
 
+def _tables(argv: Sequence[str]) -> int:
+    from sim_bridge.tables import main as tables_main
+
+    return tables_main(list(argv))
+
+
 # subcommand -> (one-line help, entry taking the remaining arguments and returning an exit code)
 _SUBCOMMANDS: dict[str, tuple[str, Callable[[Sequence[str]], int]]] = {
     "planner": ("time the planner core and its gap to the central optimum", _planner),
-    # "tables": (..., _tables),   # added by the reports work
+    "tables": ("the paper's Tables I and II (missions over m and rho)", _tables),
 }
 
 

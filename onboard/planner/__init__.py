@@ -7,6 +7,20 @@ Modules: :mod:`dynamics` (double integrator), :mod:`geometry` (rectangles, hyper
 keys and the scalar H), :mod:`grouping` (group views with hysteresis), :mod:`metrics`,
 :mod:`harness` (M agents in-process), :mod:`central` (centralised IPOPT reference) and
 :mod:`bench` (``swarm-bench planner``).
+
+Grouping in a control loop (what :mod:`onboard.planner.harness` does)::
+
+    axis = goal_center - start_center                       # the mission axis, common to all
+    key_obs = hsignature.key_obstacles(obstacles)           # radio-blocking ones
+    key = hsignature.agent_class_key(plan.positions_m, goal_center, key_obs, axis_m=axis, t_s=t)
+    # publish key as GroupReport.hclass; with the reports heard back:
+    rel = hsignature.ClassRelation(goal_center, key_obs, axis_m=axis, t_s=t)
+    view = tracker.update(key, {j: (r.hclass, set(r.visible)) for j, r in reports.items()},
+                          heard, positions={self_id: p, **positions_of_heard}, same=rel.same)
+
+The key is the winding numbers of the agent's own loop (its position -> plan -> goal centre
+-> back), listing only obstacles the plan has reached; the pairwise relation corrects for the
+different start points, so no formation centre is needed (see :mod:`hsignature`).
 """
 
 from onboard.planner.admm import AdmmAgent

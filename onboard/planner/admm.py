@@ -23,6 +23,7 @@ from __future__ import annotations
 import logging
 import math
 from collections.abc import Mapping, Sequence
+from dataclasses import replace
 
 import numpy as np
 
@@ -410,8 +411,6 @@ class AdmmAgent:
             if status not in (SolveStatus.ERROR, SolveStatus.INFEASIBLE):
                 status = SolveStatus.ERROR
             base = self._shifted if self._shifted is not None else self.hold_plan()
-            from dataclasses import replace
-
             plan = replace(base, status=status, fallback=True,
                            solve_time_s=res.solve_time_s if res is not None else 0.0)
             log.debug("agent %d step %d: prediction %s, flying the fallback plan",

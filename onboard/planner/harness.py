@@ -155,7 +155,6 @@ class Harness:
     def run(self, max_steps: int = 600, *, stop_on_arrival: bool = True) -> HarnessResult:
         ts = self.cfg.ts_s
         tol = self.sc.goal.arrival_tolerance_m
-        r_v = self.sc.vehicles.radius_m
         traj = [self.pos.copy()]
         vels = [self.vel.copy()]
         inputs = []
@@ -263,7 +262,6 @@ class Harness:
         res.positions_m = np.array(traj)
         res.velocities_mps = np.array(vels)
         res.inputs_mps2 = np.array(inputs)
-        del r_v
         return res
 
     def _consistent_groups(self) -> tuple[tuple[int, ...], ...] | None:

@@ -27,7 +27,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import casadi as ca
 import numpy as np
@@ -542,8 +542,6 @@ class IpoptPredictor(_Base):
 
 
 def _with(res: PredictionResult, **changes) -> PredictionResult:
-    from dataclasses import replace
-
     return replace(res, **changes)
 
 

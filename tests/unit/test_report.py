@@ -172,3 +172,31 @@ def test_report_reads_ground_truth_npz(tmp_path) -> None:
     assert sorted(data_npz.paths) == sorted(data_csv.paths)
     for i in data_csv.paths:
         assert np.allclose(data_npz.paths[i][1], data_csv.paths[i][1])
+
+
+def test_groups_come_from_the_ground_station_assignments_when_recorded(tmp_path) -> None:
+    from groundstation.report import members_at
+
+    sc = load_scenario("tower")
+    run = tmp_path / "gsrun"
+    run.mkdir()
+    rt = ReplayTransport(samples=())
+    rec = Recorder(rt, sc.swarm_id, run / "traffic.mcap")
+    pos = sc.start_positions()
+    for seq, (k, view) in enumerate([(0, (0, 1, 2)), (5, (0, 1, 2, 3))], start=1):
+        # vehicle 0 reports a one-sided view; the ground station decided (0, 1, 2) at t = 0.5
+        m = wire.Telemetry(
+            sender=0, t_s=k * TS, step=k, mode="flying", pos_m=pos[0], vel_mps=np.zeros(2),
+            plan_m=np.tile(pos[0], (2, 1)), neighbours=(), group_id=0, epoch=1,
+            prediction_ms=0.0, coordination_ms=0.0, waiting_ms=0.0, update_ms=0.0,
+            primal_residual=0.0, dual_residual=0.0, fitness_deg=0.0, solver_status="ok",
+            slack=0.0, arrived=False, members=view)
+        rt.publish(wire.key_telemetry(sc.swarm_id, 0), wire.encode(m, seq=seq))
+    a = wire.Assignment(sender=wire.GROUND_ID, t_s=0.5, receiver=0, epoch=1, group_id=0,
+                        members=(0, 1, 2), destination_m=np.zeros(2), group_center_m=np.zeros(2),
+                        offsets_m={1: np.ones(2), 2: np.ones(2)})
+    rt.publish(wire.key_assign(sc.swarm_id, 0), wire.encode(a, seq=9))
+    rec.close()
+    data = load_run(run, sc)
+    assert members_at(data, 0, 0.1) == tuple(range(6))  # before the first assignment: everyone
+    assert members_at(data, 0, 1.0) == (0, 1, 2)  # the station's groups, not the view (0,1,2,3)

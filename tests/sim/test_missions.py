@@ -1,0 +1,100 @@
+"""Whole missions: simulator + onboard processes + ground station + recorder, in lockstep."""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import sys
+
+import pytest
+
+from tests.sim.conftest import fly
+
+pytestmark = pytest.mark.sim
+
+
+def _check_flown(m, *, expect_all: bool = True) -> None:
+    s = m.summary
+    assert s["collisions"] == [], f"collisions: {s['collisions']}\n{m.log_tail()}"
+    if expect_all:
+        assert s["success"] is True, f"mission failed: {s}\n{m.log_tail()}"
+        assert m.exit_code == 0
+        assert sorted(s["arrived"]) == list(range(s["n_agents"]))
+    r = s["parameters"]["vehicles"]["radius_m"]
+    assert s["min_separation_m"] >= 2 * r
+    if s["min_obstacle_clearance_m"] is not None:
+        assert s["min_obstacle_clearance_m"] > 0.0
+
+
+def test_empty_four_vehicles_px4(tmp_path):
+    m = fly(tmp_path / "run", "empty", "-n", "4", "--no-report")
+    _check_flown(m)
+    assert m.summary["splits"] == 0 and m.summary["merges"] == 0
+    assert m.summary["late_ticks"] == [0, 0, 0, 0]
+    # the formation arrives in shape: the paper's fitness stays small without obstacles
+    assert m.summary["fitness_deg"] < 50.0 * m.summary["n_agents"]
+
+
+def test_empty_four_vehicles_ardupilot(tmp_path):
+    m = fly(tmp_path / "run", "empty", "-n", "4", "--no-report", "--set", "sim.autopilot=ardupilot")
+    _check_flown(m)
+    assert "GUIDED" in (tmp_path / "run" / "logs" / "onboard0.log").read_text() or \
+        m.summary["success"]
+
+
+def test_tower_splits_and_merges(tower_mission):
+    m = tower_mission
+    _check_flown(m)
+    s = m.summary
+    assert s["splits"] >= 1 and s["merges"] >= 1, s["events"]
+    kinds = [e["kind"] for e in s["events"]]
+    assert kinds.index("split") < len(kinds) - 1 - kinds[::-1].index("merge")
+    assert (m.out / "trajectories.png").stat().st_size > 10_000
+    assert (m.out / "traffic.mcap").stat().st_size > 10_000
+    assert len(list(m.out.glob("vehicle*.tlog"))) == s["n_agents"]
+    assert s["messages"]["dropped_link"] > 0  # the tower did block radio links
+    assert s["realtime_factor"] and s["realtime_factor"] > 0
+
+
+def test_lockstep_runs_are_repeatable(tower_mission, tower_mission_again):
+    a, b = tower_mission.summary, tower_mission_again.summary
+    for key in ("success", "arrived", "collisions", "min_separation_m",
+                "min_obstacle_clearance_m", "time_to_destination_s", "fitness_deg",
+                "control_effort", "splits", "merges", "events", "formation_scale_min"):
+        assert a[key] == b[key], f"{key}: {a[key]} != {b[key]}"
+    assert tower_mission.ground_truth() == tower_mission_again.ground_truth()
+
+
+def test_corridor_squeezes_through(tmp_path):
+    m = fly(tmp_path / "run", "corridor", "--no-report")
+    _check_flown(m)
+    assert m.summary["formation_scale_min"] < 0.8
+
+
+def test_kill_one_vehicle_mid_flight(tmp_path):
+    m = fly(tmp_path / "run", "tower", "--kill", "3@12", "--no-report")
+    s = m.summary
+    assert s["killed"] == [3]
+    assert s["collisions"] == [], s["collisions"]
+    assert sorted(s["arrived"]) == [0, 1, 2, 4, 5], f"{s['arrived']}\n{m.log_tail()}"
+    assert s["success"] is True and m.exit_code == 0
+
+
+def test_onboard_replay_verify(tower_mission, tmp_path):
+    rec = tower_mission.out / "traffic.mcap"
+    ok = subprocess.run([sys.executable, "-m", "onboard.cli", "replay", str(rec), "--id", "1",
+                         "--scenario", "tower", "--verify"], capture_output=True, text=True,
+                        timeout=120)
+    assert ok.returncode == 0, ok.stdout + ok.stderr
+    assert "match" in ok.stdout
+    # an altered copy: one vehicle's recorded plan moved by 1 cm
+    from tests.sim.mcap_edit import shift_one_plan
+
+    bad = tmp_path / "altered.mcap"
+    shutil.copy(rec, bad)
+    shift_one_plan(rec, bad, sender=1, delta_m=0.01)
+    res = subprocess.run([sys.executable, "-m", "onboard.cli", "replay", str(bad), "--id", "1",
+                          "--scenario", "tower", "--verify"], capture_output=True, text=True,
+                         timeout=120)
+    assert res.returncode == 1, res.stdout + res.stderr
+    assert "MISMATCH" in res.stderr

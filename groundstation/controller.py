@@ -423,6 +423,7 @@ class ControllerCore:
                 destination_m=np.asarray(p.destination_m, dtype=float),
                 group_center_m=np.asarray(p.group_center_m, dtype=float),
                 offsets_m={int(j): np.asarray(v, dtype=float) for j, v in p.offsets_m.items()},
+                apply_step=int(k) + self.scenario.planner.assignment_delay_steps,
             ))
         return out
 

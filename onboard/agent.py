@@ -90,23 +90,18 @@ def follow_plan(
     *,
     gain: float,
     max_speed_mps: float,
+    lead_s: float = 0.0,
 ) -> np.ndarray:
-    """Velocity setpoint [m/s] at ``t_s``: planned velocity plus ``gain`` times the position error.
+    """Velocity setpoint [m/s] at ``t_s``: the planned velocity ``lead_s`` ahead (the autopilot's
+    velocity loop lags by about its time constant) plus ``gain`` times the position error.
 
     The plan is sampled at ``plan_t0_s + k * ts_s``; between samples it is interpolated linearly,
     past its end it holds the last position at rest. The result is finite and bounded by
     ``max_speed_mps``.
     """
-    h = len(plan_pos_m)
     s = (t_s - plan_t0_s) / ts_s
-    if s >= h - 1:
-        ref_p, ref_v = plan_pos_m[-1], np.zeros(2)
-    else:
-        s = max(s, 0.0)
-        k = math.floor(s)
-        w = s - k
-        ref_p = (1.0 - w) * plan_pos_m[k] + w * plan_pos_m[k + 1]
-        ref_v = (1.0 - w) * plan_vel_mps[k] + w * plan_vel_mps[k + 1]
+    ref_p = _sample(plan_pos_m, s, hold=plan_pos_m[-1])
+    ref_v = _sample(plan_vel_mps, s + lead_s / ts_s, hold=np.zeros(2))
     v = ref_v + gain * (ref_p - pos_m)
     if not np.all(np.isfinite(v)):
         return np.zeros(2)
@@ -114,6 +109,16 @@ def follow_plan(
     if speed > max_speed_mps:
         v = v * (max_speed_mps / speed)
     return v
+
+
+def _sample(rows: np.ndarray, s: float, *, hold: np.ndarray) -> np.ndarray:
+    """Rows interpolated linearly at fractional index ``s``; ``hold`` past the end."""
+    if s >= len(rows) - 1:
+        return hold
+    s = max(s, 0.0)
+    k = math.floor(s)
+    w = s - k
+    return (1.0 - w) * rows[k] + w * rows[k + 1]
 
 
 def shift_plan(plan_m: np.ndarray, steps: int = 1) -> np.ndarray:
@@ -222,10 +227,14 @@ class OnboardAgent:
         self._wall = wall_time
         self.planner = planner or AdmmAgent(agent_id, scenario.planner, scenario.vehicles)
         self.groups = GroupTracker(
-            agent_id, scenario.planner.split_hysteresis, scenario.planner.merge_hysteresis
+            agent_id, scenario.planner.split_hysteresis, scenario.planner.merge_hysteresis,
+            initial_members=range(scenario.vehicles.count),
         )
         self.mission = initial_mission(scenario, agent_id)
         self.planner.set_goal(self.mission.destination_m)
+        # the mission axis (start centre -> goal centre), the same for every vehicle
+        self.axis_m = np.asarray(scenario.goal.center, dtype=float) - np.asarray(
+            scenario.vehicles.formation.center, dtype=float)
         self.timeout_s = (
             self.cfg.lockstep_exchange_timeout_s if lockstep else self.cfg.exchange_timeout_s
         )
@@ -236,7 +245,6 @@ class OnboardAgent:
         self.arrived = False
         self.group_members: tuple[int, ...] = tuple(range(scenario.vehicles.count))
         self.group_id = 0
-        self.awaiting_epoch: int | None = None
         self.neighbours: tuple[int, ...] = ()
         self.heard: set[int] = set()
         self.last_plans: dict[int, np.ndarray] = {}
@@ -344,6 +352,7 @@ class OnboardAgent:
             p,
             gain=self.cfg.position_gain,
             max_speed_mps=self.scenario.vehicles.max_speed_mps,
+            lead_s=self.cfg.velocity_lead_s,
         )
 
     def _autopilot_lost(self) -> None:
@@ -401,8 +410,8 @@ class OnboardAgent:
         if link is not None:
             link.set_own_position(p)
 
-        # a confirmed group change at the previous step: in lockstep wait (bounded) for the answer
-        self._apply_assignment(t_s, wait=self.awaiting_epoch is not None and self.lockstep)
+        # a newer assignment of the ground station, from the step it names
+        self._apply_assignment(k)
 
         # 1. states of this step
         self._publish_state(k, t_s, p, v)
@@ -481,10 +490,11 @@ class OnboardAgent:
 
         # 3. homology class and group
         t0 = time.perf_counter()
-        heard_pos = [self.last_positions[j] for j in self.heard] + [p]
-        ref_start = np.mean(heard_pos, axis=0)
-        path = hsignature.plan_path(ref_start, self._plan_pos, np.asarray(self.scenario.goal.center))
-        self.hclass = hsignature.class_key(path, obstacles)
+        goal_c = np.asarray(self.scenario.goal.center, dtype=float)
+        key_obs = hsignature.key_obstacles(obstacles)
+        self.hclass = hsignature.agent_class_key(self._plan_pos, goal_c, key_obs,
+                                                 axis_m=self.axis_m, t_s=t_s)
+        relation = hsignature.ClassRelation(goal_c, key_obs, axis_m=self.axis_m, t_s=t_s)
         tm.hsignature_ms = (time.perf_counter() - t0) * 1e3
         self.bus.publish(
             wire.GroupReport(
@@ -501,8 +511,10 @@ class OnboardAgent:
         w0 = time.perf_counter()
         reports, _ = self.bus.wait_group_reports(k, self.heard, self.timeout_s)
         tm.waiting_ms += (time.perf_counter() - w0) * 1e3
+        where = {j: self.last_positions[j] for j in self.heard | {self.id}}
         view = self.groups.update(
-            self.hclass, {j: (r.hclass, set(r.visible)) for j, r in reports.items()}, self.heard
+            self.hclass, {j: (r.hclass, set(r.visible)) for j, r in reports.items()}, self.heard,
+            positions=where, same=relation.same,
         )
         if view.changed and tuple(view.members) != self.group_members:
             log.info(
@@ -510,11 +522,6 @@ class OnboardAgent:
             )
             self.group_members = tuple(view.members)
             self.group_id = view.group_id
-            self.awaiting_epoch = self.mission.epoch + 1
-
-        # 4. assignment (real time: whatever has arrived)
-        if not self.lockstep:
-            self._apply_assignment(t_s, wait=False)
 
         # arrival
         dist = float(np.hypot(*(p - self.mission.destination_m)))
@@ -522,7 +529,7 @@ class OnboardAgent:
         self.arrived = (
             dist <= self.scenario.goal.arrival_tolerance_m
             and speed <= self.scenario.goal.arrival_speed_mps
-            and len(self.group_members) == self.scenario.vehicles.count
+            and len(self.mission.members) == self.scenario.vehicles.count
         )
         if self.arrived and self.mode == "flying":
             self.mode = "arrived"
@@ -594,22 +601,20 @@ class OnboardAgent:
         slots = self.scenario.goal_positions()
         return slots[self.id] - slots[j]
 
-    def _apply_assignment(self, t_s: float, *, wait: bool) -> None:
-        if wait:
-            a = self.bus.wait_assignment(self.awaiting_epoch or 0, self.timeout_s)
-        else:
-            a = self.bus.latest_assignment()
-        if a is None or a.epoch <= self.mission.epoch:
-            if wait:
-                log.warning("agent %d: no assignment for epoch >= %s; keeping epoch %d",
-                            self.id, self.awaiting_epoch, self.mission.epoch)
-                self.awaiting_epoch = None
+    def _apply_assignment(self, k: int) -> None:
+        """Fly the newest assignment once its ``apply_step`` has come. The ground station names
+        a step a few periods ahead, so every vehicle of a group switches at the same step; one
+        that arrives after its step is flown at once (and said so)."""
+        a = self.bus.latest_assignment()
+        if a is None or a.epoch <= self.mission.epoch or (0 <= k < a.apply_step):
             return
+        if a.apply_step >= 0 and k > a.apply_step:
+            log.warning("agent %d step %d: assignment epoch %d arrived late (for step %d)",
+                        self.id, k, a.epoch, a.apply_step)
         self.mission = mission_from_assignment(a)
-        self.awaiting_epoch = None
         self.planner.set_goal(self.mission.destination_m)
-        self.group_members = self.mission.members
-        self.group_id = self.mission.group_id
+        # the group view stays the vehicle's own (it may already have moved on); the assignment
+        # gives the destination and the formation offsets
         log.info(
             "agent %d: assignment epoch %d: group %d %s, destination %s",
             self.id, a.epoch, a.group_id, self.mission.members,

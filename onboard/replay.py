@@ -128,10 +128,6 @@ class ReplayBus:
         found = [a for a in self.rec.assignments if a.epoch == epoch]
         return found[-1] if found else None
 
-    def wait_assignment(self, min_epoch: int, timeout_s: float):
-        a = self.latest_assignment()
-        return a if a is not None and a.epoch >= min_epoch else None
-
     def wait_states(self, step, peers, timeout_s):
         have = self.rec.states.get(step, {})
         heard = self._heard()
@@ -194,8 +190,6 @@ def verify(scenario, rec: _Recorded, *, tol: float, max_steps: int | None = None
         bus.published.clear()
         st = rec.states[k][rec.me]
         agent.step = k
-        if agent.awaiting_epoch is None and bus._flown_epoch() > agent.mission.epoch:
-            agent.awaiting_epoch = bus._flown_epoch()
         agent._control_update(k, st.t_s, np.asarray(st.pos_m), np.asarray(st.vel_mps),
                               first=n_done == 0)
         diff = _compare_step(k, bus.published, rec, tol)

@@ -92,7 +92,7 @@ class PlannerConfig:
     rho: float = 1.0
     eta: float = 0.01  # input cost weight (eta * k^2 |u_k|^2)
     gamma_z: float = 1.0  # soft formation term in coordination
-    goal_weight: float = 1.0  # stage cost towards the destination
+    goal_weight: float = 2.0  # stage cost towards the destination (per step, [1/m^2])
     terminal_weight: float = 10.0
     max_neighbours: int = 4
     split_hysteresis: int = 3  # control periods a split must persist
@@ -106,7 +106,9 @@ class PlannerConfig:
     exchange_timeout_s: float = 0.1  # bounded wait for neighbours' messages (real time)
     lockstep_exchange_timeout_s: float = 3.0  # the same in lockstep simulation (wall clock)
     position_gain: float = 1.0  # setpoint = planned velocity + gain * position error
+    velocity_lead_s: float = 0.2  # planned velocity taken this far ahead (autopilot lag)
     setpoint_rate_hz: float = 20.0
+    assignment_delay_steps: int = 3  # an assignment answering step k is flown from step k + this
     cruise_fraction: float = 0.8  # goal reference advances at this fraction of max speed
     guidance_margin_m: float = 0.5  # goal reference bends round blocking obstacles this far out
     escape_tilt_deg: float = 20.0  # qp: tilt of a face plane met head-on (0 = the plain rule)
@@ -338,7 +340,8 @@ def validate(s: Scenario) -> None:
     for name in ("rho", "eta", "gamma_z"):
         val = getattr(p, name)
         need(val > 0, f"planner.{name}", val, "a number > 0")
-    for name in ("goal_weight", "terminal_weight", "safety_margin_m", "slack_weight", "position_gain"):
+    for name in ("goal_weight", "terminal_weight", "safety_margin_m", "slack_weight", "position_gain",
+                 "velocity_lead_s"):
         val = getattr(p, name)
         need(val >= 0, f"planner.{name}", val, "a number >= 0")
     need(1 <= p.max_neighbours <= 12, "planner.max_neighbours", p.max_neighbours, "an integer in [1, 12]")
@@ -349,6 +352,8 @@ def validate(s: Scenario) -> None:
     need(1 <= p.hyperplane_updates <= 5, "planner.hyperplane_updates", p.hyperplane_updates, "an integer in [1, 5]")
     need(p.exchange_timeout_s > 0, "planner.exchange_timeout_s", p.exchange_timeout_s, "a timeout > 0 s")
     need(p.lockstep_exchange_timeout_s > 0, "planner.lockstep_exchange_timeout_s", p.lockstep_exchange_timeout_s, "a timeout > 0 s")
+    need(0 <= p.assignment_delay_steps <= 50, "planner.assignment_delay_steps",
+         p.assignment_delay_steps, "an integer in [0, 50]")
     need(5.0 <= p.setpoint_rate_hz <= 200.0, "planner.setpoint_rate_hz", p.setpoint_rate_hz, "a rate in [5, 200] Hz")
     need(0.1 <= p.cruise_fraction <= 1.0, "planner.cruise_fraction", p.cruise_fraction, "a fraction in [0.1, 1]")
     need(0.0 <= p.guidance_margin_m <= 10.0, "planner.guidance_margin_m", p.guidance_margin_m, "a margin in [0, 10] m")

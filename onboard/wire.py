@@ -144,6 +144,9 @@ class Assignment:
     destination_m: np.ndarray  # (2,) its own slot position at the destination
     group_center_m: np.ndarray  # (2,) the group's formation centre at the destination
     offsets_m: dict[int, np.ndarray]  # neighbour j -> desired (p_i - p_j) (2,) for every member j
+    # the control step from which the vehicle flies it (-1: at once). Every vehicle of a split or
+    # merge switches at the same step, which keeps lockstep runs repeatable.
+    apply_step: int = -1
 
 
 @dataclass(frozen=True)
@@ -511,6 +514,7 @@ def _body(msg: object) -> list:
             _enc_arr(msg.group_center_m, "group_center_m", None),
             ids,
             _enc_arr(offs, "offsets_m", (0, MAX_LIST)),
+            _enc_int(msg.apply_step, "apply_step", -1),
         ]
     if isinstance(msg, WorldMsg):
         if len(msg.obstacles) > MAX_OBSTACLES:
@@ -776,7 +780,9 @@ def _decode_body(cls: type, sender: int, t_s: float, body: object) -> object:
             **{f: _d_float(x, f, finite=False) for f, x in zip(_TELEMETRY_FLOATS, fl, strict=True)},
         )
     if cls is Assignment:
-        b = _d_list(body, name, 8)
+        if isinstance(body, list) and len(body) == 8:  # before apply_step
+            body = [*body, -1]
+        b = _d_list(body, name, 9)
         ids = _d_ids(b[6], "offsets_m keys")
         offs = _d_arr(b[7], "offsets_m", (0, MAX_LIST))
         if offs.shape[0] != len(ids) or len(set(ids)) != len(ids):
@@ -796,6 +802,7 @@ def _decode_body(cls: type, sender: int, t_s: float, body: object) -> object:
             destination_m=_d_arr(b[4], "destination_m", None),
             group_center_m=_d_arr(b[5], "group_center_m", None),
             offsets_m=offsets,
+            apply_step=_d_int(b[8], "apply_step", -1),
         )
     if cls is WorldMsg:
         b = _d_list(body, name, 3)

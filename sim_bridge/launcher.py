@@ -148,7 +148,11 @@ class Observer:
                 return
             groups = tuple(sorted({tuple(sorted(r.members)) for j, r in reports.items() if j in alive}))
             t = max(r.t_s for r in reports.values())
-            if not self.partitions or self.partitions[-1][2] != groups:
+            members = [i for g in groups for i in g]
+            consistent = len(members) == len(set(members)) and set(members) >= alive
+            # while a split or merge is being confirmed the views disagree for a step or two; only
+            # partitions every vehicle agrees on are recorded
+            if consistent and (not self.partitions or self.partitions[-1][2] != groups):
                 self.partitions.append((step, t, groups))
             del self._reports[step]
 

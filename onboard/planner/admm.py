@@ -233,8 +233,9 @@ class AdmmAgent:
             self.x = _shift_rows(self.x, s, extrapolate=True)
             self.z = _shift_rows(self.z, s, extrapolate=True)
             self.lam = _shift_rows(self.lam, s, extrapolate=False)
-            for p in self._peers.values():
-                p.x_j = _shift_rows(p.x_j, s, extrapolate=True)
+            for j, p in self._peers.items():
+                if j not in self._others:  # (an audible neighbour's plan replaces it below)
+                    p.x_j = _shift_rows(p.x_j, s, extrapolate=True)
                 p.z_ij = _shift_rows(p.z_ij, s, extrapolate=True)
                 p.z_ji = _shift_rows(p.z_ji, s, extrapolate=True)
                 p.lam_ij = _shift_rows(p.lam_ij, s, extrapolate=False)

@@ -14,7 +14,13 @@ Elsewhere it passes xi on the side it actually does, which for a straight segmen
 obstacle is the shorter way round (e.g. through the gap of a corridor). This makes the key
 independent of small differences between agents' reference points: flown plans passing left
 and right of a tower get different keys, every agent on one side gets the same key, and the
-only boundary left is a virtual segment passing at exactly ``margin_m`` to the left of xi.
+only boundary left is a virtual segment passing at exactly ``margin_m`` to the right of xi.
+
+For grouping, each agent reports :func:`agent_class_key` (the loop from its own position,
+listing only the obstacles its plan has reached) and pairs are compared with
+:class:`ClassRelation`, which corrects for the agents' different start points exactly; only
+radio-blocking obstacles count (:func:`key_obstacles`). No formation centre is needed, so the
+relation does not change when an agent hears a different set of vehicles.
 
 The scalar H (the paper's (11)-(12)) is computed in closed form by partial fractions, in the
 world box scaled to [-1, 1] with residues in log space, cached per obstacle set. It is for

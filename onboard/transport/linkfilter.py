@@ -7,6 +7,12 @@ it. Positions are those the messages carry (AgentState and Telemetry ``pos_m``, 
 ``positions_m[0]``), the receiver's own position is set by its control loop. Messages from the
 ground station or the simulator are never filtered: they do not travel over vehicle radios.
 
+A message of control step k is judged on the two vehicles' positions in their AgentStates of
+step k (``record_own_state`` / ``record_state``), so both ends of a link reach the same verdict
+and a run repeats whatever order the messages arrive in; the bus holds a message back
+(:meth:`LinkFilter.ready_for`) until those states, or at least some position of each vehicle,
+are known, and judges it on the newest positions after a short deadline.
+
 The loss draw is a hash of (seed, sender, receiver, message identity), so the same message is
 lost in every run whatever the arrival order. Added latency is applied by :class:`DelayLine`.
 On a real vehicle the radio does all this and the filter is off.

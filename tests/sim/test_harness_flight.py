@@ -17,6 +17,9 @@ def _check_safe(sc, res):
     assert res.min_obstacle_clearance_m >= r, res.min_obstacle_clearance_m
     assert res.fallbacks == 0
     assert np.all(np.isfinite(res.positions_m))
+    # the flown inputs and velocities respect the vehicle's bounds
+    assert np.max(np.linalg.norm(res.inputs_mps2, axis=2)) <= sc.vehicles.max_accel_mps2 + 1e-6
+    assert np.max(np.linalg.norm(res.velocities_mps, axis=2)) <= sc.vehicles.max_speed_mps + 1e-6
 
 
 def _arrived_in_formation(sc, h, res):
@@ -31,8 +34,9 @@ def _arrived_in_formation(sc, h, res):
     assert np.max(cost[rows, cols]) < 1e-9
 
 
-def test_corridor_squeezes_through_the_gap():
-    sc = load_scenario("corridor")
+@pytest.mark.parametrize("count", [None, 4])
+def test_corridor_squeezes_through_the_gap(count):
+    sc = load_scenario("corridor", count=count)
     h = Harness(sc)
     res = h.run(250)
     _check_safe(sc, res)

@@ -1,7 +1,5 @@
 """Class keys (winding numbers) and the scalar H-signature."""
 
-import time
-
 import numpy as np
 import pytest
 
@@ -154,12 +152,11 @@ def test_scalar_h_matches_quadrature(n_obs):
     assert abs(h - q) <= 1e-7 * max(1.0, abs(q))
 
 
-def test_class_key_speed_1000_obstacles():
+def test_class_key_independent_of_obstacle_order():
     rng = np.random.default_rng(0)
-    obstacles = [Obstacle(i, rng.uniform([-50, -50], [50, 50]), [0.5, 0.5]) for i in range(1000)]
+    obstacles = [Obstacle(i, rng.uniform([-30, -10], [30, 10]), [0.5, 0.5]) for i in range(300)]
     plan = np.c_[np.linspace(-20, 20, 50), 5 * np.sin(np.linspace(0, 4, 50))]
-    class_key(plan, obstacles)
-    t = time.perf_counter()
-    for _ in range(5):
-        class_key(plan, obstacles)
-    assert (time.perf_counter() - t) / 5 < 0.05  # loose bound; the benchmark measures it
+    key = class_key(plan, obstacles)
+    assert key  # this plan winds round some of them
+    order = rng.permutation(len(obstacles))
+    assert class_key(plan, [obstacles[k] for k in order]) == key

@@ -164,6 +164,23 @@ class Observer:
         with self.lock:
             return {i for i, t in self.last_telemetry.items() if t.arrived}
 
+    def arrival_time(self, live: set[int]) -> float | None:
+        """The first control-update time at which every vehicle of ``live`` reported itself
+        arrived (each by its latest telemetry up to then); None if that never happened."""
+        with self.lock:
+            series = {i: sorted(self.telemetry.get(i, []), key=lambda m: m.t_s) for i in live}
+        if not live or any(not v for v in series.values()):
+            return None
+        times = sorted({m.t_s for v in series.values() for m in v})
+        idx = dict.fromkeys(live, -1)
+        for t in times:
+            for i, v in series.items():
+                while idx[i] + 1 < len(v) and v[idx[i] + 1].t_s <= t:
+                    idx[i] += 1
+            if all(idx[i] >= 0 and series[i][idx[i]].arrived for i in live):
+                return float(t)
+        return None
+
 
 def partition_events(
     partitions: Sequence[tuple[int, float, tuple[tuple[int, ...], ...]]],
@@ -227,7 +244,6 @@ class Launcher:
         self.stop_requested = threading.Event()
         self.zenoh_base = args.zenoh_base_port or 7447
         self.timeout_s = args.timeout or self._default_timeout()
-        self.scale_min = math.inf
         self.arrival_time: float | None = None
 
     def _default_timeout(self) -> float:
@@ -385,10 +401,6 @@ class Launcher:
             live = set(range(self.n)) - self.killed
             for step in obs.steps_pending()[:-1]:
                 obs.close_step(step, live)
-            snap = self.sim.snapshot()
-            pos = np.array([s.pos_m for s in snap])
-            if self.sim.started:
-                self.scale_min = min(self.scale_min, self._group_scale(obs, pos))
             arrived = obs.arrived() & live
             problems += self.check_children()
             now = time.monotonic()
@@ -413,40 +425,56 @@ class Launcher:
                 break
         return problems
 
-    def _group_scale(self, obs: Observer, pos: np.ndarray) -> float:
-        """Formation scale of the whole swarm while it is one group (splits excluded)."""
-        groups = obs.partitions[-1][2] if obs.partitions else (tuple(range(self.n)),)
-        if len(groups) != 1:
-            return math.inf
-        live = sorted(set(range(self.n)) - self.killed)
-        if len(live) < 3:
-            return math.inf
-        return formation_scale(pos[live], self.scenario.vehicles.formation.radius_m
-                               if not self.scenario.vehicles.formation.offsets
-                               else float(np.sqrt(np.mean(np.sum(
-                                   self.scenario.formation_offsets() ** 2, axis=1)))))
-
     # ------------------------------------------------------------ summary
 
     def _summary(self, obs: Observer, wall_s: float, sim_wall_s: float, problems: list[str],
                  interrupted: bool) -> dict:
-        ref = self.sim.referee
+        """Metrics of the run. Everything that lockstep makes repeatable (fitness, effort,
+        separation, clearance, formation scale, events, arrival time) is computed from the
+        ground truth and the vehicles' telemetry up to the arrival time, so that it does not
+        depend on when the launcher happened to notice the arrival."""
+        from sim_bridge.referee import Referee
+
+        live_ref = self.sim.referee
         sim_s = float(self.sim.time_s)
         live = set(range(self.n)) - self.killed
+        t_arr = obs.arrival_time(live)
+        t_end = t_arr if t_arr is not None else sim_s
         arrived = sorted(obs.arrived() & live)
-        tel = [m for msgs in obs.telemetry.values() for m in msgs]
-        update_ms = [m.update_ms for m in tel]
+        gt = self.sim.ground_truth()
+        ticks = np.unique(gt["t"])
+        ticks = ticks[ticks <= t_end + 1e-9]
+        dt = self.scenario.sim.tick_s
+        ref = Referee(self.n, self.scenario.vehicles.radius_m, self.scenario.obstacles_at_start())
+        pos_all = np.column_stack([gt["x"], gt["y"]]).reshape(-1, self.n, 2)
+        acc_all = np.column_stack([gt["ax"], gt["ay"]]).reshape(-1, self.n, 2)
+        scale_min = math.inf
+        nominal = float(np.sqrt(np.mean(np.sum(self.scenario.formation_offsets() ** 2, axis=1))))
+        parts = obs.partitions
+        for k, t in enumerate(ticks):
+            # a killed vehicle's autopilot holds it where it is: it is still judged
+            ref.update(float(t), pos_all[k], acc_all[k], dt)
+            groups = _groups_at(parts, float(t), self.n)
+            members = sorted(set(range(self.n)) - self.killed)
+            if len(groups) == 1 and len(members) >= 3 and t > 0:
+                scale_min = min(scale_min, formation_scale(pos_all[k][members], nominal))
+        cut = ref.report()
+        tel = sorted((m for msgs in obs.telemetry.values() for m in msgs if m.t_s <= t_end + 1e-9),
+                     key=lambda m: (m.t_s, m.sender))
+        update_ms = [m.update_ms for msgs in obs.telemetry.values() for m in msgs]
         per_agent = {}
         for i in range(self.n):
-            msgs = obs.telemetry.get(i, [])
+            msgs = [m for m in obs.telemetry.get(i, []) if m.t_s <= t_end + 1e-9]
             per_agent[str(i)] = {
                 "arrived": i in arrived,
                 "killed": i in self.killed,
-                "fitness_deg": float(sum(m.fitness_deg for m in msgs)),
+                "fitness_deg": math.fsum(m.fitness_deg for m in msgs),
                 "control_updates": len(msgs),
                 "control_update_ms": {"median": _percentile([m.update_ms for m in msgs], 0.5),
                                       "p95": _percentile([m.update_ms for m in msgs], 0.95)},
-                "control_effort": float(ref.control_effort[i]),
+                "prediction_ms_median": _percentile([m.prediction_ms for m in msgs], 0.5),
+                "waiting_ms_median": _percentile([m.waiting_ms for m in msgs], 0.5),
+                "control_effort": float(cut.control_effort[i]),
                 "fallbacks": sum(1 for m in msgs if m.solver_status not in ("converged", "max_iterations")),
             }
         counters: dict[str, int] = {}
@@ -461,9 +489,10 @@ class Launcher:
             "rejected_auth": sum(v for k, v in counters.items() if k.startswith("rejected_auth")),
             "by_counter": counters,
         }
-        events = partition_events(obs.partitions)
-        collisions = ref.to_dict()["collisions"]
-        success = bool(live) and set(arrived) >= live and not collisions and not interrupted
+        events = partition_events([p for p in parts if p[1] <= t_end + 1e-9])
+        collisions = live_ref.to_dict()["collisions"]
+        success = (t_arr is not None and set(arrived) >= live and not collisions
+                   and not interrupted)
         return {
             "scenario": self.scenario.name,
             "n_agents": self.n,
@@ -473,26 +502,37 @@ class Launcher:
             "arrived": arrived,
             "killed": sorted(self.killed),
             "collisions": collisions,
-            "min_separation_m": _finite_or_none(ref.min_separation_m),
-            "min_obstacle_clearance_m": _finite_or_none(ref.min_obstacle_clearance_m),
-            "time_to_destination_s": self.arrival_time,
-            "fitness_deg": float(sum(m.fitness_deg for m in tel)),
-            "control_effort": float(sum(ref.control_effort[i] for i in range(self.n))),
+            "min_separation_m": _finite_or_none(cut.min_separation_m),
+            "min_obstacle_clearance_m": _finite_or_none(cut.min_obstacle_clearance_m),
+            "time_to_destination_s": t_arr,
+            "fitness_deg": math.fsum(m.fitness_deg for m in tel),
+            "control_effort": float(sum(cut.control_effort)),
             "splits": sum(1 for e in events if e["kind"] == "split"),
             "merges": sum(1 for e in events if e["kind"] == "merge"),
             "events": events,
-            "formation_scale_min": None if not math.isfinite(self.scale_min) else self.scale_min,
+            "formation_scale_min": None if not math.isfinite(scale_min) else scale_min,
             "control_update_ms": {"median": _percentile(update_ms, 0.5),
                                   "p95": _percentile(update_ms, 0.95)},
             "realtime_factor": sim_s / sim_wall_s if sim_wall_s > 0 else None,
             "wall_s": wall_s,
             "sim_s": sim_s,
+            "metrics_until_s": t_end,
             "messages": messages,
-            "late_ticks": getattr(self.sim, "late_counts", None),
+            "late_ticks": list(self.sim.late_counts),
+            "whole_run": {"min_separation_m": _finite_or_none(live_ref.min_separation_m),
+                          "min_obstacle_clearance_m": _finite_or_none(live_ref.min_obstacle_clearance_m)},
             "problems": problems,
             "per_agent": per_agent,
             "parameters": scenario_to_dict(self.scenario),
         }
+
+def _groups_at(parts, t_s: float, n: int) -> tuple[tuple[int, ...], ...]:
+    groups: tuple[tuple[int, ...], ...] = (tuple(range(n)),)
+    for _step, t, g in parts:
+        if t > t_s:
+            break
+        groups = g
+    return groups
 
 
 def _finite_or_none(x: float) -> float | None:

@@ -25,8 +25,11 @@ class Mission:
     summary: dict
     scenario: str
 
-    def ground_truth(self) -> str:
-        return (self.out / "ground_truth.csv").read_text()
+    def ground_truth(self) -> list[str]:
+        """Ground-truth rows up to the time the metrics were taken (the arrival)."""
+        t_end = self.summary["metrics_until_s"]
+        lines = (self.out / "ground_truth.csv").read_text().splitlines()
+        return [ln for ln in lines[1:] if float(ln.split(",", 1)[0]) <= t_end + 1e-9]
 
     def log_tail(self) -> str:
         text = ""

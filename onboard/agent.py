@@ -210,6 +210,7 @@ class OnboardAgent:
         planner=None,
         stop_event: threading.Event | None = None,
         wall_time: Callable[[], float] = time.monotonic,
+        wait_for: tuple[int | str, ...] = (),
     ) -> None:
         from onboard.planner.admm import AdmmAgent
         from onboard.planner.grouping import GroupTracker
@@ -224,6 +225,7 @@ class OnboardAgent:
         self.lockstep = lockstep
         self.clock = clock
         self.stop_event = stop_event or threading.Event()
+        self.wait_for = tuple(wait_for)  # liveliness tokens (services) to see before taking off
         self._wall = wall_time
         self.planner = planner or AdmmAgent(agent_id, scenario.planner, scenario.vehicles)
         self.groups = GroupTracker(
@@ -298,13 +300,15 @@ class OnboardAgent:
         while self._wall() < deadline and not self.stop_event.is_set():
             self.autopilot.send_heartbeat_if_due()
             have_all = len(self.bus.alive() | {self.id}) >= n
-            if have_all and self.bus.latest_world() is not None:
+            services = set(self.wait_for) <= set(self.bus.alive_all())
+            if have_all and services and self.bus.latest_world() is not None:
                 return
             self.stop_event.wait(0.05)
         log.warning(
-            "agent %d: starting with %d of %d vehicles alive, world %s",
+            "agent %d: starting with %d of %d vehicles alive, world %s, missing services %s",
             self.id, len(self.bus.alive() | {self.id}), n,
             "known" if self.bus.latest_world() is not None else "unknown",
+            sorted(map(str, set(self.wait_for) - set(self.bus.alive_all()))),
         )
 
     def _loop(self) -> None:

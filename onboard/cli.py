@@ -42,6 +42,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--clock", choices=("autopilot", "system"), default="autopilot",
                    help="time base of control steps: autopilot time_boot_ms (simulation, one "
                         "autopilot clock) or this computer's clock (real vehicles, synced clocks)")
+    p.add_argument("--wait-for", action="append", default=[], metavar="SERVICE",
+                   help="before taking control, wait (bounded) to see this service's liveliness "
+                        "token: 'gs', 'recorder' or a vehicle id (repeatable)")
     p.add_argument("--no-link-filter", action="store_true",
                    help="do not emulate radio range/line of sight even if the scenario asks")
     return p
@@ -124,8 +127,12 @@ def run(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGTERM, _on_signal)
     signal.signal(signal.SIGINT, _on_signal)
+    from onboard import wire
+
+    wait_for = tuple(wire.GROUND_ID if w == "gs" else int(w) if w.isdigit() else w
+                     for w in args.wait_for)
     agent = OnboardAgent(args.id, scenario, autopilot, bus, lockstep=args.lockstep,
-                         clock=args.clock, stop_event=stop)
+                         clock=args.clock, stop_event=stop, wait_for=wait_for)
     try:
         return agent.run()
     finally:

@@ -172,18 +172,34 @@ def _close(a: np.ndarray, b: np.ndarray, tol: float) -> tuple[bool, float]:
     return err <= tol, err
 
 
-def verify(scenario, rec: _Recorded, *, tol: float, max_steps: int | None = None
-           ) -> tuple[int, Difference | None]:
-    """Re-run the vehicle's control updates; return (steps compared, first difference)."""
+@dataclass
+class VerifyCounts:
+    """What a verification compared: control updates, messages, and outbound messages that the
+    recorder never received (Zenoh may drop a sample under congestion), which cannot be judged."""
+
+    steps: int = 0
+    messages: int = 0
+    unrecorded: int = 0
+
+
+def verify(scenario, rec: _Recorded, *, tol: float, max_steps: int | None = None,
+           counts: VerifyCounts | None = None) -> tuple[int, Difference | None]:
+    """Re-run the vehicle's control updates; return (steps compared, first difference).
+
+    An outbound message absent from the recording is counted in ``counts.unrecorded`` and not
+    compared; an input absent from the recording makes the re-run diverge, which is reported."""
     from onboard.agent import OnboardAgent
 
     bus = ReplayBus(rec)
     agent = OnboardAgent(rec.me, scenario, autopilot=None, bus=bus, lockstep=True)
-    steps = rec.my_steps()
+    # the last update is left out: the end of the run (the recorder stops with the vehicles)
+    # may cut the inputs it consumed
+    steps = rec.my_steps()[:-1]
     if max_steps is not None:
         steps = steps[:max_steps]
     if not steps:
         return 0, Difference(-1, "recording", f"no control updates of vehicle {rec.me} recorded")
+    counts = counts if counts is not None else VerifyCounts()
     compared = 0
     for n_done, k in enumerate(steps):
         bus.step = k
@@ -192,19 +208,25 @@ def verify(scenario, rec: _Recorded, *, tol: float, max_steps: int | None = None
         agent.step = k
         agent._control_update(k, st.t_s, np.asarray(st.pos_m), np.asarray(st.vel_mps),
                               first=n_done == 0)
-        diff = _compare_step(k, bus.published, rec, tol)
+        diff = _compare_step(k, bus.published, rec, tol, counts)
         if diff is not None:
             return compared, diff
         compared += 1
+        counts.steps = compared
+    if counts.messages == 0:
+        return compared, Difference(-1, "recording", "no outbound message could be compared")
     return compared, None
 
 
-def _compare_step(k: int, published: list[object], rec: _Recorded, tol: float) -> Difference | None:
+def _compare_step(k: int, published: list[object], rec: _Recorded, tol: float,
+                  counts: VerifyCounts) -> Difference | None:
     for msg in published:
         if isinstance(msg, wire.AdmmX):
             ref = rec.xs.get((k, msg.iteration), {}).get(rec.me)
             if ref is None:
-                return Difference(k, f"admm/x iteration {msg.iteration}", "not in the recording")
+                counts.unrecorded += 1
+                continue
+            counts.messages += 1
             ok, err = _close(msg.positions_m, ref.positions_m, tol)
             if not ok:
                 return Difference(k, f"admm/x iteration {msg.iteration}",
@@ -212,8 +234,9 @@ def _compare_step(k: int, published: list[object], rec: _Recorded, tol: float) -
         elif isinstance(msg, wire.AdmmDual):
             ref = rec.duals_out.get((k, msg.iteration), {}).get(msg.receiver)
             if ref is None:
-                return Difference(k, f"admm/dual/{msg.receiver} iteration {msg.iteration}",
-                                  "not in the recording")
+                counts.unrecorded += 1
+                continue
+            counts.messages += 1
             for name in ("z_m", "lam"):
                 ok, err = _close(getattr(msg, name), getattr(ref, name), tol)
                 if not ok:
@@ -222,7 +245,9 @@ def _compare_step(k: int, published: list[object], rec: _Recorded, tol: float) -
         elif isinstance(msg, wire.GroupReport):
             ref = rec.groups.get(k, {}).get(rec.me)
             if ref is None:
-                return Difference(k, "group", "not in the recording")
+                counts.unrecorded += 1
+                continue
+            counts.messages += 1
             if tuple(msg.hclass) != tuple(ref.hclass):
                 return Difference(k, "group", f"class {msg.hclass} != recorded {ref.hclass}")
             if tuple(msg.members) != tuple(ref.members):
@@ -230,7 +255,9 @@ def _compare_step(k: int, published: list[object], rec: _Recorded, tol: float) -
         elif isinstance(msg, wire.Telemetry):
             ref = rec.telemetry.get(k)
             if ref is None:
-                continue  # telemetry is best effort on the wire
+                counts.unrecorded += 1
+                continue
+            counts.messages += 1
             ok, err = _close(msg.plan_m, ref.plan_m, tol)
             if not ok:
                 return Difference(k, "telemetry plan", f"differs by {err:.3g} m (tolerance {tol:g})")
@@ -257,10 +284,12 @@ def replay_main(args: argparse.Namespace) -> int:
         print(f"{args.file}: vehicle {args.id}: {len(steps)} control updates recorded"
               + (f" (steps {steps[0]}..{steps[-1]})" if steps else ""))
         return 0
-    compared, diff = verify(scenario, rec, tol=args.tol)
+    counts = VerifyCounts()
+    compared, diff = verify(scenario, rec, tol=args.tol, counts=counts)
     if diff is None:
         print(f"replay verify: vehicle {args.id}: {compared} control updates match "
-              f"(tolerance {args.tol:g})")
+              f"({counts.messages} messages compared, {counts.unrecorded} not in the recording; "
+              f"tolerance {args.tol:g})")
         return 0
     print(f"replay verify: vehicle {args.id}: MISMATCH after {compared} matching updates: {diff}",
           file=sys.stderr)

@@ -80,6 +80,18 @@ def add_launch_arguments(p: argparse.ArgumentParser) -> None:
 # ---------------------------------------------------------------- children
 
 
+def _die_with_parent() -> None:
+    """In the child before exec: ask Linux to send SIGTERM if the launcher dies, so that no
+    orphan survives even a SIGKILLed launcher (best effort elsewhere)."""
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
 @dataclass
 class Child:
     name: str
@@ -94,7 +106,7 @@ class Child:
         fh = open(self.log_path, "wb")  # noqa: SIM115 - kept open for the child's lifetime
         self.proc = subprocess.Popen(
             self.argv, stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env,
-            start_new_session=True,
+            start_new_session=True, preexec_fn=_die_with_parent,
         )
         fh.close()
 
@@ -271,6 +283,8 @@ class Launcher:
                     "--zenoh-base-port", str(self.zenoh_base), *key]
             if self.args.lockstep:
                 argv.append("--lockstep")
+            # a repeatable run records from the first message and is answered from the first step
+            argv += ["--wait-for", "recorder"] + ([] if self.args.no_gs else ["--wait-for", "gs"])
             out.append((f"onboard{i}", argv))
         return out
 

@@ -100,6 +100,10 @@ def default_config(
     # open() waits this long for connections (Zenoh's default 500 ms); callers wait for peers
     # on a condition anyway, so do not stall every process start
     cfg.insert_json5("scouting/delay", "100")
+    # under DROP a sample waits at most this long [us] for room in a full transmit queue; Zenoh's
+    # 1 ms lost ADMM samples here when 6+ planners starved the transmit task of a 2-core machine
+    # at start-up; 20 ms is still a tenth of a control period
+    cfg.insert_json5("transport/link/tx/queue/congestion_control/drop/wait_before_drop", "20000")
     # a process that is not up yet is retried soon (default starts at 1 s, up to 4 s)
     cfg.insert_json5(
         "connect/retry", "{period_init_ms: 100, period_max_ms: 1000, period_increase_factor: 2}"

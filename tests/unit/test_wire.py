@@ -87,6 +87,7 @@ def sample_messages() -> list[object]:
             destination_m=np.array([10.0, -2.0]),
             group_center_m=np.array([10.0, 0.0]),
             offsets_m={1: np.array([0.5, 1.0]), 3: np.array([-1.0, 0.0])},
+            apply_step=41,
         ),
         wire.WorldMsg(
             sender=wire.SIM_ID,

@@ -528,12 +528,15 @@ class OnboardAgent:
             self.group_id = view.group_id
 
         # arrival
+        # at the destination, slow, and flying a formation that holds every live vehicle (a
+        # sub-formation of a split has not arrived; a vehicle whose process died is not waited for)
         dist = float(np.hypot(*(p - self.mission.destination_m)))
         speed = float(np.hypot(*v))
+        live = (set(self.bus.alive()) | {self.id}) - set(self.lost_agents)
         self.arrived = (
             dist <= self.scenario.goal.arrival_tolerance_m
             and speed <= self.scenario.goal.arrival_speed_mps
-            and len(self.mission.members) == self.scenario.vehicles.count
+            and live <= set(self.mission.members)
         )
         if self.arrived and self.mode == "flying":
             self.mode = "arrived"

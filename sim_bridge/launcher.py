@@ -100,6 +100,17 @@ class Child:
     proc: subprocess.Popen | None = None
     expected_exit: bool = False
     reported: bool = False
+    cpu_s: float = 0.0  # user + system CPU time, last read while the process lived
+
+    def sample_cpu(self) -> None:
+        """Read the process's CPU time from /proc (Linux; elsewhere it stays 0)."""
+        if not self.alive():
+            return
+        try:
+            fields = Path(f"/proc/{self.proc.pid}/stat").read_text().rsplit(")", 1)[1].split()
+            self.cpu_s = (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+        except (OSError, ValueError, IndexError):
+            pass
 
     def start(self, env: dict[str, str]) -> None:
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
@@ -326,6 +337,7 @@ class Launcher:
     def stop_children(self) -> None:
         for c in self.children:
             c.expected_exit = True
+            c.sample_cpu()
         # onboard first (they hold), then the ground station, the recorder last
         order = [c for c in self.children if c.name.startswith("onboard")]
         order += [c for c in self.children if c.name == "gs"]
@@ -347,6 +359,7 @@ class Launcher:
         c = self.onboard[i]
         log.warning("fault injection: SIGKILL onboard %d at t=%.2f s", i, self.sim.time_s)
         c.expected_exit = True
+        c.sample_cpu()
         c.signal(signal.SIGKILL)
         self.killed.add(i)
 
@@ -400,6 +413,25 @@ class Launcher:
         return summary
 
     _t_started_wall: float | None = None
+    _last_cpu_sample: float = 0.0
+
+    def _cpu_summary(self, sim_s: float) -> dict:
+        """CPU seconds per kind of process over the run, and the cores a real-time run needs."""
+        import resource
+
+        me = resource.getrusage(resource.RUSAGE_SELF)
+        onboard = [c.cpu_s for c in self.onboard.values()]
+        other = {c.name: c.cpu_s for c in self.children if not c.name.startswith("onboard")}
+        total = me.ru_utime + me.ru_stime + sum(onboard) + sum(other.values())
+        return {
+            "launcher_and_simulator": round(me.ru_utime + me.ru_stime, 2),
+            "onboard_total": round(sum(onboard), 2),
+            "onboard_median": round(_percentile(onboard, 0.5), 2) if onboard else None,
+            **{k: round(v, 2) for k, v in sorted(other.items())},
+            "total": round(total, 2),
+            "cores_for_realtime": round(total / sim_s, 2) if sim_s > 0 else None,
+            "cores": os.cpu_count(),
+        }
 
     def _supervise(self, obs: Observer, wall0: float) -> list[str]:
         problems: list[str] = []
@@ -418,6 +450,10 @@ class Launcher:
             arrived = obs.arrived() & live
             problems += self.check_children()
             now = time.monotonic()
+            if now - self._last_cpu_sample > 1.0:
+                self._last_cpu_sample = now
+                for c in self.children:
+                    c.sample_cpu()
             if not self.args.quiet and now - last_progress > 2.0:
                 last_progress = now
                 groups = obs.partitions[-1][2] if obs.partitions else (tuple(range(self.n)),)
@@ -476,6 +512,9 @@ class Launcher:
         tel = sorted((m for msgs in obs.telemetry.values() for m in msgs if m.t_s <= t_end + 1e-9),
                      key=lambda m: (m.t_s, m.sender))
         update_ms = [m.update_ms for msgs in obs.telemetry.values() for m in msgs]
+        # the update without its waits for other vehicles' messages: what the planner computes
+        compute_ms = [max(0.0, m.update_ms - m.waiting_ms)
+                      for msgs in obs.telemetry.values() for m in msgs]
         per_agent = {}
         for i in range(self.n):
             msgs = [m for m in obs.telemetry.get(i, []) if m.t_s <= t_end + 1e-9]
@@ -527,7 +566,10 @@ class Launcher:
             "formation_scale_min": None if not math.isfinite(scale_min) else scale_min,
             "control_update_ms": {"median": _percentile(update_ms, 0.5),
                                   "p95": _percentile(update_ms, 0.95)},
+            "control_compute_ms": {"median": _percentile(compute_ms, 0.5),
+                                   "p95": _percentile(compute_ms, 0.95)},
             "realtime_factor": sim_s / sim_wall_s if sim_wall_s > 0 else None,
+            "cpu_s": self._cpu_summary(sim_s),
             "wall_s": wall_s,
             "sim_s": sim_s,
             "metrics_until_s": t_end,

@@ -363,7 +363,10 @@ class Simulator:
             t_s=t_s,
             bottom_left_m=np.array(w.bottom_left),
             top_right_m=np.array(w.top_right),
-            obstacles=tuple(o.at(t_s) for o in self.obstacles),
+            # each obstacle with its own reference time (constant velocity since then), not
+            # re-referenced to t_s: a vehicle then predicts the same positions bit for bit from
+            # whichever world message it happens to hold, which keeps lockstep runs repeatable
+            obstacles=tuple(self.obstacles),
         )
         try:
             self._publisher(msg)

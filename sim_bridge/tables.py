@@ -87,6 +87,7 @@ def _row(res: dict) -> dict:
         return {"m": case.m, "warm_start": case.warm_start,
                 "update_ms": (s.get("control_update_ms") or {}).get("median"),
                 "update_ms_p95": (s.get("control_update_ms") or {}).get("p95"),
+                "compute_ms": (s.get("control_compute_ms") or {}).get("median"),
                 "time_to_destination_s": s.get("time_to_destination_s"), **base}
     return {"rho": case.rho, "time_to_destination_s": s.get("time_to_destination_s"),
             "control_effort": s.get("control_effort"), **base}
@@ -109,13 +110,17 @@ def render_markdown(result: dict) -> str:
             "agents and neighbours of the angle to the desired neighbour direction, degrees). "
             "Time per control update is the median wall time of a whole update per vehicle "
             "(prediction, coordination and the waits for the neighbours' messages), with "
-            f"{result['n_agents']} vehicle processes sharing {result['cores']} cores.", ""]
+            f"{result['n_agents']} vehicle processes sharing {result['cores']} cores; 'of which "
+            "computing' leaves the waits out (prediction, coordination, homology class, "
+            "bookkeeping). The in-process planner benchmark (`swarm-bench planner`) measures the "
+            "computation alone, without the sharing of cores.", ""]
     labels = [("1̂" if not r["warm_start"] else str(r["m"])) for r in it]
     t1 = ["## Table I: ADMM iterations per control update and warm start", "",
           "| no. of ADMM iterations | " + " | ".join(labels) + " |",
           "|---|" + "---|" * len(it),
           "| overall fitness [deg] | " + " | ".join(_fmt(r["fitness_deg"]) for r in it) + " |",
           "| time per control update [ms] | " + " | ".join(_fmt(r["update_ms"], 1) for r in it) + " |",
+          "| of which computing [ms] | " + " | ".join(_fmt(r.get("compute_ms"), 1) for r in it) + " |",
           "| time to destination [s] | " + " | ".join(_fmt(r["time_to_destination_s"], 1) for r in it) + " |",
           "| success | " + " | ".join("yes" if r["success"] else "NO" for r in it) + " |",
           "", "1̂: m = 1 without warm start (cold start from a straight-line plan each update).", ""]
@@ -140,6 +145,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--timeout", type=float, default=None, help="simulated seconds per mission")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--only", choices=("iterations", "rho"), default=None)
+    p.add_argument("--render-only", action="store_true",
+                   help="fly nothing: rebuild the tables from the summaries already in --runs")
     p.add_argument("--mavlink-base", type=int, default=20000)
     p.add_argument("--zenoh-base", type=int, default=30000)
     args = p.parse_args(list(sys.argv[1:] if argv is None else argv))
@@ -155,8 +162,21 @@ def main(argv: Sequence[str] | None = None) -> int:
     log.info("%d missions of scenario %s, %d at a time", len(todo), args.scenario, args.jobs)
     results: dict[str, dict] = {}
     t0 = time.monotonic()
+    if args.render_only:
+        for c in todo:
+            path = run_root / c.label / "summary.json"
+            try:
+                summary = json.loads(path.read_text())
+            except (OSError, ValueError) as e:
+                raise SystemExit(f"swarm-bench tables: {path}: cannot read the run's summary: {e}"
+                                 ) from e
+            results[c.label] = {"case": c, "exit": 0 if summary.get("success") else 1,
+                                "wall_s": float(summary.get("wall_s") or 0.0), "summary": summary}
+        todo_fly: list[Case] = []
+    else:
+        todo_fly = todo
     with ThreadPoolExecutor(max_workers=args.jobs) as pool:
-        futs = {pool.submit(_run_case, c, i, args, run_root): c for i, c in enumerate(todo)}
+        futs = {pool.submit(_run_case, c, i, args, run_root): c for i, c in enumerate(todo_fly)}
         for done, fut in enumerate(as_completed(futs), 1):
             res = fut.result()
             c = res["case"]

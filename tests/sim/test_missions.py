@@ -71,6 +71,31 @@ def test_corridor_squeezes_through(tmp_path):
     assert m.summary["formation_scale_min"] < 0.8
 
 
+def test_paper_experiment(tmp_path):
+    """The paper's experiment: 12 vehicles squeeze through the corridor, dodge the crossing
+    obstacle, split round the radio-blocking tower and merge again past it."""
+    m = fly(tmp_path / "run", "paper", "--no-report", timeout_s=400.0)
+    _check_flown(m)
+    s = m.summary
+    assert s["n_agents"] == 12
+    assert s["splits"] >= 1 and s["merges"] >= 1, s["events"]
+    assert s["formation_scale_min"] < 0.8
+    split = next(e for e in s["events"] if e["kind"] == "split")
+    assert len(split["groups"]) == 2 and all(len(g) >= 2 for g in split["groups"])
+    assert s["messages"]["dropped_link"] > 0  # the tower cut links
+    assert s["realtime_factor"] > 0 and s["cpu_s"]["total"] > 0
+    # the crossing obstacle was met (some vehicle came within 2 m of its edge) and never touched
+    from groundstation.allocator import point_rect_distance_m
+    from onboard.scenario import load_scenario
+
+    crossing = next(o for o in load_scenario("paper").obstacles_at_start() if o.name == "crossing")
+    r = s["parameters"]["vehicles"]["radius_m"]
+    gaps = [point_rect_distance_m((float(x), float(y)), crossing, float(t)) - r
+            for t, _i, x, y, *_ in (ln.split(",") for ln in m.ground_truth())]
+    assert 0.0 < min(gaps) < 2.0, min(gaps)
+    assert s["control_compute_ms"]["median"] <= s["control_update_ms"]["median"]
+
+
 def test_kill_one_vehicle_mid_flight(tmp_path):
     m = fly(tmp_path / "run", "tower", "--kill", "3@12", "--no-report")
     s = m.summary

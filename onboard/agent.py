@@ -276,7 +276,8 @@ class OnboardAgent:
         try:
             info = self.autopilot.connect(connect_timeout_s)
             log.info("agent %d: autopilot %s (system %d)", self.id, info.flavour, info.system_id)
-            self.autopilot.request_rates()
+            # one setpoint answers each position, so the position rate is the setpoint rate
+            self.autopilot.request_rates(position_hz=self.cfg.setpoint_rate_hz)
             self.bus.start()
             self._wait_ready(connect_timeout_s)
             self.autopilot.start_control(connect_timeout_s)

@@ -107,7 +107,9 @@ class PlannerConfig:
     lockstep_exchange_timeout_s: float = 3.0  # the same in lockstep simulation (wall clock)
     position_gain: float = 1.0  # setpoint = planned velocity + gain * position error
     velocity_lead_s: float = 0.2  # planned velocity taken this far ahead (autopilot lag)
-    setpoint_rate_hz: float = 20.0
+    # velocity setpoints [Hz] in real time: one answers each LOCAL_POSITION_NED, asked for at this
+    # rate (in lockstep the simulator sends one position per sim.tick_s instead)
+    setpoint_rate_hz: float = 50.0
     assignment_delay_steps: int = 3  # an assignment answering step k is flown from step k + this
     cruise_fraction: float = 0.8  # goal reference advances at this fraction of max speed
     guidance_margin_m: float = 0.5  # goal reference bends round blocking obstacles this far out
@@ -354,7 +356,7 @@ def validate(s: Scenario) -> None:
     need(p.lockstep_exchange_timeout_s > 0, "planner.lockstep_exchange_timeout_s", p.lockstep_exchange_timeout_s, "a timeout > 0 s")
     need(0 <= p.assignment_delay_steps <= 50, "planner.assignment_delay_steps",
          p.assignment_delay_steps, "an integer in [0, 50]")
-    need(5.0 <= p.setpoint_rate_hz <= 200.0, "planner.setpoint_rate_hz", p.setpoint_rate_hz, "a rate in [5, 200] Hz")
+    need(20.0 <= p.setpoint_rate_hz <= 200.0, "planner.setpoint_rate_hz", p.setpoint_rate_hz, "a rate in [20, 200] Hz (offboard wants a steady stream)")
     need(0.1 <= p.cruise_fraction <= 1.0, "planner.cruise_fraction", p.cruise_fraction, "a fraction in [0.1, 1]")
     need(0.0 <= p.guidance_margin_m <= 10.0, "planner.guidance_margin_m", p.guidance_margin_m, "a margin in [0, 10] m")
     need(0.0 <= p.escape_tilt_deg < 60.0, "planner.escape_tilt_deg", p.escape_tilt_deg, "an angle in [0, 60) deg")

@@ -410,6 +410,9 @@ class OnboardAgent:
 
         tm = UpdateTimings()
         t_start = time.perf_counter()
+        # real time: every wait of this update together stays within a share of the period, so
+        # a slow or silent neighbour delays the update by a bounded amount, not per exchange
+        self._update_deadline = t_start + self.cfg.update_budget_fraction * self.cfg.ts_s
         self.last_positions[self.id] = p
         link = getattr(self.bus, "link", None)
         if link is not None:
@@ -422,7 +425,7 @@ class OnboardAgent:
         self._publish_state(k, t_s, p, v)
         alive = self.bus.alive() - {self.id}
         w0 = time.perf_counter()
-        states, _missed = self.bus.wait_states(k, alive, self.timeout_s)
+        states, _missed = self.bus.wait_states(k, alive, self._wait_s())
         tm.waiting_ms += (time.perf_counter() - w0) * 1e3
         for j, st in states.items():
             self.last_positions[j] = np.asarray(st.pos_m, dtype=float)
@@ -462,7 +465,7 @@ class OnboardAgent:
             self.bus.publish(xmsg)
             peers = (self.heard if it == 0 else set(self.neighbours)) - {self.id}
             w0 = time.perf_counter()
-            xs, _ = self.bus.wait_admm_x(k, it, peers, self.timeout_s)
+            xs, _ = self.bus.wait_admm_x(k, it, peers, self._wait_s())
             tm.waiting_ms += (time.perf_counter() - w0) * 1e3
             for j, m in xs.items():
                 self.last_plans[j] = np.asarray(m.positions_m, dtype=float)
@@ -475,7 +478,7 @@ class OnboardAgent:
             for msg in duals.values():
                 self.bus.publish(msg)
             w0 = time.perf_counter()
-            ds, _ = self.bus.wait_admm_dual(k, it, set(self.neighbours), self.timeout_s)
+            ds, _ = self.bus.wait_admm_dual(k, it, set(self.neighbours), self._wait_s())
             tm.waiting_ms += (time.perf_counter() - w0) * 1e3
             self.planner.receive_dual(ds)
 
@@ -514,7 +517,7 @@ class OnboardAgent:
             )
         )
         w0 = time.perf_counter()
-        reports, _ = self.bus.wait_group_reports(k, self.heard, self.timeout_s)
+        reports, _ = self.bus.wait_group_reports(k, self.heard, self._wait_s())
         tm.waiting_ms += (time.perf_counter() - w0) * 1e3
         where = {j: self.last_positions[j] for j in self.heard | {self.id}}
         view = self.groups.update(
@@ -584,6 +587,16 @@ class OnboardAgent:
         )
 
     # ------------------------------------------------------------ helpers
+
+    _update_deadline: float = math.inf
+
+    def _wait_s(self) -> float:
+        """How long the next exchange of this update may wait [s]: the per-exchange timeout, in
+        real time also cut to what is left of the update's budget (in lockstep simulated time
+        waits for the vehicles, so only the wall-clock timeout against a dead peer applies)."""
+        if self.lockstep:
+            return self.timeout_s
+        return min(self.timeout_s, max(0.0, self._update_deadline - time.perf_counter()))
 
     def _propose_neighbours(self, p: np.ndarray, members: set[int]) -> tuple[int, ...]:
         cands = [j for j in self.heard if j in members and j in self.last_positions]

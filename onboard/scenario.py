@@ -105,6 +105,7 @@ class PlannerConfig:
     slack_weight: float = 1e4
     exchange_timeout_s: float = 0.1  # bounded wait for neighbours' messages (real time)
     lockstep_exchange_timeout_s: float = 3.0  # the same in lockstep simulation (wall clock)
+    update_budget_fraction: float = 0.6  # real time: all waits of one update within this x ts_s
     position_gain: float = 1.0  # setpoint = planned velocity + gain * position error
     velocity_lead_s: float = 0.2  # planned velocity taken this far ahead (autopilot lag)
     # velocity setpoints [Hz] in real time: one answers each LOCAL_POSITION_NED, asked for at this
@@ -353,6 +354,7 @@ def validate(s: Scenario) -> None:
     need(p.qp_solver in ("piqp", "osqp", "proxqp"), "planner.qp_solver", p.qp_solver, "'piqp', 'osqp' or 'proxqp'")
     need(1 <= p.hyperplane_updates <= 5, "planner.hyperplane_updates", p.hyperplane_updates, "an integer in [1, 5]")
     need(p.exchange_timeout_s > 0, "planner.exchange_timeout_s", p.exchange_timeout_s, "a timeout > 0 s")
+    need(0.0 < p.update_budget_fraction <= 1.0, "planner.update_budget_fraction", p.update_budget_fraction, "a fraction in (0, 1]")
     need(p.lockstep_exchange_timeout_s > 0, "planner.lockstep_exchange_timeout_s", p.lockstep_exchange_timeout_s, "a timeout > 0 s")
     need(0 <= p.assignment_delay_steps <= 50, "planner.assignment_delay_steps",
          p.assignment_delay_steps, "an integer in [0, 50]")

@@ -154,3 +154,29 @@ def test_parse_kill():
         with pytest.raises(ConfigError, match="--kill"):
             parse_kill(bad)
     assert math.isfinite(parse_kill("0@0").t_s)
+
+
+class _SilentBus:
+    """A bus on which nothing arrives (the agent only asks it for waits here)."""
+
+    link = None
+
+
+@pytest.mark.parametrize("lockstep", [False, True])
+def test_update_waits_share_one_budget_in_real_time(lockstep):
+    import time
+
+    from onboard.agent import OnboardAgent
+
+    sc = load_scenario("empty", count=2)
+    agent = OnboardAgent(0, sc, autopilot=None, bus=_SilentBus(), lockstep=lockstep)
+    budget = sc.planner.update_budget_fraction * sc.planner.ts_s
+    agent._update_deadline = time.perf_counter() + budget
+    first = agent._wait_s()
+    agent._update_deadline = time.perf_counter() - 1e-3  # the budget is spent
+    spent = agent._wait_s()
+    if lockstep:  # simulated time waits for the vehicles: only the timeout against a dead peer
+        assert first == spent == sc.planner.lockstep_exchange_timeout_s
+    else:
+        assert 0.0 < first <= min(budget, sc.planner.exchange_timeout_s)
+        assert spent == 0.0

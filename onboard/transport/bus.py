@@ -93,6 +93,7 @@ class SwarmBus:
         self._pending_lock = threading.Lock()
         self._newest_step = -1
         self._alive: set[int | str] = set()
+        self._gone: set[int | str] = set()  # tokens seen and then withdrawn (process gone)
         self._callbacks: dict[type, list[Callable[[object], None]]] = defaultdict(list)
         self._alive_callbacks: list[Callable[[int | str, bool], None]] = []
         self._subs: list[Subscription] = []
@@ -326,7 +327,8 @@ class SwarmBus:
             self._cv.notify_all()
 
     def _lost(self, cls: type, j: int, step: int, iteration: int = 0) -> bool:
-        """True if the link filter dropped ``j``'s message of this (step, iteration) or later."""
+        """True if the link filter dropped ``j``'s message of this (step, iteration) or later.
+        (The waits also end for a peer whose liveliness token went: its process is gone.)"""
         return self._link_dropped.get((cls, j), (-1, -1)) >= (step, iteration)
 
     def _store_assignment(self, msg: Assignment) -> None:
@@ -363,8 +365,10 @@ class SwarmBus:
         with self._cv:
             if alive:
                 self._alive.add(ident)
+                self._gone.discard(ident)
             else:
                 self._alive.discard(ident)
+                self._gone.add(ident)  # its process went: no wait holds out for it
             self._cv.notify_all()
         for cb in list(self._alive_callbacks):
             try:
@@ -463,13 +467,15 @@ class SwarmBus:
         """States with ``state.step >= step`` from ``peers``; returns (got, missed).
 
         Every wait returns at the deadline at the latest, and earlier once each peer has either
-        arrived or had that message dropped by the link emulation (which is then "missed")."""
+        arrived, had that message dropped by the link emulation, or lost its liveliness token (then
+        it is "missed")."""
         want = set(peers)
 
         def ready() -> bool:
             return all(
                 (j in self._states and self._states[j].step >= step)
                 or self._lost(AgentState, j, step)
+                or j in self._gone
                 for j in want
             )
 
@@ -492,6 +498,7 @@ class SwarmBus:
             return all(
                 (j in self._groups and self._groups[j].step >= step)
                 or self._lost(GroupReport, j, step)
+                or j in self._gone
                 for j in want
             )
 
@@ -517,7 +524,8 @@ class SwarmBus:
 
         def ready() -> bool:
             have = buf.get((step, iteration), {})
-            return all(j in have or self._lost(cls, j, step, iteration) for j in want)
+            return all(j in have or self._lost(cls, j, step, iteration) or j in self._gone
+                       for j in want)
 
         self._wait(ready, timeout_s)
         with self._cv:

@@ -52,6 +52,32 @@ def test_wait_wakes_as_soon_as_the_last_peer_arrives() -> None:
     timer.join()
 
 
+def test_a_wait_ends_when_a_peer_process_goes() -> None:
+    """A peer whose liveliness token is withdrawn (its process died) is not waited for: every
+    wait of the update would otherwise run to its timeout and stall a lockstep simulation."""
+    t, me, _ = setup()
+    gone = SwarmBus(t, "s", 3, subscribe_admm=False)
+    gone.start()  # declares alive/3
+    assert 3 in me.alive()
+    peers = {j: SwarmBus(t, "s", j, subscribe_admm=False) for j in (1,)}
+    peers[1].publish(x(1, 4, 0))
+    timer = threading.Timer(0.05, gone.close)
+    timer.start()
+    t0 = time.monotonic()
+    got, missed = me.wait_admm_x(4, 0, {1, 3}, 5.0)
+    assert set(got) == {1} and missed == {3}
+    assert time.monotonic() - t0 < 1.0
+    timer.join()
+    # later waits do not hold out for it either, until it is alive again
+    t0 = time.monotonic()
+    states, missed = me.wait_states(5, {3}, 5.0)
+    assert not states and missed == {3} and time.monotonic() - t0 < 0.5
+    # a peer that never had a token is still waited for (until its message or the deadline)
+    t0 = time.monotonic()
+    _got, missed = me.wait_admm_x(4, 0, {2}, 0.2)
+    assert missed == {2} and time.monotonic() - t0 >= 0.2
+
+
 def test_duals_only_for_self_and_buffers_stay_bounded() -> None:
     _t, me, peers = setup()
     for step in range(50):

@@ -536,11 +536,10 @@ class OnboardAgent:
         # sub-formation of a split has not arrived; a vehicle whose process died is not waited for)
         dist = float(np.hypot(*(p - self.mission.destination_m)))
         speed = float(np.hypot(*v))
-        live = (set(self.bus.alive()) | {self.id}) - set(self.lost_agents)
         self.arrived = (
             dist <= self.scenario.goal.arrival_tolerance_m
             and speed <= self.scenario.goal.arrival_speed_mps
-            and live <= set(self.mission.members)
+            and alive | {self.id} <= set(self.mission.members)
         )
         if self.arrived and self.mode == "flying":
             self.mode = "arrived"

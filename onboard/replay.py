@@ -218,51 +218,62 @@ def verify(scenario, rec: _Recorded, *, tol: float, max_steps: int | None = None
     return compared, None
 
 
+_NOT_COMPARED = object()
+
+
+def _recorded_twin(msg: object, k: int, rec: _Recorded) -> object:
+    """The recorded message that the re-run's ``msg`` of step ``k`` must equal: None if the
+    recorder never got it, ``_NOT_COMPARED`` for kinds that are not compared (states)."""
+    if isinstance(msg, wire.AdmmX):
+        return rec.xs.get((k, msg.iteration), {}).get(rec.me)
+    if isinstance(msg, wire.AdmmDual):
+        return rec.duals_out.get((k, msg.iteration), {}).get(msg.receiver)
+    if isinstance(msg, wire.GroupReport):
+        return rec.groups.get(k, {}).get(rec.me)
+    if isinstance(msg, wire.Telemetry):
+        return rec.telemetry.get(k)
+    return _NOT_COMPARED
+
+
+def _difference(k: int, msg: object, ref: object, tol: float) -> Difference | None:
+    if isinstance(msg, wire.AdmmX):
+        ok, err = _close(msg.positions_m, ref.positions_m, tol)
+        if not ok:
+            return Difference(k, f"admm/x iteration {msg.iteration}",
+                              f"plan differs by {err:.3g} m (tolerance {tol:g})")
+    elif isinstance(msg, wire.AdmmDual):
+        for name in ("z_m", "lam"):
+            ok, err = _close(getattr(msg, name), getattr(ref, name), tol)
+            if not ok:
+                return Difference(k, f"admm/dual/{msg.receiver} iteration {msg.iteration}",
+                                  f"{name} differs by {err:.3g} (tolerance {tol:g})")
+    elif isinstance(msg, wire.GroupReport):
+        if tuple(msg.hclass) != tuple(ref.hclass):
+            return Difference(k, "group", f"class {msg.hclass} != recorded {ref.hclass}")
+        if tuple(msg.members) != tuple(ref.members):
+            return Difference(k, "group", f"members {msg.members} != recorded {ref.members}")
+    elif isinstance(msg, wire.Telemetry):
+        ok, err = _close(msg.plan_m, ref.plan_m, tol)
+        if not ok:
+            return Difference(k, "telemetry plan", f"differs by {err:.3g} m (tolerance {tol:g})")
+        if tuple(msg.neighbours) != tuple(ref.neighbours):
+            return Difference(k, "neighbours", f"{msg.neighbours} != recorded {ref.neighbours}")
+    return None
+
+
 def _compare_step(k: int, published: list[object], rec: _Recorded, tol: float,
                   counts: VerifyCounts) -> Difference | None:
     for msg in published:
-        if isinstance(msg, wire.AdmmX):
-            ref = rec.xs.get((k, msg.iteration), {}).get(rec.me)
-            if ref is None:
-                counts.unrecorded += 1
-                continue
-            counts.messages += 1
-            ok, err = _close(msg.positions_m, ref.positions_m, tol)
-            if not ok:
-                return Difference(k, f"admm/x iteration {msg.iteration}",
-                                  f"plan differs by {err:.3g} m (tolerance {tol:g})")
-        elif isinstance(msg, wire.AdmmDual):
-            ref = rec.duals_out.get((k, msg.iteration), {}).get(msg.receiver)
-            if ref is None:
-                counts.unrecorded += 1
-                continue
-            counts.messages += 1
-            for name in ("z_m", "lam"):
-                ok, err = _close(getattr(msg, name), getattr(ref, name), tol)
-                if not ok:
-                    return Difference(k, f"admm/dual/{msg.receiver} iteration {msg.iteration}",
-                                      f"{name} differs by {err:.3g} (tolerance {tol:g})")
-        elif isinstance(msg, wire.GroupReport):
-            ref = rec.groups.get(k, {}).get(rec.me)
-            if ref is None:
-                counts.unrecorded += 1
-                continue
-            counts.messages += 1
-            if tuple(msg.hclass) != tuple(ref.hclass):
-                return Difference(k, "group", f"class {msg.hclass} != recorded {ref.hclass}")
-            if tuple(msg.members) != tuple(ref.members):
-                return Difference(k, "group", f"members {msg.members} != recorded {ref.members}")
-        elif isinstance(msg, wire.Telemetry):
-            ref = rec.telemetry.get(k)
-            if ref is None:
-                counts.unrecorded += 1
-                continue
-            counts.messages += 1
-            ok, err = _close(msg.plan_m, ref.plan_m, tol)
-            if not ok:
-                return Difference(k, "telemetry plan", f"differs by {err:.3g} m (tolerance {tol:g})")
-            if tuple(msg.neighbours) != tuple(ref.neighbours):
-                return Difference(k, "neighbours", f"{msg.neighbours} != recorded {ref.neighbours}")
+        ref = _recorded_twin(msg, k, rec)
+        if ref is _NOT_COMPARED:
+            continue
+        if ref is None:
+            counts.unrecorded += 1
+            continue
+        counts.messages += 1
+        diff = _difference(k, msg, ref, tol)
+        if diff is not None:
+            return diff
     return None
 
 

@@ -327,9 +327,9 @@ class SwarmBus:
             self._cv.notify_all()
 
     def _lost(self, cls: type, j: int, step: int, iteration: int = 0) -> bool:
-        """True if the link filter dropped ``j``'s message of this (step, iteration) or later.
-        (The waits also end for a peer whose liveliness token went: its process is gone.)"""
-        return self._link_dropped.get((cls, j), (-1, -1)) >= (step, iteration)
+        """True if ``j``'s message of this (step, iteration) will not come: the link filter
+        dropped it or a later one, or ``j``'s liveliness token went (its process is gone)."""
+        return j in self._gone or self._link_dropped.get((cls, j), (-1, -1)) >= (step, iteration)
 
     def _store_assignment(self, msg: Assignment) -> None:
         mine = msg.receiver == self.self_id or self.self_id in wire.SERVICE_IDS
@@ -475,7 +475,6 @@ class SwarmBus:
             return all(
                 (j in self._states and self._states[j].step >= step)
                 or self._lost(AgentState, j, step)
-                or j in self._gone
                 for j in want
             )
 
@@ -498,7 +497,6 @@ class SwarmBus:
             return all(
                 (j in self._groups and self._groups[j].step >= step)
                 or self._lost(GroupReport, j, step)
-                or j in self._gone
                 for j in want
             )
 
@@ -524,8 +522,7 @@ class SwarmBus:
 
         def ready() -> bool:
             have = buf.get((step, iteration), {})
-            return all(j in have or self._lost(cls, j, step, iteration) or j in self._gone
-                       for j in want)
+            return all(j in have or self._lost(cls, j, step, iteration) for j in want)
 
         self._wait(ready, timeout_s)
         with self._cv:

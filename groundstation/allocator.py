@@ -28,6 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
+from onboard.planner import geometry
 from onboard.scenario import Scenario, circle_offsets
 from onboard.world import Obstacle
 
@@ -52,11 +53,7 @@ class AssignmentPlan:
 
 def point_rect_distance_m(point_m: np.ndarray, obstacle: Obstacle, t_s: float = 0.0) -> float:
     """Euclidean distance [m] from a point to a (rotated) rectangle at time ``t_s``; 0 inside."""
-    c, s = math.cos(obstacle.rotation_rad), math.sin(obstacle.rotation_rad)
-    rel = np.asarray(point_m, dtype=float) - obstacle.center_at(t_s)
-    local = np.array([c * rel[0] + s * rel[1], -s * rel[0] + c * rel[1]])
-    excess = np.maximum(np.abs(local) - 0.5 * obstacle.size_m, 0.0)
-    return float(np.hypot(excess[0], excess[1]))
+    return float(geometry.distance_to_rect(obstacle, t_s, point_m, signed=False)[0])
 
 
 def nominal_spacing_m(scenario: Scenario) -> float:

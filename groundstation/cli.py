@@ -21,7 +21,16 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
+from groundstation.controller import Controller, open_ground_bus
+from groundstation.monitor import MONITOR_ID, MonitorModel, run_live, snapshot_lines, wait_for_data
+from groundstation.replay import infer_scenario, verify_recording
+from groundstation.report import render_report
+from onboard.auth import SwarmKey
 from onboard.errors import ConfigError
+from onboard.recording import Recorder, ReplayPublisher
+from onboard.scenario import Scenario, load_scenario
+from onboard.transport.zenoh_transport import DEFAULT_BASE_PORT, ZenohTransport, open_transport
+from onboard.wire import GROUND_ID, check_swarm_id
 
 log = logging.getLogger("groundstation")
 
@@ -33,7 +42,7 @@ def _common(p: argparse.ArgumentParser) -> None:
                    help="override a scenario field, e.g. planner.ts_s=0.2 (repeatable)")
     p.add_argument("--swarm-id", default=None, help="swarm id (default: the scenario's)")
     p.add_argument("--zenoh-config", default=None, help="Zenoh JSON5 configuration file")
-    p.add_argument("--zenoh-base-port", type=int, default=7447,
+    p.add_argument("--zenoh-base-port", type=int, default=DEFAULT_BASE_PORT,
                    help="port plan for one machine when no --zenoh-config is given")
     p.add_argument("--key", default=None, help="pre-shared swarm key file (else $SWARM_KEY)")
     p.add_argument("--log-level", default="INFO")
@@ -47,6 +56,8 @@ def build_parser() -> argparse.ArgumentParser:
     _common(r)
     r.add_argument("--resend-s", type=float, default=0.5,
                    help="re-send an unacknowledged assignment this often [s]")
+    r.add_argument("--lossless", action="store_true",
+                   help="block instead of dropping under congestion (lockstep simulation)")
 
     m = sub.add_parser("monitor", help="live terminal dashboard")
     _common(m)
@@ -88,9 +99,7 @@ def _setup_logging(level: str, *, stream=None) -> None:
                         stream=stream or sys.stderr)
 
 
-def _scenario(args: argparse.Namespace):
-    from onboard.scenario import load_scenario
-
+def _scenario(args: argparse.Namespace) -> Scenario:
     return load_scenario(args.scenario, count=args.count, overrides=args.overrides)
 
 
@@ -106,25 +115,26 @@ def _stop_on_signals() -> threading.Event:
     return stop
 
 
-def _open_bus(args, scenario, role: str, self_id: int | None = None):
-    from groundstation.controller import open_ground_bus
-    from onboard.wire import GROUND_ID
-
+def _open_bus(args: argparse.Namespace, scenario: Scenario, role: str, self_id: int = GROUND_ID,
+              *, lossless: bool = False):
     return open_ground_bus(scenario, role=role, zenoh_config=args.zenoh_config,
                            base_port=args.zenoh_base_port, key_file=args.key,
-                           swarm_id=args.swarm_id,
-                           self_id=GROUND_ID if self_id is None else self_id)
+                           swarm_id=args.swarm_id, self_id=self_id, lossless=lossless)
+
+
+def _open_transport(args: argparse.Namespace, scenario: Scenario, role: str, *,
+                    lossless: bool = False) -> ZenohTransport:
+    return open_transport(config_file=args.zenoh_config, base_port=args.zenoh_base_port,
+                          count=scenario.vehicles.count, role=role, lossless=lossless)
 
 
 # ---------------------------------------------------------------- commands
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from groundstation.controller import Controller
-
     scenario = _scenario(args)
     stop = _stop_on_signals()
-    bus, transport = _open_bus(args, scenario, "gs")
+    bus, transport = _open_bus(args, scenario, "gs", lossless=args.lossless)
     ctl = Controller(scenario, bus, resend_s=args.resend_s)
     ctl.start()
     bus.start()
@@ -141,14 +151,6 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def cmd_monitor(args: argparse.Namespace) -> int:
-    from groundstation.monitor import (
-        MONITOR_ID,
-        MonitorModel,
-        run_live,
-        snapshot_lines,
-        wait_for_data,
-    )
-
     scenario = _scenario(args)
     stop = threading.Event()
     bus, transport = _open_bus(args, scenario, "monitor", MONITOR_ID)
@@ -171,18 +173,10 @@ def cmd_monitor(args: argparse.Namespace) -> int:
 
 
 def cmd_record(args: argparse.Namespace) -> int:
-    from onboard.recording import Recorder
-    from onboard.transport.zenoh_transport import ZenohTransport, mesh_endpoints
-    from onboard.wire import check_swarm_id
-
     scenario = _scenario(args)
     swarm_id = check_swarm_id(args.swarm_id or scenario.swarm_id)
     stop = _stop_on_signals()
-    if args.zenoh_config:
-        transport = ZenohTransport.open(config_file=args.zenoh_config)
-    else:
-        listen, connect = mesh_endpoints(args.zenoh_base_port, scenario.vehicles.count, "recorder")
-        transport = ZenohTransport.open(listen=listen, connect=connect)
+    transport = _open_transport(args, scenario, "recorder")
     try:
         recorder = Recorder(transport, swarm_id, args.out)
     except OSError as e:
@@ -203,17 +197,12 @@ def cmd_replay(args: argparse.Namespace) -> int:
     if not Path(args.file).exists():
         raise ConfigError(f"{args.file}: no such recording")
     if args.scenario is None:
-        from groundstation.replay import infer_scenario
-
         if args.count is not None or args.overrides:
             raise ConfigError("-n/--set need --scenario (else the recording's own is used)")
         scenario = infer_scenario(args.file)
     else:
         scenario = _scenario(args)
     if args.verify:
-        from groundstation.replay import verify_recording
-        from onboard.auth import SwarmKey
-
         key = SwarmKey.load(args.key) if args.key else None
         res = verify_recording(args.file, scenario, key=key, swarm_id=args.swarm_id, tol_m=args.tol)
         if res.ok:
@@ -221,15 +210,9 @@ def cmd_replay(args: argparse.Namespace) -> int:
             return 0
         print(f"replay verify: MISMATCH: {res.first_difference}")
         return 1
-    from onboard.recording import ReplayPublisher
-    from onboard.transport.zenoh_transport import ZenohTransport, mesh_endpoints
-
     stop = _stop_on_signals()
-    if args.zenoh_config:
-        transport = ZenohTransport.open(config_file=args.zenoh_config)
-    else:
-        listen, connect = mesh_endpoints(args.zenoh_base_port, scenario.vehicles.count, args.role)
-        transport = ZenohTransport.open(listen=listen, connect=connect)
+    # a replay has no control loop to protect: a full queue delays it rather than losing samples
+    transport = _open_transport(args, scenario, args.role, lossless=True)
     pub = ReplayPublisher(args.file, transport, speed=args.speed)
     watcher = threading.Thread(target=lambda: (stop.wait(), pub.stop()), daemon=True)
     watcher.start()
@@ -243,9 +226,6 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
-    from groundstation.report import render_report
-    from onboard.scenario import load_scenario
-
     scenario = load_scenario(args.scenario) if args.scenario else None
     res = render_report(args.run_dir, args.out, scenario=scenario, snapshots=args.snapshots)
     print("\n".join(res.lines))

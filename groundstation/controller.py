@@ -43,52 +43,14 @@ import numpy as np
 
 from groundstation.allocator import allocate
 from onboard import wire
+from onboard.auth import SwarmKey
+from onboard.planner.grouping import Partition, change_kind, mutual_components, views_agree
 from onboard.scenario import Scenario
+from onboard.transport.bus import SwarmBus
+from onboard.transport.zenoh_transport import DEFAULT_BASE_PORT, ZenohTransport, open_transport
 from onboard.world import Obstacle
 
 log = logging.getLogger(__name__)
-
-Partition = tuple[tuple[int, ...], ...]  # sorted groups, each sorted
-
-
-def normalise_partition(groups: Iterable[Iterable[int]]) -> Partition:
-    return tuple(sorted(tuple(sorted(int(i) for i in g)) for g in groups if g))
-
-
-def mutual_components(views: Mapping[int, Iterable[int]]) -> Partition:
-    """Groups from possibly disagreeing views: components of "i lists j and j lists i".
-
-    Only vehicles that have a view take part; a member listed by nobody else stays alone.
-    """
-    sets = {i: set(v) | {i} for i, v in views.items()}
-    parent = {i: i for i in sets}
-
-    def find(a: int) -> int:
-        while parent[a] != a:
-            parent[a] = parent[parent[a]]
-            a = parent[a]
-        return a
-
-    for i, vi in sets.items():
-        for j in vi:
-            if j != i and j in sets and i in sets[j]:
-                ra, rb = find(i), find(j)
-                if ra != rb:
-                    parent[max(ra, rb)] = min(ra, rb)
-    comps: dict[int, list[int]] = {}
-    for i in sets:
-        comps.setdefault(find(i), []).append(i)
-    return normalise_partition(comps.values())
-
-
-def views_agree(views: Mapping[int, Iterable[int]]) -> bool:
-    """True if the views form a partition: every vehicle's view is exactly its group's."""
-    sets = {i: frozenset(v) | {i} for i, v in views.items()}
-    for vi in sets.values():
-        for j in vi:
-            if sets.get(j, vi) != vi:
-                return False
-    return True
 
 
 @dataclass(frozen=True)
@@ -403,12 +365,7 @@ class ControllerCore:
         self.partition = partition
         self.history.append((self.epoch, partition))
         self.stats.epochs_issued += 1
-        if len(partition) > len(old):
-            kind = "split"
-        elif len(partition) < len(old):
-            kind = "merge"
-        else:
-            kind = "regroup" if partition != old else "confirm"
+        kind = "confirm" if partition == old else change_kind(old, partition)
         self._event(t_s, kind, f"epoch {self.epoch}: groups {[list(g) for g in partition]}")
         out = []
         for i in sorted(plans):
@@ -463,7 +420,7 @@ class Controller:
     def __init__(
         self,
         scenario: Scenario,
-        bus,
+        bus: SwarmBus,
         *,
         clock: Callable[[], float] = time.monotonic,
         resend_s: float = 0.5,
@@ -492,16 +449,11 @@ class Controller:
         self.bus.on(wire.GroupReport, self._on_report)
         self.bus.on(wire.Telemetry, self._on_telemetry)
         self.bus.on(wire.WorldMsg, self._on_world)
-        on_live = getattr(self.bus, "on_liveliness", None)
-        if on_live is not None:
-            on_live(lambda _ident, _alive: self._wake.set())
+        self.bus.on_liveliness(lambda _ident, _alive: self._wake.set())
 
     def _alive(self) -> set[int] | None:
-        fn = getattr(self.bus, "alive", None)
-        if fn is None:
-            return None
         try:
-            return {int(i) for i in fn()}
+            return {int(i) for i in self.bus.alive()}
         except Exception as e:  # liveliness is best effort
             log.debug("alive() failed: %s", e)
             return None
@@ -516,20 +468,18 @@ class Controller:
             self.core.on_world(msg)
 
     def _on_report(self, msg: wire.GroupReport) -> None:
-        out: list[wire.Assignment] = []
-        with self._lock:
-            self.core.set_time(self.clock())
-            self.core.on_group_report(msg)
-            if self.inline:
-                out = self._decide()
-        self._publish(out)
-        self._wake.set()
+        self._on_view(lambda: self.core.on_group_report(msg))
 
     def _on_telemetry(self, msg: wire.Telemetry) -> None:
+        self._on_view(lambda: self.core.on_telemetry(msg))
+
+    def _on_view(self, take: Callable[[], None]) -> None:
+        """``take`` a vehicle's view (group report or telemetry) into the core under the lock;
+        decide at once if inline."""
         out: list[wire.Assignment] = []
         with self._lock:
             self.core.set_time(self.clock())
-            self.core.on_telemetry(msg)
+            take()
             if self.inline:
                 out = self._decide()
         self._publish(out)
@@ -602,25 +552,19 @@ def open_ground_bus(
     role: str = "gs",
     self_id: int = wire.GROUND_ID,
     zenoh_config: str | None = None,
-    base_port: int = 7447,
+    base_port: int = DEFAULT_BASE_PORT,
     key_file: str | None = None,
     swarm_id: str | None = None,
     subscribe_telemetry: bool = True,
-):
-    """A started ``SwarmBus`` for a ground tool on the one-machine mesh (or a Zenoh file).
+    lossless: bool = False,
+) -> tuple[SwarmBus, ZenohTransport]:
+    """A ``SwarmBus`` (not started) for a ground tool on the one-machine mesh (or a Zenoh file).
 
     Returns ``(bus, transport)``; close both (bus first) when done.
     """
-    from onboard.auth import SwarmKey
-    from onboard.transport.bus import SwarmBus
-    from onboard.transport.zenoh_transport import ZenohTransport, mesh_endpoints
-
     key = SwarmKey.load(key_file)
-    if zenoh_config:
-        transport = ZenohTransport.open(config_file=zenoh_config)
-    else:
-        listen, connect = mesh_endpoints(base_port, scenario.vehicles.count, role)
-        transport = ZenohTransport.open(listen=listen, connect=connect)
+    transport = open_transport(config_file=zenoh_config, base_port=base_port,
+                               count=scenario.vehicles.count, role=role, lossless=lossless)
     try:
         bus = SwarmBus(transport, swarm_id or scenario.swarm_id, self_id, key=key,
                        subscribe_admm=False, subscribe_telemetry=subscribe_telemetry)

@@ -16,16 +16,23 @@ import math
 import os
 import select
 import sys
+import termios
 import threading
 import time
+import tty
 from collections import deque
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from rich.console import Console, Group
+from rich.live import Live
+from rich.table import Table
+from rich.text import Text
 
 from onboard import wire
 from onboard.errors import DecodeError
+from onboard.planner.grouping import Partition, agreed_partition, change_kind
 from onboard.scenario import Scenario
 from onboard.world import Obstacle
 
@@ -81,7 +88,7 @@ class MonitorModel:
         self.alive: set[int] = set()
         self.ever_alive: set[int] = set()
         self.events: deque[tuple[float, str]] = deque(maxlen=max_events)
-        self._partition: tuple[tuple[int, ...], ...] | None = None
+        self._partition: Partition | None = None
         self._epoch = 0
         self.track: dict[int, deque] = {}
         self.dropped = 0  # undecodable assignment samples
@@ -144,23 +151,15 @@ class MonitorModel:
         self.events.append((float(t_s), text))
 
     def _check_groups(self, t_s: float) -> None:
-        views = {i: tuple(r.members) for i, r in self.reports.items()}
-        groups = sorted({v for v in views.values()})
-        covered = sorted(i for g in groups for i in g)
-        if len(covered) != len(set(covered)) or set(covered) != set(views):
+        part = agreed_partition({i: r.members for i, r in self.reports.items()}, closed=True)
+        if part is None:
             return  # views in transition disagree or not everyone reported yet
-        part = tuple(groups)
         if self._partition is None:
             self._partition = part
             return
         if part != self._partition:
             before, self._partition = self._partition, part
-            if len(part) > len(before):
-                kind = "split"
-            elif len(part) < len(before):
-                kind = "merge"
-            else:
-                kind = "regroup"
+            kind = change_kind(before, part)
             self._event(t_s, f"{kind}: {' | '.join(','.join(map(str, g)) for g in part)}")
 
     def attach(self, bus) -> list:
@@ -374,12 +373,8 @@ _BOTTOM_LINES = 9  # the map's height: groups and events share it, so 12 vehicle
 _GROUP_STYLES = ("cyan", "magenta", "green", "yellow", "blue", "red", "bright_white")
 
 
-def render(model: MonitorModel):
+def render(model: MonitorModel) -> Group:
     """The dashboard as one ``rich`` renderable (fits 80x24 for up to ~12 vehicles)."""
-    from rich.console import Group
-    from rich.table import Table
-    from rich.text import Text
-
     obstacles = model.obstacles()
     rows = model.rows()
     t = model.sim_time_s()
@@ -440,13 +435,10 @@ class _Keys:
         self._old = None
         try:
             if stream.isatty():
-                import termios
-                import tty
-
                 self.fd = stream.fileno()
                 self._old = termios.tcgetattr(self.fd)
                 tty.setcbreak(self.fd)
-        except (OSError, ValueError, ImportError) as e:
+        except (OSError, ValueError, termios.error) as e:
             log.debug("no key input: %s", e)
             self.fd = None
 
@@ -464,8 +456,6 @@ class _Keys:
 
     def close(self) -> None:
         if self.fd is not None and self._old is not None:
-            import termios
-
             termios.tcsetattr(self.fd, termios.TCSADRAIN, self._old)
             self.fd = None
 
@@ -473,9 +463,6 @@ class _Keys:
 def run_live(model: MonitorModel, *, rate_hz: float = 5.0, stop: threading.Event | None = None,
              stdin=None, console=None) -> int:
     """Show the dashboard until q, Ctrl-C or ``stop``; the terminal is restored on every exit."""
-    from rich.console import Console
-    from rich.live import Live
-
     stop = stop or threading.Event()
     console = console or Console()
     keys = _Keys(stdin or sys.stdin)

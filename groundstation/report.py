@@ -31,6 +31,8 @@ import numpy as np
 
 from onboard import wire
 from onboard.errors import ConfigError, DecodeError
+from onboard.planner.grouping import agreed_partition, group_changes
+from onboard.recording import SOURCE_DATA, read_recording
 from onboard.scenario import Scenario, load_scenario, scenario_from_dict
 from onboard.world import Obstacle
 
@@ -125,8 +127,6 @@ def _paths_from_columns(gt: dict[str, np.ndarray]) -> dict[int, tuple[np.ndarray
 
 
 def _read_traffic(run_dir: Path, data: RunData) -> None:
-    from onboard.recording import SOURCE_DATA, read_recording
-
     path = run_dir / "traffic.mcap"
     if not path.exists():
         return
@@ -179,19 +179,15 @@ def events_from_views(data: RunData) -> list[dict]:
             by_step.setdefault(k, {})[i] = members
             t_of[k] = max(t_of.get(k, t), t)
     ids = set(data.views)
-    events, prev = [], None
+    parts = []
     for k in sorted(by_step):
-        views = by_step[k]
-        if set(views) != ids:
+        if set(by_step[k]) != ids:
             continue
-        part = tuple(sorted(set(views.values())))
-        if sum(len(g) for g in part) != len({i for g in part for i in g}):
-            continue  # views disagree at this step
-        if prev is not None and part != prev:
-            kind = "split" if len(part) > len(prev) else "merge" if len(part) < len(prev) else "regroup"
-            events.append({"t": t_of[k], "kind": kind, "groups": [list(g) for g in part]})
-        prev = part
-    return events
+        part = agreed_partition(by_step[k])
+        if part is not None:  # else the views disagree at this step
+            parts.append((k, t_of[k], part))
+    return [{"t": c.t_s, "kind": c.kind, "groups": [list(g) for g in c.groups]}
+            for c in group_changes(parts)]
 
 
 def load_run(run_dir: str | os.PathLike[str], scenario: Scenario | None = None) -> RunData:
@@ -300,7 +296,7 @@ _COLOURS = ("tab:green", "tab:purple", "tab:orange", "tab:blue", "tab:red", "tab
 
 
 def _draw_obstacles(ax, obstacles: Sequence[Obstacle], t_s: float | None, *, track_t=None) -> None:
-    from matplotlib.patches import Polygon
+    from matplotlib.patches import Polygon  # heavy, only for the figure (see render_report)
 
     for o in obstacles:
         when = 0.0 if t_s is None else t_s
@@ -461,6 +457,7 @@ def render_report(
     snapshots: int = 3,
 ) -> ReportResult:
     """Write ``trajectories.png`` (or ``out``) for the run in ``run_dir``; return what it did."""
+    # matplotlib is heavy and only needed for the figure: imported here, not at module top
     import matplotlib
 
     matplotlib.use("Agg", force=True)

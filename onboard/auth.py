@@ -2,7 +2,8 @@
 
 Every payload can carry an HMAC-SHA256 tag under the swarm key (see :mod:`onboard.wire`). The
 key is read from a file (``--key FILE``) or from an environment variable; without one the swarm
-runs unauthenticated and :meth:`SwarmKey.load` says so once, as a warning.
+runs unauthenticated and :meth:`SwarmKey.load` says so as a warning (a process loads its key
+once, at start).
 
 A key file holds the secret either as text (hex, or any other text, used as UTF-8 after
 stripping surrounding whitespace) or as raw bytes. At least 16 bytes of secret are required.
@@ -25,19 +26,6 @@ log = logging.getLogger(__name__)
 TAG_BYTES = 32  # HMAC-SHA256
 MIN_KEY_BYTES = 16
 MAX_KEY_FILE_BYTES = 4096
-
-_warned_unauthenticated = False
-_warn_lock = threading.Lock()
-
-
-def _warn_unauthenticated_once() -> None:
-    global _warned_unauthenticated
-    with _warn_lock:
-        if _warned_unauthenticated:
-            return
-        _warned_unauthenticated = True
-    log.warning("no swarm key configured: messages are sent and accepted unauthenticated")
-
 
 def _secret_from_bytes(raw: bytes, origin: str) -> bytes:
     text: str | None
@@ -100,14 +88,19 @@ class SwarmKey:
 
     @classmethod
     def load(
-        cls, path: str | os.PathLike[str] | None = None, var: str = "SWARM_KEY"
+        cls,
+        path: str | os.PathLike[str] | None = None,
+        var: str = "SWARM_KEY",
+        *,
+        warn_if_missing: bool = True,
     ) -> SwarmKey | None:
-        """The key from ``path`` if given, else from ``$var``; None (and one warning) if neither."""
+        """The key from ``path`` if given, else from ``$var``; None if neither, with a warning
+        unless ``warn_if_missing`` is false (a process loads its key once, at start)."""
         if path is not None and str(path) != "":
             return cls.from_file(path)
         key = cls.from_env(var)
-        if key is None:
-            _warn_unauthenticated_once()
+        if key is None and warn_if_missing:
+            log.warning("no swarm key configured: messages are sent and accepted unauthenticated")
         return key
 
     def sign(self, data: bytes) -> bytes:

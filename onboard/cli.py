@@ -14,6 +14,7 @@ import threading
 from collections.abc import Sequence
 
 from onboard.errors import ConfigError
+from onboard.transport.zenoh_transport import DEFAULT_BASE_PORT, open_transport
 
 log = logging.getLogger("onboard")
 
@@ -34,7 +35,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="MAVLink URL of the autopilot (default udpin:0.0.0.0:<14540+id>, the PX4 "
                         "SITL convention; e.g. serial:/dev/ttyAMA0:921600 or udpin:0.0.0.0:14550)")
     p.add_argument("--zenoh-config", default=None, help="Zenoh JSON5 configuration file")
-    p.add_argument("--zenoh-base-port", type=int, default=7447,
+    p.add_argument("--zenoh-base-port", type=int, default=DEFAULT_BASE_PORT,
                    help="port plan for one machine when no --zenoh-config is given")
     p.add_argument("--key", default=None, help="pre-shared swarm key file (else $SWARM_KEY)")
     p.add_argument("--lockstep", action="store_true",
@@ -57,7 +58,9 @@ def build_replay_parser() -> argparse.ArgumentParser:
     p.add_argument("--id", type=int, required=True)
     _add_common(p)
     p.add_argument("--verify", action="store_true",
-                   help="compare the re-computed outbound messages with the recorded ones")
+                   help="compare the re-computed outbound messages with the recorded ones; exit "
+                        "0 if they match, 1 on a mismatch, 3 if the recording lacks an input "
+                        "the vehicle used")
     p.add_argument("--tol", type=float, default=1e-6, help="absolute tolerance [m] of plans")
     p.add_argument("--key", default=None)
     return p
@@ -99,7 +102,6 @@ def run(args: argparse.Namespace) -> int:
     from onboard.scenario import load_scenario
     from onboard.transport.bus import SwarmBus
     from onboard.transport.linkfilter import LinkFilter
-    from onboard.transport.zenoh_transport import ZenohTransport, mesh_endpoints
 
     scenario = load_scenario(args.scenario, count=args.count, overrides=args.overrides)
     n = scenario.vehicles.count
@@ -107,14 +109,13 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--id {args.id}: expected a vehicle id in [0, {n - 1}] for "
                           f"scenario {scenario.name!r} with {n} vehicles")
     key = SwarmKey.load(args.key)
-    if args.zenoh_config:
-        transport = ZenohTransport.open(config_file=args.zenoh_config)
-    else:
-        listen, connect = mesh_endpoints(args.zenoh_base_port, n, args.id)
-        transport = ZenohTransport.open(listen=listen, connect=connect)
+    # lockstep: a busy machine may slow the run down, never drop a message (see zenoh_transport)
+    transport = open_transport(config_file=args.zenoh_config, base_port=args.zenoh_base_port,
+                               count=n, role=args.id, lossless=args.lockstep)
     link = None
     if scenario.radio.emulate and not args.no_link_filter:
-        link = LinkFilter(args.id, scenario.radio, seed=scenario.sim.seed)
+        link = LinkFilter(args.id, scenario.radio, seed=scenario.sim.seed, lockstep=args.lockstep,
+                          iterations=scenario.planner.admm_iterations)
     bus = SwarmBus(transport, scenario.swarm_id, args.id, key=key, link=link)
     url = args.mavlink or f"udpin:0.0.0.0:{scenario.sim.base_port + args.id}"
     autopilot = Autopilot(url, target_system=args.id + 1,

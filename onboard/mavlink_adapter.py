@@ -54,13 +54,10 @@ from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
-
-from onboard.errors import AutopilotError, ConfigError
-
-os.environ.setdefault("MAVLINK20", "1")
-
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from onboard.errors import AutopilotError, ConfigError
 
 log = logging.getLogger(__name__)
 
@@ -346,6 +343,9 @@ class Autopilot:
         self._info: AutopilotInfo | None = None
 
         device, baud = parse_url(url)
+        # pymavlink chooses the wire protocol of a connection's dialect from this variable when
+        # the connection sets its dialect: MAVLink 2, as PX4 and ArduPilot speak it
+        os.environ["MAVLINK20"] = "1"
         try:
             self._conn = mavutil.mavlink_connection(
                 device,

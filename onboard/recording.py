@@ -600,12 +600,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     logging.basicConfig(
         level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s"
     )
-    from onboard.transport.zenoh_transport import ZenohTransport, mesh_endpoints
+    from onboard.transport.zenoh_transport import open_transport
 
-    listen, connect = list(args.listen), list(args.connect)
-    if args.base_port is not None:
-        ml, mc = mesh_endpoints(args.base_port, args.agents, "recorder")
-        listen, connect = listen or list(ml), connect or list(mc)
     stop = threading.Event()
 
     def on_signal(signum: int, _frame: object) -> None:
@@ -615,8 +611,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
     try:
-        transport = ZenohTransport.open(
-            config_file=args.zenoh_config, listen=listen, connect=connect, lease_ms=args.lease_ms
+        transport = open_transport(
+            config_file=args.zenoh_config, base_port=args.base_port, count=args.agents,
+            role="recorder", listen=args.listen, connect=args.connect, lease_ms=args.lease_ms,
         )
         recorder = Recorder(transport, args.swarm_id, args.out, json_mirror=args.json_mirror)
     except (ConfigError, OSError, ValueError) as e:

@@ -65,6 +65,9 @@ class VehiclesConfig:
     max_speed_mps: float = 2.0
     max_accel_mps2: float = 2.0
     altitude_m: float = 5.0
+    # simulation only: each vehicle starts this far at most from its nominal slot (uniform in a
+    # disc of this radius, drawn from sim.seed); the scenario's formation stays the nominal one
+    start_jitter_m: float = 0.0
     formation: FormationConfig = field(default_factory=FormationConfig)
 
 
@@ -77,10 +80,16 @@ class GoalConfig:
 
 @dataclass(frozen=True)
 class RadioConfig:
+    """The emulated radio (simulation only); the model is onboard.transport.radio's docstring."""
+
     emulate: bool = True  # link filter on in simulation; off on real radios
     range_m: float = 20.0
-    loss_probability: float = 0.0
-    latency_s: float = 0.0
+    loss_probability: float = 0.0  # independent loss (in the good state of the burst channel)
+    latency_s: float = 0.0  # the least delay of a message [s]
+    jitter_s: float = 0.0  # mean (and std) of an exponential delay on top of the latency [s]
+    burst_loss_probability: float = 0.0  # share of messages in the bad state (all lost)
+    mean_burst_length: float = 5.0  # mean length of a bad period [messages]
+    duplicate_probability: float = 0.0  # a message arrives twice (the copy a little later)
 
 
 @dataclass(frozen=True)
@@ -326,6 +335,7 @@ def validate(s: Scenario) -> None:
     need(0.0 < v.radius_m <= 5.0, "vehicles.radius_m", v.radius_m, "a radius in (0, 5] m")
     need(0.0 < v.max_speed_mps <= 30.0, "vehicles.max_speed_mps", v.max_speed_mps, "a speed in (0, 30] m/s")
     need(0.0 < v.max_accel_mps2 <= 30.0, "vehicles.max_accel_mps2", v.max_accel_mps2, "an acceleration in (0, 30] m/s^2")
+    need(v.start_jitter_m >= 0.0, "vehicles.start_jitter_m", v.start_jitter_m, "a distance >= 0 m")
     f = v.formation
     need(f.radius_m >= 0.0, "vehicles.formation.radius_m", f.radius_m, "a radius >= 0 m")
     need(not f.offsets or len(f.offsets) >= v.count, "vehicles.formation.offsets", len(f.offsets),
@@ -335,6 +345,14 @@ def validate(s: Scenario) -> None:
     need(r.range_m > 0, "radio.range_m", r.range_m, "a range > 0 m")
     need(0.0 <= r.loss_probability < 1.0, "radio.loss_probability", r.loss_probability, "a probability in [0, 1)")
     need(0.0 <= r.latency_s <= 5.0, "radio.latency_s", r.latency_s, "a latency in [0, 5] s")
+    need(0.0 <= r.jitter_s <= 5.0, "radio.jitter_s", r.jitter_s, "a jitter in [0, 5] s")
+    need(0.0 <= r.burst_loss_probability < 1.0, "radio.burst_loss_probability", r.burst_loss_probability,
+         "a probability in [0, 1)")
+    shortest = 1.0 / (1.0 - r.burst_loss_probability)  # bursts no shorter than independent losses
+    need(shortest - 1e-12 <= r.mean_burst_length <= 1000.0, "radio.mean_burst_length", r.mean_burst_length,
+         f"a length in [{shortest:.4g}, 1000] messages (at least 1 / (1 - radio.burst_loss_probability))")
+    need(0.0 <= r.duplicate_probability < 1.0, "radio.duplicate_probability", r.duplicate_probability,
+         "a probability in [0, 1)")
     p = s.planner
     need(0.0 < p.ts_s <= 2.0, "planner.ts_s", p.ts_s, "a period in (0, 2] s")
     need(2 <= p.horizon <= 100, "planner.horizon", p.horizon, "an integer in [2, 100]")

@@ -13,7 +13,7 @@ was wrong, for drop counters.
 A body is a msgpack array of the message's fields in a fixed order (sender and t_s travel in
 the envelope). A field added later, with a default, is appended at the end and the decoder also
 accepts the shorter body of an older sender (AdmmX neighbour proposal and group, Telemetry
-members). ``encode`` refuses (EncodeError) anything ``decode`` would refuse: nothing non-finite
+members and the inputs of the update). ``encode`` refuses (EncodeError) anything ``decode`` would refuse: nothing non-finite
 or mis-shaped is ever sent.
 """
 
@@ -102,6 +102,26 @@ class GroupReport:
 
 
 @dataclass(frozen=True)
+class UpdateInputs:
+    """What one control update consumed, so that a replay can feed exactly those inputs.
+
+    The senders whose messages the update used: the live vehicles it counted (``alive``), the
+    AgentStates of its step it heard (``states``), per ADMM iteration the AdmmX (``xs[it]``) and
+    the AdmmDual addressed to it (``duals[it]``), and the GroupReports (``reports``); the
+    ``t_s`` of the world message it planned with (None: none, it used the scenario's
+    obstacles) and the assignment epoch it flew (0: the scenario's initial mission).
+    """
+
+    alive: tuple[int, ...] = ()
+    states: tuple[int, ...] = ()
+    xs: tuple[tuple[int, ...], ...] = ()
+    duals: tuple[tuple[int, ...], ...] = ()
+    reports: tuple[int, ...] = ()
+    world_t_s: float | None = None
+    epoch: int = 0
+
+
+@dataclass(frozen=True)
 class Telemetry:
     """``agent/<i>/telemetry``: i -> ground."""
 
@@ -129,6 +149,8 @@ class Telemetry:
     # its group view after this step's update (sorted, includes itself); empty if not reported.
     # The ground station answers a confirmed split/merge from this before the next step starts.
     members: tuple[int, ...] = ()
+    # the inputs this step's update used (None: not reported, an older sender)
+    inputs: UpdateInputs | None = None
 
 
 @dataclass(frozen=True)
@@ -500,6 +522,7 @@ def _body(msg: object) -> list:
             bool(msg.arrived),
             counters,
             _enc_ids(msg.members, "members"),
+            None if msg.inputs is None else _enc_inputs(msg.inputs),
         ]
     if isinstance(msg, Assignment):
         ids = _enc_ids(list(msg.offsets_m.keys()), "offsets_m keys")
@@ -525,6 +548,22 @@ def _body(msg: object) -> list:
             [_enc_obstacle(o) for o in msg.obstacles],
         ]
     raise EncodeError(f"not a wire message: {type(msg).__name__}")
+
+
+def _enc_inputs(u: UpdateInputs) -> list:
+    rounds = []
+    for name, per_it in (("xs", u.xs), ("duals", u.duals)):
+        if len(per_it) > MAX_LIST:
+            raise EncodeError(f"inputs.{name}: {len(per_it)} iterations, at most {MAX_LIST}")
+        rounds.append([_enc_ids(ids, f"inputs.{name}") for ids in per_it])
+    return [
+        _enc_ids(u.alive, "inputs.alive"),
+        _enc_ids(u.states, "inputs.states"),
+        *rounds,
+        _enc_ids(u.reports, "inputs.reports"),
+        None if u.world_t_s is None else _enc_float(u.world_t_s, "inputs.world_t_s"),
+        _enc_int(u.epoch, "inputs.epoch", 0),
+    ]
 
 
 _TELEMETRY_FLOATS = (
@@ -688,6 +727,23 @@ def _d_obstacle(v: object, t_name: str) -> Obstacle:
         raise _bad(f"{t_name}: {e}", "range") from e
 
 
+def _d_inputs(v: object) -> UpdateInputs:
+    b = _d_list(v, "inputs", 7)
+    xs, duals = (
+        tuple(_d_ids(ids, f"inputs.{name}") for ids in _d_list(b[k], f"inputs.{name}"))
+        for k, name in ((2, "xs"), (3, "duals"))
+    )
+    return UpdateInputs(
+        alive=_d_ids(b[0], "inputs.alive"),
+        states=_d_ids(b[1], "inputs.states"),
+        xs=xs,
+        duals=duals,
+        reports=_d_ids(b[4], "inputs.reports"),
+        world_t_s=None if b[5] is None else _d_float(b[5], "inputs.world_t_s"),
+        epoch=_d_int(b[6], "inputs.epoch", 0),
+    )
+
+
 def _decode_body(cls: type, sender: int, t_s: float, body: object) -> object:
     H = (1, MAX_HORIZON)
     H0 = (0, MAX_HORIZON)
@@ -752,7 +808,9 @@ def _decode_body(cls: type, sender: int, t_s: float, body: object) -> object:
     if cls is Telemetry:
         if isinstance(body, list) and len(body) == 12:
             body = [*body, []]  # without the optional members view
-        b = _d_list(body, name, 13)
+        if isinstance(body, list) and len(body) == 13:
+            body = [*body, None]  # without the optional inputs of the update
+        b = _d_list(body, name, 14)
         fl = _d_list(b[8], "telemetry floats", len(_TELEMETRY_FLOATS))
         counters_raw = b[11]
         if not isinstance(counters_raw, dict):
@@ -777,6 +835,7 @@ def _decode_body(cls: type, sender: int, t_s: float, body: object) -> object:
             arrived=_d_bool(b[10], "arrived"),
             counters=counters,
             members=_d_ids(b[12], "members"),
+            inputs=None if b[13] is None else _d_inputs(b[13]),
             **{f: _d_float(x, f, finite=False) for f, x in zip(_TELEMETRY_FLOATS, fl, strict=True)},
         )
     if cls is Assignment:

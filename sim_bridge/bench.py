@@ -9,23 +9,33 @@ from __future__ import annotations
 import sys
 from collections.abc import Callable, Sequence
 
+from onboard.planner import bench as planner_bench
+from sim_bridge import faults, hostile, tables
+
 
 def _planner(argv: Sequence[str]) -> int:
-    from onboard.planner.bench import main as planner_main
-
-    return planner_main(list(argv))
+    return planner_bench.main(list(argv))
 
 
 def _tables(argv: Sequence[str]) -> int:
-    from sim_bridge.tables import main as tables_main
+    return tables.main(list(argv))
 
-    return tables_main(list(argv))
+
+def _faults(argv: Sequence[str]) -> int:
+    return faults.main(list(argv))
+
+
+def _hostile(argv: Sequence[str]) -> int:
+    return hostile.main(list(argv))
 
 
 # subcommand -> (one-line help, entry taking the remaining arguments and returning an exit code)
 _SUBCOMMANDS: dict[str, tuple[str, Callable[[Sequence[str]], int]]] = {
     "planner": ("time the planner core and its gap to the central optimum", _planner),
-    "tables": ("the paper's Tables I and II (missions over m and rho)", _tables),
+    "tables": ("the paper's Tables I and II (missions over m and rho, seeds 0..N-1 a cell)",
+               _tables),
+    "faults": ("missions under radio loss, latency, kills and a hostile peer", _faults),
+    "hostile": ("a hostile peer on a running swarm's mesh (fault injection)", _hostile),
 }
 
 

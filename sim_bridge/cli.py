@@ -13,14 +13,22 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import signal
 import sys
 import threading
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
+from onboard import wire
+from onboard.auth import SwarmKey
 from onboard.errors import ConfigError
 from onboard.scenario import Scenario, load_scenario
+from onboard.transport.bus import SwarmBus
+from onboard.transport.zenoh_transport import DEFAULT_BASE_PORT, open_transport
+from sim_bridge import launcher
+from sim_bridge.launcher import LaunchOptions, launch, parse_kill, parse_kill_gs
+from sim_bridge.simulator import Simulator
 
 log = logging.getLogger(__name__)
 
@@ -40,7 +48,7 @@ def _build_run_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--duration", type=float, default=None,
                    help="stop after this many simulated seconds (default: until interrupted)")
     p.add_argument("--no-zenoh", action="store_true", help="do not publish the world on Zenoh")
-    p.add_argument("--zenoh-base-port", type=int, default=7447,
+    p.add_argument("--zenoh-base-port", type=int, default=DEFAULT_BASE_PORT,
                    help="base port of the one-machine Zenoh mesh (simulator listens on base+101)")
     p.add_argument("--zenoh-config", default=None, help="Zenoh JSON5 configuration file")
     p.add_argument("--key", default=None, help="pre-shared swarm key file (else $SWARM_KEY)")
@@ -79,8 +87,6 @@ def entry() -> None:
 
 
 def _validate_args(args: argparse.Namespace) -> None:
-    import math
-
     if not (math.isfinite(args.speed) and 0 < args.speed <= 1000):
         raise ConfigError(f"--speed {args.speed!r}: expected a factor in (0, 1000]")
     if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
@@ -93,17 +99,9 @@ def _world_publisher(args: argparse.Namespace, scenario: Scenario) -> tuple[Call
     """The Zenoh world publisher and a closer (both no-ops with --no-zenoh)."""
     if args.no_zenoh:
         return None, lambda: None
-    from onboard import wire
-    from onboard.auth import SwarmKey
-    from onboard.transport.bus import SwarmBus
-    from onboard.transport.zenoh_transport import ZenohTransport, mesh_endpoints
-
     key = SwarmKey.load(args.key)
-    listen, connect = mesh_endpoints(args.zenoh_base_port, scenario.vehicles.count, "sim")
-    if args.zenoh_config:
-        transport = ZenohTransport.open(config_file=args.zenoh_config)
-    else:
-        transport = ZenohTransport.open(listen=listen, connect=connect)
+    transport = open_transport(config_file=args.zenoh_config, base_port=args.zenoh_base_port,
+                               count=scenario.vehicles.count, role="sim", lossless=args.lockstep)
     bus = SwarmBus(transport, scenario.swarm_id, wire.SIM_ID, key=key, subscribe_admm=False,
                    subscribe_telemetry=False)
     bus.start()
@@ -118,8 +116,6 @@ def _world_publisher(args: argparse.Namespace, scenario: Scenario) -> tuple[Call
 def _cmd_run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=getattr(logging, str(args.log_level).upper(), logging.INFO),
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    from sim_bridge.simulator import Simulator
-
     try:
         _validate_args(args)
         scenario = load_scenario(args.scenario, count=args.count, overrides=args.overrides)
@@ -168,11 +164,64 @@ def _cmd_run(args: argparse.Namespace) -> int:
 # ---------------------------------------------------------------- launch
 
 
-def _cmd_launch(argv: Sequence[str]) -> int:
-    """``swarm-sim launch``: the whole mission (the launcher's own parser and logic)."""
-    from sim_bridge.launcher import main as launch_main
+def add_launch_arguments(p: argparse.ArgumentParser) -> None:
+    """The flags of ``swarm-sim launch`` (one per field of :class:`LaunchOptions`)."""
+    p.add_argument("--scenario", default="paper")
+    p.add_argument("-n", "--count", type=int, default=None)
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument("--lockstep", action="store_true", help="deterministic lockstep simulation")
+    p.add_argument("--speed", type=float, default=1.0, help="real-time factor when not lockstep")
+    p.add_argument("--out", default=None, help="run folder (default runs/<scenario>-<time>)")
+    p.add_argument("--seed", type=int, default=None, help="override sim.seed")
+    p.add_argument("--kill", action="append", default=[], metavar="I@T",
+                   help="SIGKILL onboard process I at simulated time T (repeatable)")
+    p.add_argument("--kill-gs", default=None, metavar="T[:R]",
+                   help="SIGKILL the ground station at simulated time T, restart it R s later")
+    p.add_argument("--timeout", type=float, default=None,
+                   help="simulated seconds before giving up (default from the scenario size)")
+    p.add_argument("--wall-timeout", type=float, default=1800.0, help="wall seconds cap")
+    p.add_argument("--no-gs", action="store_true", help="fly without the ground station")
+    p.add_argument("--no-report", action="store_true", help="skip trajectories.png")
+    p.add_argument("--zenoh-base-port", type=int, default=DEFAULT_BASE_PORT,
+                   help="base TCP port of the Zenoh mesh on this machine")
+    p.add_argument("--base-port", type=int, default=None, help="MAVLink base port (sim.base_port)")
+    p.add_argument("--key", default=None, help="pre-shared swarm key file for every process")
+    p.add_argument("--log-level", default="INFO")
+    p.add_argument("--quiet", action="store_true", help="no progress line")
 
-    return int(launch_main(list(argv)))
+
+def build_launch_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="swarm-sim launch",
+                                description=(launcher.__doc__ or "").split("\n\n")[0])
+    add_launch_arguments(p)
+    return p
+
+
+def launch_options(args: argparse.Namespace) -> LaunchOptions:
+    """The parsed ``swarm-sim launch`` flags as options; ConfigError on a bad value."""
+    return LaunchOptions(
+        scenario=args.scenario, count=args.count, overrides=tuple(args.overrides),
+        lockstep=args.lockstep, speed=args.speed, out=Path(args.out) if args.out else None,
+        seed=args.seed, kills=tuple(parse_kill(k) for k in args.kill), timeout_s=args.timeout,
+        gs_kill=parse_kill_gs(args.kill_gs) if args.kill_gs else None,
+        wall_timeout_s=args.wall_timeout, ground_station=not args.no_gs,
+        report=not args.no_report, zenoh_base_port=args.zenoh_base_port,
+        base_port=args.base_port, key=args.key, log_level=args.log_level, quiet=args.quiet)
+
+
+def _cmd_launch(argv: Sequence[str]) -> int:
+    """``swarm-sim launch``: exit 0 on success (every vehicle not killed arrived, no collision),
+    1 otherwise, 2 on bad arguments."""
+    args = build_launch_parser().parse_args(list(argv))
+    try:
+        options = launch_options(args)
+        logging.basicConfig(level=options.log_level.upper(),
+                            format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+        summary = launch(options)
+    except ConfigError as e:
+        print(f"swarm-sim launch: {e}", file=sys.stderr)
+        return 2
+    return 0 if summary["success"] else 1
 
 
 if __name__ == "__main__":

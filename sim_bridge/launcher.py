@@ -6,16 +6,22 @@ log. It supervises them (a child that dies unexpectedly is reported with the tai
 shows a progress line, injects faults (``--kill I@T``), stops everything cleanly, and writes the
 run folder: ``summary.json``, ``traffic.mcap``, ``vehicle<i>.tlog``, ``ground_truth.csv``,
 ``trajectories.png`` and ``logs/``.
+
+The library takes typed options: ``launch(LaunchOptions(scenario="tower", lockstep=True))``.
+The command line (``swarm-sim launch``, in :mod:`sim_bridge.cli`) parses argv into them;
+:meth:`LaunchOptions.to_argv` goes back, for callers that fly a mission in a child process.
 """
 
 from __future__ import annotations
 
-import argparse
 import contextlib
+import ctypes
+import dataclasses
 import json
 import logging
 import math
 import os
+import resource
 import signal
 import subprocess
 import sys
@@ -27,14 +33,21 @@ from pathlib import Path
 
 import numpy as np
 
+from groundstation.report import render_report
 from onboard import wire
+from onboard.auth import SwarmKey
 from onboard.errors import ConfigError
+from onboard.planner.grouping import Partition, agreed_partition, group_changes
 from onboard.scenario import Scenario, load_scenario, scenario_to_dict
+from onboard.transport.bus import SwarmBus
+from onboard.transport.zenoh_transport import DEFAULT_BASE_PORT, open_transport
+from sim_bridge.referee import Referee
+from sim_bridge.simulator import Simulator
 
 log = logging.getLogger(__name__)
 
 
-# ---------------------------------------------------------------- arguments
+# ---------------------------------------------------------------- options
 
 
 @dataclass(frozen=True)
@@ -54,27 +67,158 @@ def parse_kill(text: str) -> KillSpec:
     return spec
 
 
-def add_launch_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--scenario", default="paper")
-    p.add_argument("-n", "--count", type=int, default=None)
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
-    p.add_argument("--lockstep", action="store_true", help="deterministic lockstep simulation")
-    p.add_argument("--speed", type=float, default=1.0, help="real-time factor when not lockstep")
-    p.add_argument("--out", default=None, help="run folder (default runs/<scenario>-<time>)")
-    p.add_argument("--seed", type=int, default=None, help="override sim.seed")
-    p.add_argument("--kill", action="append", default=[], metavar="I@T",
-                   help="SIGKILL onboard process I at simulated time T (repeatable)")
-    p.add_argument("--timeout", type=float, default=None,
-                   help="simulated seconds before giving up (default from the scenario size)")
-    p.add_argument("--wall-timeout", type=float, default=1800.0, help="wall seconds cap")
-    p.add_argument("--no-gs", action="store_true", help="fly without the ground station")
-    p.add_argument("--no-report", action="store_true", help="skip trajectories.png")
-    p.add_argument("--zenoh-base-port", type=int, default=None,
-                   help="base TCP port of the Zenoh mesh on this machine")
-    p.add_argument("--base-port", type=int, default=None, help="MAVLink base port (sim.base_port)")
-    p.add_argument("--key", default=None, help="pre-shared swarm key file for every process")
-    p.add_argument("--log-level", default="INFO")
-    p.add_argument("--quiet", action="store_true", help="no progress line")
+@dataclass(frozen=True)
+class GsKillSpec:
+    """SIGKILL the ground station at simulated time ``t_s``; start it again
+    ``restart_after_s`` simulated seconds later (None: never)."""
+
+    t_s: float
+    restart_after_s: float | None = None
+
+
+def parse_kill_gs(text: str) -> GsKillSpec:
+    try:
+        t, _, after = text.partition(":")
+        spec = GsKillSpec(float(t), float(after) if after else None)
+    except ValueError as e:
+        raise ConfigError(f"--kill-gs {text!r}: expected SECONDS[:RESTART_AFTER], e.g. 8:3") from e
+    if not all(math.isfinite(v) and v >= 0 for v in (spec.t_s, spec.restart_after_s or 0.0)):
+        raise ConfigError(f"--kill-gs {text!r}: expected times >= 0 s")
+    return spec
+
+
+_LOG_LEVELS = ("CRITICAL", "FATAL", "ERROR", "WARNING", "WARN", "INFO", "DEBUG", "NOTSET")
+
+
+def _invalid(name: str, value: object, expected: str) -> ConfigError:
+    return ConfigError(f"launch option {name}={value!r}: expected {expected}")
+
+
+def _is_int(v: object) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_seconds(v: object) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0
+
+
+@dataclass(frozen=True)
+class LaunchOptions:
+    """What ``swarm-sim launch`` is asked to fly (its command-line flags, typed).
+
+    Validated on construction: a ConfigError (a ValueError) names the field. ``count``, ``seed``
+    and ``base_port`` override the scenario's ``vehicles.count``, ``sim.seed`` and
+    ``sim.base_port`` (for the launcher and every child); ``overrides`` are ``--set`` strings.
+    ``timeout_s`` None: from the scenario's size; ``out`` None: ``runs/<scenario>-<time>``.
+    """
+
+    scenario: str = "paper"
+    count: int | None = None
+    overrides: tuple[str, ...] = ()
+    lockstep: bool = False
+    speed: float = 1.0  # real-time factor when not lockstep
+    out: Path | None = None
+    seed: int | None = None
+    kills: tuple[KillSpec, ...] = ()
+    gs_kill: GsKillSpec | None = None  # kill (and restart) the ground station mid-mission
+    timeout_s: float | None = None  # simulated seconds before giving up
+    wall_timeout_s: float = 1800.0  # wall seconds cap
+    ground_station: bool = True
+    report: bool = True  # render trajectories.png
+    zenoh_base_port: int = DEFAULT_BASE_PORT
+    base_port: int | None = None  # MAVLink base port
+    key: str | None = None  # pre-shared swarm key file for every process
+    log_level: str = "INFO"
+    quiet: bool = False  # no progress line
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.scenario, str) or not self.scenario:
+            raise _invalid("scenario", self.scenario, "a built-in scenario name or a TOML file")
+        if self.count is not None and not (_is_int(self.count) and self.count >= 1):
+            raise _invalid("count", self.count, "a number of vehicles >= 1")
+        if not isinstance(self.overrides, tuple) or not all(isinstance(o, str)
+                                                              for o in self.overrides):
+            raise _invalid("overrides", self.overrides, 'a tuple of "KEY=VALUE" strings')
+        for name, flag in (("lockstep", self.lockstep), ("ground_station", self.ground_station),
+                           ("report", self.report), ("quiet", self.quiet)):
+            if not isinstance(flag, bool):
+                raise _invalid(name, flag, "True or False")
+        if not _is_seconds(self.speed):
+            raise _invalid("speed", self.speed, "a finite real-time factor > 0")
+        if self.out is not None and not isinstance(self.out, Path):
+            raise _invalid("out", self.out, "a Path or None")
+        if self.seed is not None and not _is_int(self.seed):
+            raise _invalid("seed", self.seed, "an integer or None")
+        if not isinstance(self.kills, tuple) or not all(isinstance(k, KillSpec) for k in self.kills):
+            raise _invalid("kills", self.kills, "a tuple of KillSpec")
+        if self.gs_kill is not None and not (isinstance(self.gs_kill, GsKillSpec)
+                                             and self.ground_station):
+            raise _invalid("gs_kill", self.gs_kill, "a GsKillSpec (with the ground station) or None")
+        if self.timeout_s is not None and not _is_seconds(self.timeout_s):
+            raise _invalid("timeout_s", self.timeout_s, "a number of seconds > 0 or None")
+        if not _is_seconds(self.wall_timeout_s):
+            raise _invalid("wall_timeout_s", self.wall_timeout_s, "a number of seconds > 0")
+        if not (_is_int(self.zenoh_base_port) and 1 <= self.zenoh_base_port <= 65535):
+            raise _invalid("zenoh_base_port", self.zenoh_base_port, "a TCP port in [1, 65535]")
+        if self.base_port is not None and not (_is_int(self.base_port)
+                                               and 1024 <= self.base_port <= 65000):
+            raise _invalid("base_port", self.base_port, "a UDP port in [1024, 65000] or None")
+        if self.key is not None and not isinstance(self.key, str):
+            raise _invalid("key", self.key, "a key file name or None")
+        if not isinstance(self.log_level, str) or self.log_level.upper() not in _LOG_LEVELS:
+            raise _invalid("log_level", self.log_level, f"one of {', '.join(_LOG_LEVELS)}")
+
+    def scenario_overrides(self) -> list[str]:
+        """``overrides`` and the ones ``seed`` and ``base_port`` stand for (``count`` aside)."""
+        o = list(self.overrides)
+        if self.seed is not None:
+            o.append(f"sim.seed={self.seed}")
+        if self.base_port is not None:
+            o.append(f"sim.base_port={self.base_port}")
+        return o
+
+    def to_argv(self) -> list[str]:
+        """The ``swarm-sim launch`` arguments that stand for these options (the defaults left
+        out): what a caller flying the mission in a child process passes."""
+        d = LaunchOptions()
+        argv = ["--scenario", self.scenario]
+        if self.count is not None:
+            argv += ["-n", str(self.count)]
+        for o in self.overrides:
+            argv += ["--set", o]
+        if self.lockstep:
+            argv.append("--lockstep")
+        if self.speed != d.speed:
+            argv += ["--speed", repr(float(self.speed))]
+        if self.out is not None:
+            argv += ["--out", str(self.out)]
+        if self.seed is not None:
+            argv += ["--seed", str(self.seed)]
+        for k in self.kills:
+            argv += ["--kill", f"{k.agent_id}@{float(k.t_s)!r}"]
+        if self.gs_kill is not None:
+            after = self.gs_kill.restart_after_s
+            argv += ["--kill-gs", f"{float(self.gs_kill.t_s)!r}"
+                     + ("" if after is None else f":{float(after)!r}")]
+        if self.timeout_s is not None:
+            argv += ["--timeout", repr(float(self.timeout_s))]
+        if self.wall_timeout_s != d.wall_timeout_s:
+            argv += ["--wall-timeout", repr(float(self.wall_timeout_s))]
+        if not self.ground_station:
+            argv.append("--no-gs")
+        if not self.report:
+            argv.append("--no-report")
+        if self.zenoh_base_port != d.zenoh_base_port:
+            argv += ["--zenoh-base-port", str(self.zenoh_base_port)]
+        if self.base_port is not None:
+            argv += ["--base-port", str(self.base_port)]
+        if self.key is not None:
+            argv += ["--key", self.key]
+        if self.log_level != d.log_level:
+            argv += ["--log-level", self.log_level]
+        if self.quiet:
+            argv.append("--quiet")
+        return argv
 
 
 # ---------------------------------------------------------------- children
@@ -84,8 +228,6 @@ def _die_with_parent() -> None:
     """In the child before exec: ask Linux to send SIGTERM if the launcher dies, so that no
     orphan survives even a SIGKILLed launcher (best effort elsewhere)."""
     try:
-        import ctypes
-
         libc = ctypes.CDLL(None, use_errno=True)
         libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
     except (OSError, AttributeError):
@@ -147,7 +289,7 @@ class Observer:
     n: int
     telemetry: dict[int, list[wire.Telemetry]] = field(default_factory=dict)
     last_telemetry: dict[int, wire.Telemetry] = field(default_factory=dict)
-    partitions: list[tuple[int, float, tuple[tuple[int, ...], ...]]] = field(default_factory=list)
+    partitions: list[tuple[int, float, Partition]] = field(default_factory=list)
     _reports: dict[int, dict[int, wire.GroupReport]] = field(default_factory=dict)
     lock: threading.Lock = field(default_factory=threading.Lock)
 
@@ -169,13 +311,11 @@ class Observer:
             reports = self._reports.get(step)
             if not reports or not alive <= set(reports):
                 return
-            groups = tuple(sorted({tuple(sorted(r.members)) for j, r in reports.items() if j in alive}))
+            groups = agreed_partition({j: r.members for j, r in reports.items() if j in alive})
             t = max(r.t_s for r in reports.values())
-            members = [i for g in groups for i in g]
-            consistent = len(members) == len(set(members)) and set(members) >= alive
             # while a split or merge is being confirmed the views disagree for a step or two; only
             # partitions every vehicle agrees on are recorded
-            if consistent and (not self.partitions or self.partitions[-1][2] != groups):
+            if groups is not None and (not self.partitions or self.partitions[-1][2] != groups):
                 self.partitions.append((step, t, groups))
             del self._reports[step]
 
@@ -205,26 +345,10 @@ class Observer:
         return None
 
 
-def partition_events(
-    partitions: Sequence[tuple[int, float, tuple[tuple[int, ...], ...]]],
-) -> list[dict]:
-    """Turn the sequence of partitions into split/merge events."""
-    events = []
-    prev = None
-    for _step, t, groups in partitions:
-        if prev is not None:
-            kind = None
-            if len(groups) > len(prev):
-                kind = "split"
-            elif len(groups) < len(prev):
-                kind = "merge"
-            elif groups != prev:
-                kind = "regroup"
-            if kind:
-                events.append({"t": round(float(t), 3), "kind": kind,
-                               "groups": [list(g) for g in groups]})
-        prev = groups
-    return events
+def partition_events(partitions: Sequence[tuple[int, float, Partition]]) -> list[dict]:
+    """Turn the sequence of partitions into split/merge events (summary.json's)."""
+    return [{"t": round(c.t_s, 3), "kind": c.kind, "groups": [list(g) for g in c.groups]}
+            for c in group_changes(partitions)]
 
 
 # ---------------------------------------------------------------- metrics
@@ -251,12 +375,14 @@ def _percentile(vals: Sequence[float], q: float) -> float:
 
 
 class Launcher:
-    def __init__(self, scenario: Scenario, args: argparse.Namespace, out_dir: Path) -> None:
+    """One mission of ``scenario`` (loaded with ``options``' overrides) into ``out_dir``."""
+
+    def __init__(self, scenario: Scenario, options: LaunchOptions, out_dir: Path) -> None:
         self.scenario = scenario
-        self.args = args
+        self.options = options
         self.out = out_dir
         self.n = scenario.vehicles.count
-        self.kills = sorted((parse_kill(k) for k in args.kill), key=lambda k: k.t_s)
+        self.kills = sorted(options.kills, key=lambda k: k.t_s)
         for k in self.kills:
             if k.agent_id >= self.n:
                 raise ConfigError(f"--kill {k.agent_id}@{k.t_s}: no vehicle {k.agent_id} "
@@ -265,8 +391,8 @@ class Launcher:
         self.children: list[Child] = []
         self.onboard: dict[int, Child] = {}
         self.stop_requested = threading.Event()
-        self.zenoh_base = args.zenoh_base_port or 7447
-        self.timeout_s = args.timeout or self._default_timeout()
+        self.zenoh_base = options.zenoh_base_port
+        self.timeout_s = options.timeout_s or self._default_timeout()
         self.arrival_time: float | None = None
 
     def _default_timeout(self) -> float:
@@ -278,36 +404,39 @@ class Launcher:
     # ------------------------------------------------------------ processes
 
     def _child_argv(self) -> list[tuple[str, list[str]]]:
+        opts = self.options
         py = sys.executable
-        common = ["--scenario", str(self.args.scenario), "--log-level", self.args.log_level]
+        common = ["--scenario", opts.scenario, "--log-level", opts.log_level]
         for o in self.overrides:
             common += ["--set", o]
-        key = ["--key", self.args.key] if self.args.key else []
+        key = ["--key", opts.key] if opts.key else []
         out = [("recorder", [py, "-m", "onboard.recording", "--swarm-id", self.scenario.swarm_id,
                              "--out", str(self.out / "traffic.mcap"),
                              "--zenoh-base-port", str(self.zenoh_base), "--n-agents", str(self.n)])]
-        if not self.args.no_gs:
+        if opts.ground_station:
             out.append(("gs", [py, "-m", "groundstation.cli", "run", *common,
-                               "--zenoh-base-port", str(self.zenoh_base), *key]))
+                               "--zenoh-base-port", str(self.zenoh_base), *key,
+                               *(["--lossless"] if opts.lockstep else [])]))
         for i in range(self.n):
             argv = [py, "-m", "onboard.cli", "--id", str(i), *common,
                     "--zenoh-base-port", str(self.zenoh_base), *key]
-            if self.args.lockstep:
+            if opts.lockstep:
                 argv.append("--lockstep")
             # a repeatable run records from the first message and is answered from the first step
-            argv += ["--wait-for", "recorder"] + ([] if self.args.no_gs else ["--wait-for", "gs"])
+            argv += ["--wait-for", "recorder"] + (["--wait-for", "gs"] if opts.ground_station else [])
             out.append((f"onboard{i}", argv))
         return out
 
     @property
     def overrides(self) -> list[str]:
-        o = list(self.args.overrides)
-        if self.args.count is not None:
-            o.append(f"vehicles.count={self.args.count}")
-        if self.args.seed is not None:
-            o.append(f"sim.seed={self.args.seed}")
-        if self.args.base_port is not None:
-            o.append(f"sim.base_port={self.args.base_port}")
+        """The children's ``--set``s: the scenario overrides, ``count`` among them."""
+        o = list(self.options.overrides)
+        if self.options.count is not None:
+            o.append(f"vehicles.count={self.options.count}")
+        if self.options.seed is not None:
+            o.append(f"sim.seed={self.options.seed}")
+        if self.options.base_port is not None:
+            o.append(f"sim.base_port={self.options.base_port}")
         return o
 
     def start_children(self) -> None:
@@ -315,6 +444,7 @@ class Launcher:
         env["PYTHONUNBUFFERED"] = "1"
         env.setdefault("OMP_NUM_THREADS", "1")
         env.setdefault("OPENBLAS_NUM_THREADS", "1")
+        self._env = env
         for name, argv in self._child_argv():
             c = Child(name, argv, self.out / "logs" / f"{name}.log")
             c.start(env)
@@ -363,25 +493,43 @@ class Launcher:
         c.signal(signal.SIGKILL)
         self.killed.add(i)
 
+    gs_killed_at_s: float | None = None
+    gs_restarted_at_s: float | None = None
+
+    def _gs_fault(self, t_s: float) -> None:
+        """``--kill-gs``: SIGKILL the ground station once its time came, and start a new one
+        (log ``gs-restart.log``) once the restart delay passed."""
+        spec = self.options.gs_kill
+        if spec is None or self.gs_restarted_at_s is not None:
+            return
+        gs = next(c for c in reversed(self.children) if c.name == "gs")
+        if self.gs_killed_at_s is None and t_s >= spec.t_s:
+            log.warning("fault injection: SIGKILL the ground station at t=%.2f s", t_s)
+            gs.expected_exit = True
+            gs.sample_cpu()
+            gs.signal(signal.SIGKILL)
+            self.gs_killed_at_s = t_s
+        elif (self.gs_killed_at_s is not None and spec.restart_after_s is not None
+              and t_s >= self.gs_killed_at_s + spec.restart_after_s):
+            log.warning("fault injection: ground station restarted at t=%.2f s", t_s)
+            again = Child("gs", gs.argv, self.out / "logs" / "gs-restart.log")
+            again.start(self._env)
+            self.children.append(again)
+            self.gs_restarted_at_s = t_s
+
     # ------------------------------------------------------------ the run
 
     def run(self) -> dict:
-        from onboard.transport.bus import SwarmBus
-        from onboard.transport.zenoh_transport import ZenohTransport, mesh_endpoints
-        from sim_bridge.simulator import Simulator
-
         self.out.mkdir(parents=True, exist_ok=True)
-        listen, connect = mesh_endpoints(self.zenoh_base, self.n, "sim")
-        transport = ZenohTransport.open(listen=listen, connect=connect)
-        from onboard.auth import SwarmKey
-
+        transport = open_transport(config_file=None, base_port=self.zenoh_base, count=self.n,
+                                   role="sim", lossless=self.options.lockstep)
         bus = SwarmBus(transport, self.scenario.swarm_id, wire.SIM_ID, subscribe_admm=False,
-                       key=SwarmKey.load(self.args.key))  # the world must be signed like the rest
+                       key=SwarmKey.load(self.options.key))  # the world must be signed like the rest
         obs = Observer(self.n)
         bus.on(wire.Telemetry, obs.on_telemetry)
         bus.on(wire.GroupReport, obs.on_group)
         bus.start()
-        self.sim = Simulator(self.scenario, lockstep=self.args.lockstep, speed=self.args.speed,
+        self.sim = Simulator(self.scenario, lockstep=self.options.lockstep, speed=self.options.speed,
                              out_dir=self.out, world_publisher=bus.publish)
         wall0 = time.monotonic()
         problems: list[str] = []
@@ -403,10 +551,8 @@ class Launcher:
             transport.close()
         summary = self._summary(obs, time.monotonic() - wall0, sim_wall, problems, interrupted)
         (self.out / "summary.json").write_text(json.dumps(summary, indent=2, default=_json_default))
-        if not self.args.no_report:
+        if self.options.report:
             try:
-                from groundstation.report import render_report
-
                 render_report(self.out)
             except Exception as e:  # the run is judged by summary.json; the picture is extra
                 log.error("could not render trajectories.png: %s", e)
@@ -417,8 +563,6 @@ class Launcher:
 
     def _cpu_summary(self, sim_s: float) -> dict:
         """CPU seconds per kind of process over the run, and the cores a real-time run needs."""
-        import resource
-
         me = resource.getrusage(resource.RUSAGE_SELF)
         onboard = [c.cpu_s for c in self.onboard.values()]
         other = {c.name: c.cpu_s for c in self.children if not c.name.startswith("onboard")}
@@ -444,6 +588,7 @@ class Launcher:
                 self._t_started_wall = time.monotonic()
             while kills and t >= kills[0].t_s:
                 self.kill_agent(kills.pop(0).agent_id)
+            self._gs_fault(t)
             live = set(range(self.n)) - self.killed
             for step in obs.steps_pending()[:-1]:
                 obs.close_step(step, live)
@@ -454,7 +599,7 @@ class Launcher:
                 self._last_cpu_sample = now
                 for c in self.children:
                     c.sample_cpu()
-            if not self.args.quiet and now - last_progress > 2.0:
+            if not self.options.quiet and now - last_progress > 2.0:
                 last_progress = now
                 groups = obs.partitions[-1][2] if obs.partitions else (tuple(range(self.n)),)
                 log.info("t=%6.1f s  groups %s  arrived %d/%d  collisions %d  wall %.0f s",
@@ -467,8 +612,8 @@ class Launcher:
             if t >= self.timeout_s:
                 log.error("timeout: %.0f simulated seconds", self.timeout_s)
                 break
-            if now - wall0 > self.args.wall_timeout:
-                log.error("wall-clock timeout: %.0f s", self.args.wall_timeout)
+            if now - wall0 > self.options.wall_timeout_s:
+                log.error("wall-clock timeout: %.0f s", self.options.wall_timeout_s)
                 break
             if all(not self.onboard[i].alive() for i in live):
                 log.error("every onboard process has exited")
@@ -483,13 +628,13 @@ class Launcher:
         separation, clearance, formation scale, events, arrival time) is computed from the
         ground truth and the vehicles' telemetry up to the arrival time, so that it does not
         depend on when the launcher happened to notice the arrival."""
-        from sim_bridge.referee import Referee
-
         live_ref = self.sim.referee
         sim_s = float(self.sim.time_s)
         live = set(range(self.n)) - self.killed
         t_arr = obs.arrival_time(live)
-        t_end = t_arr if t_arr is not None else sim_s
+        # without an arrival: up to the simulated timeout (the clock runs on a little until the
+        # processes stop, by an amount that depends on the wall clock)
+        t_end = t_arr if t_arr is not None else min(sim_s, float(self.timeout_s))
         arrived = sorted(obs.arrived() & live)
         gt = self.sim.ground_truth()
         ticks = np.unique(gt["t"])
@@ -550,7 +695,7 @@ class Launcher:
             "scenario": self.scenario.name,
             "n_agents": self.n,
             "seed": self.scenario.sim.seed,
-            "lockstep": bool(self.args.lockstep),
+            "lockstep": self.options.lockstep,
             "success": success,
             "arrived": arrived,
             "killed": sorted(self.killed),
@@ -565,7 +710,11 @@ class Launcher:
             "events": events,
             "formation_scale_min": None if not math.isfinite(scale_min) else scale_min,
             "control_update_ms": {"median": _percentile(update_ms, 0.5),
-                                  "p95": _percentile(update_ms, 0.95)},
+                                  "p95": _percentile(update_ms, 0.95),
+                                  "max": max(update_ms, default=None)},
+            "wait_timeouts": self._wait_timeouts(obs),
+            "ground_station_fault": {"killed_at_s": self.gs_killed_at_s,
+                                     "restarted_at_s": self.gs_restarted_at_s},
             "control_compute_ms": {"median": _percentile(compute_ms, 0.5),
                                    "p95": _percentile(compute_ms, 0.95)},
             "realtime_factor": sim_s / sim_wall_s if sim_wall_s > 0 else None,
@@ -582,8 +731,21 @@ class Launcher:
             "parameters": scenario_to_dict(self.scenario),
         }
 
-def _groups_at(parts, t_s: float, n: int) -> tuple[tuple[int, ...], ...]:
-    groups: tuple[tuple[int, ...], ...] = (tuple(range(n)),)
+
+    def _wait_timeouts(self, obs: Observer) -> dict:
+        """Control updates whose waits for other vehicles' messages took as long as one exchange
+        timeout (lockstep: planner.lockstep_exchange_timeout_s; real time: the smaller of
+        planner.exchange_timeout_s and the update's wait budget), so at least one ran out."""
+        p = self.scenario.planner
+        limit_s = (p.lockstep_exchange_timeout_s if self.options.lockstep
+                   else min(p.exchange_timeout_s, p.update_budget_fraction * p.ts_s))
+        waits = [m.waiting_ms for msgs in obs.telemetry.values() for m in msgs]
+        return {"updates": len(waits), "threshold_ms": 1e3 * limit_s,
+                "timed_out": sum(1 for w in waits if w >= 1e3 * limit_s - 1.0)}
+
+
+def _groups_at(parts: Sequence[tuple[int, float, Partition]], t_s: float, n: int) -> Partition:
+    groups: Partition = (tuple(range(n)),)
     for _step, t, g in parts:
         if t > t_s:
             break
@@ -603,36 +765,19 @@ def _json_default(o):
         return o.item()
     if isinstance(o, (set, tuple)):
         return list(o)
-    if hasattr(o, "__dataclass_fields__"):
-        import dataclasses
-
+    if dataclasses.is_dataclass(o) and not isinstance(o, type):
         return dataclasses.asdict(o)
     return str(o)
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="swarm-sim launch", description=__doc__.split("\n\n")[0])
-    add_launch_arguments(p)
-    return p
-
-
-def main(argv: Sequence[str] | argparse.Namespace) -> int:
-    """Run ``swarm-sim launch``; exit 0 on success (every vehicle not killed arrived, no
-    collision), 1 otherwise, 2 on bad arguments."""
-    args = argv if isinstance(argv, argparse.Namespace) else build_parser().parse_args(list(argv))
-    logging.basicConfig(level=getattr(logging, args.log_level.upper(), logging.INFO),
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    try:
-        return _launch(args)
-    except ConfigError as e:
-        print(f"swarm-sim launch: {e}", file=sys.stderr)
-        return 2
-
-
-def _launch(args: argparse.Namespace) -> int:
-    scenario = load_scenario(args.scenario, count=args.count, overrides=_overrides(args))
-    out = Path(args.out) if args.out else Path("runs") / f"{scenario.name}-{time.strftime('%Y%m%d-%H%M%S')}"
-    launcher = Launcher(scenario, args, out)
+def launch(options: LaunchOptions) -> dict:
+    """Fly the mission ``options`` describe and return its summary (also in the run folder's
+    ``summary.json``; ``summary["success"]``: every vehicle not killed arrived, no collision).
+    SIGTERM stops the run early. ConfigError if the scenario or the options do not fit."""
+    scenario = load_scenario(options.scenario, count=options.count,
+                             overrides=options.scenario_overrides())
+    out = options.out or Path("runs") / f"{scenario.name}-{time.strftime('%Y%m%d-%H%M%S')}"
+    launcher = Launcher(scenario, options, out)
 
     def _on_term(signum, _frame):
         launcher.stop_requested.set()
@@ -644,13 +789,4 @@ def _launch(args: argparse.Namespace) -> int:
              out, summary["success"], len(summary["arrived"]), summary["n_agents"],
              len(summary["collisions"]), summary["splits"], summary["merges"],
              summary["fitness_deg"], summary["sim_s"], summary["realtime_factor"] or 0.0)
-    return 0 if summary["success"] else 1
-
-
-def _overrides(args: argparse.Namespace) -> list[str]:
-    o = list(args.overrides)
-    if args.seed is not None:
-        o.append(f"sim.seed={args.seed}")
-    if args.base_port is not None:
-        o.append(f"sim.base_port={args.base_port}")
-    return o
+    return summary

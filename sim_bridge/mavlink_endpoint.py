@@ -23,15 +23,12 @@ from __future__ import annotations
 
 import logging
 import math
-import os
 import socket
 import time
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, BinaryIO
-
-os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink.dialects.v20 import ardupilotmega as _apm
 from pymavlink.dialects.v20 import common as _common

@@ -117,3 +117,11 @@ def disturbance(rng: np.random.Generator, n: int, params: PhysicsParams) -> np.n
     if params.disturbance_std_mps2 == 0.0:
         return None
     return params.disturbance_std_mps2 * sample
+
+
+def start_offsets(rng: np.random.Generator, n: int, radius_m: float) -> np.ndarray:
+    """Offsets (n, 2) [m] of the vehicles' start positions from their nominal slots: uniform in
+    a disc of ``radius_m`` (radius sqrt(u) * radius_m, angle uniform)."""
+    radius = radius_m * np.sqrt(rng.random(n))
+    angle = 2.0 * np.pi * rng.random(n)
+    return np.column_stack([radius * np.cos(angle), radius * np.sin(angle)])

@@ -3,6 +3,7 @@
 Pure numpy over all vehicles [m; local NED x north, y east]. Collisions are recorded once when
 a contact begins (two vehicles closer than the sum of their radii, or a vehicle's disc
 overlapping an obstacle rectangle at its current position), with the simulated time and ids.
+Distances to the obstacles are :func:`onboard.planner.geometry.distance_to_rects`.
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from onboard.planner import geometry
 from onboard.world import Obstacle
 
 
@@ -57,19 +59,6 @@ def _json_float(x: float) -> float | None:
     return float(x) if math.isfinite(x) else None
 
 
-def rectangle_distance(points_m: np.ndarray, centers_m: np.ndarray, half_m: np.ndarray,
-                       cos_r: np.ndarray, sin_r: np.ndarray) -> np.ndarray:
-    """Signed distance (n, m) [m] from n points to m rotated rectangles (negative inside)."""
-    d = points_m[:, None, :] - centers_m[None, :, :]
-    lx = d[..., 0] * cos_r + d[..., 1] * sin_r  # into each rectangle's frame
-    ly = -d[..., 0] * sin_r + d[..., 1] * cos_r
-    qx = np.abs(lx) - half_m[:, 0]
-    qy = np.abs(ly) - half_m[:, 1]
-    outside = np.hypot(np.maximum(qx, 0.0), np.maximum(qy, 0.0))
-    inside = np.minimum(np.maximum(qx, qy), 0.0)
-    return outside + inside
-
-
 class Referee:
     """Accumulates the referee's findings step by step."""
 
@@ -77,12 +66,7 @@ class Referee:
         self.n = n
         self.radius_m = float(radius_m)
         self._obstacles = obstacles
-        self._centers0 = np.array([o.center_m for o in obstacles]).reshape(-1, 2)
-        self._vel = np.array([o.velocity_mps for o in obstacles]).reshape(-1, 2)
-        self._tref = np.array([o.t_ref_s for o in obstacles])
-        self._half = 0.5 * np.array([o.size_m for o in obstacles]).reshape(-1, 2)
-        rot = np.array([o.rotation_rad for o in obstacles])
-        self._cos, self._sin = np.cos(rot), np.sin(rot)
+        self._rects = geometry.RectArrays.of(obstacles)
         self._ids = [o.obstacle_id for o in obstacles]
         self._iu = np.triu_indices(n, k=1)
         self.collisions: list[Collision] = []
@@ -90,9 +74,6 @@ class Referee:
         self.min_separation_m = math.inf
         self.min_obstacle_clearance_m = math.inf
         self.control_effort = np.zeros(n)
-
-    def obstacle_centers(self, t_s: float) -> np.ndarray:
-        return self._centers0 + self._vel * (t_s - self._tref)[:, None]
 
     def update(self, t_s: float, pos_m: np.ndarray, acc_mps2: np.ndarray, dt_s: float,
                present: np.ndarray | None = None) -> None:
@@ -114,7 +95,7 @@ class Referee:
                     if key not in self._active:
                         self.collisions.append(Collision(t_s, "vehicle", (a, b), float(dist[k])))
         if self._ids and np.any(mask):
-            sd = rectangle_distance(pos_m, self.obstacle_centers(t_s), self._half, self._cos, self._sin)
+            sd = geometry.distance_to_rects(pos_m, self._rects, t_s)
             clearance = sd[mask] - self.radius_m
             self.min_obstacle_clearance_m = min(self.min_obstacle_clearance_m, float(np.min(clearance)))
             vi, oj = np.nonzero((sd < self.radius_m) & mask[:, None])

@@ -14,6 +14,10 @@ socket. Two clock modes:
   again: any tick from the missed one on), applies the setpoints and integrates one tick in physics substeps. The result is
   deterministic: the same scenario, seed and setpoints give the same ground truth.
 
+Vehicles start at the scenario's nominal slots, each moved by up to ``vehicles.start_jitter_m``
+(uniform in a disc, drawn from ``sim.seed``): only the physical start changes, a vehicle learns
+where it is from its autopilot. ``sim.seed`` also drives the acceleration disturbance.
+
 Other telemetry is sent at its rate on simulated time once the clock runs (wall time before).
 The read-only views (``time_s``, ``started``, :meth:`snapshot`, ``referee``, ``late_counts``,
 ``counters``, :meth:`wait_until`) are safe to call from other threads.
@@ -45,6 +49,7 @@ from sim_bridge.referee import Referee, RefereeReport
 log = logging.getLogger(__name__)
 
 SPEED_LIMIT_FACTOR = 1.5  # the emulated autopilot clips commanded speed at this x max_speed_mps
+START_STREAM = 1  # seed word of the start-position draws (vehicles.start_jitter_m)
 
 
 @dataclass(frozen=True)
@@ -96,6 +101,9 @@ class Simulator:
         self._rng = np.random.default_rng(sim.seed)
 
         self._pos = scenario.start_positions().astype(float)
+        if v.start_jitter_m > 0.0:  # a generator of its own: the disturbance draws stay the same
+            start_rng = np.random.default_rng([sim.seed, START_STREAM])
+            self._pos = self._pos + physics.start_offsets(start_rng, self.n, v.start_jitter_m)
         self._vel = np.zeros((self.n, 2))
         self._acc = np.zeros((self.n, 2))
         self._vel_sp = np.zeros((self.n, 2))

@@ -8,7 +8,7 @@ keys and the scalar H), :mod:`grouping` (group views with hysteresis), :mod:`met
 :mod:`harness` (M agents in-process), :mod:`central` (centralised IPOPT reference) and
 :mod:`bench` (``swarm-bench planner``).
 
-Grouping in a control loop (what :mod:`onboard.planner.harness` does)::
+Grouping in a control loop (what :class:`onboard.core.AgentCore` does in its phases)::
 
     axis = goal_center - start_center                       # the mission axis, common to all
     key_obs = hsignature.key_obstacles(obstacles)           # radio-blocking ones
@@ -23,10 +23,19 @@ The key is the winding numbers of the agent's own loop (its position -> plan -> 
 different start points, so no formation centre is needed (see :mod:`hsignature`).
 """
 
-from onboard.planner.admm import AdmmAgent
 from onboard.planner.grouping import GroupTracker, GroupView
 from onboard.planner.hsignature import ClassRelation, agent_class_key, class_key
 from onboard.planner.types import PredictionResult, SolveStatus
+
+
+def __getattr__(name: str):
+    # AdmmAgent loads CasADi (heavy): only on use, so that the link filter, the simulator's
+    # referee and the allocator can import the light modules (geometry) without it
+    if name == "AdmmAgent":
+        from onboard.planner.admm import AdmmAgent
+
+        return AdmmAgent
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 __all__ = [
     "AdmmAgent",

@@ -30,7 +30,7 @@ import numpy as np
 from onboard.planner import geometry
 from onboard.planner.coordination import Coordinator
 from onboard.planner.dynamics import brake_inputs
-from onboard.planner.prediction import IpoptPredictor, PredictionProblem, QpPredictor
+from onboard.planner.prediction import IpoptPredictor, PredictionProblem, QpLayouts, QpPredictor
 from onboard.planner.types import PredictionResult, SolveStatus
 from onboard.scenario import PlannerConfig, VehiclesConfig
 from onboard.wire import AdmmDual, AdmmX
@@ -73,12 +73,16 @@ class _Peer:
 
 
 class AdmmAgent:
-    """Agent ``agent_id``'s ADMM state machine; builds its prediction problem once."""
+    """Agent ``agent_id``'s ADMM state machine; builds its prediction problem once.
+
+    ``qp_layouts`` lets agents of one process share the QP backend's solver layouts.
+    """
 
     def __init__(self, agent_id: int, planner: PlannerConfig, vehicles: VehiclesConfig,
                  *, backend: str | None = None,
                  obstacle_slots: int = DEFAULT_OBSTACLE_SLOTS,
-                 separation_slots: int = DEFAULT_SEPARATION_SLOTS) -> None:
+                 separation_slots: int = DEFAULT_SEPARATION_SLOTS,
+                 qp_layouts: QpLayouts | None = None) -> None:
         self.agent_id = int(agent_id)
         self.cfg = planner
         self.veh = vehicles
@@ -94,7 +98,8 @@ class AdmmAgent:
                       escape_tilt_rad=math.radians(planner.escape_tilt_deg))
         if self.backend == "qp":
             self.predictor: QpPredictor | IpoptPredictor = QpPredictor(
-                solver=planner.qp_solver, hyperplane_updates=planner.hyperplane_updates, **common)
+                solver=planner.qp_solver, hyperplane_updates=planner.hyperplane_updates,
+                layouts=qp_layouts, **common)
         elif self.backend == "ipopt":
             self.predictor = IpoptPredictor(**common)
         else:
@@ -271,12 +276,7 @@ class AdmmAgent:
         scored = []
         for ob in obstacles:
             # distance from a few plan samples to the obstacle at the matching times
-            c, s = math.cos(ob.rotation_rad), math.sin(ob.rotation_rad)
-            cen = ob.center_m[None, :] + ob.velocity_mps[None, :] * (times[:, None] - ob.t_ref_s)
-            d = pts - cen
-            loc = np.abs(np.column_stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]]))
-            ex = np.maximum(loc - 0.5 * ob.size_m, 0.0)
-            dist = float(np.min(np.hypot(ex[:, 0], ex[:, 1])))
+            dist = float(np.min(geometry.distance_to_rect(ob, times, pts, signed=False)))
             if dist < reach:
                 scored.append((dist, ob.obstacle_id, ob))
         scored.sort(key=lambda e: (e[0], e[1]))

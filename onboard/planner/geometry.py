@@ -1,7 +1,20 @@
 """Rectangles of the world on numpy arrays [m; local NED x north, y east].
 
-Every function takes an :class:`onboard.world.Obstacle` and a time ``t_s`` (moving obstacles
-are evaluated at their predicted centre, constant velocity). Points are (P, 2) arrays.
+The one home of the obstacle geometry: the planner (hyperplanes, obstacle selection, the
+reference), the class keys, the link emulation's line of sight, the referee and the ground
+station's allocator all call these functions.
+
+An obstacle is a rotated rectangle (:class:`onboard.world.Obstacle`); a moving one is taken at
+its predicted centre (constant velocity). Functions of one obstacle take it and a time ``t_s``;
+:class:`RectArrays` holds many rectangles as arrays for the vectorised forms. Points are
+(P, 2) arrays.
+
+Frames. With (c, s) the cosine and sine of a rectangle's rotation, an offset d from its centre
+has the local coordinates (c dx + s dy, -s dx + c dy) (:func:`to_local`) and a local vector
+goes back as (c x - s y, s x + c y) (:func:`to_world`). Every form here, scalar or
+vectorised, computes with these two in this order of operations, so the forms agree to the
+bit where their formulas are the same (missions fly bit-identically whichever form a caller
+uses).
 
 Separating hyperplanes follow one convention: ``normal`` (unit, 2) points from the vehicle
 towards the obstacle, the whole rectangle satisfies ``normal . x >= offset`` and the vehicle
@@ -12,108 +25,112 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 
 from onboard.world import Obstacle
 
-
-def _frame(obstacle: Obstacle, t_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(centre (2,), rotation R (2, 2) local->world, half size (2,))."""
-    c, s = np.cos(obstacle.rotation_rad), np.sin(obstacle.rotation_rad)
-    rot = np.array([[c, -s], [s, c]])
-    return obstacle.center_at(t_s), rot, 0.5 * obstacle.size_m
+# ---------------------------------------------------------------- frames
 
 
-def _to_local(points_m, centre, rot) -> np.ndarray:
-    return (np.asarray(points_m, dtype=float).reshape(-1, 2) - centre) @ rot
+def to_local(offset_m, cos_r, sin_r) -> tuple[np.ndarray, np.ndarray]:
+    """Local (x, y) of offsets (..., 2) [m] from a rectangle's centre; ``cos_r``, ``sin_r`` of
+    its rotation broadcast against ``offset_m[..., 0]`` (one rectangle, or one per row)."""
+    dx, dy = offset_m[..., 0], offset_m[..., 1]
+    return cos_r * dx + sin_r * dy, -sin_r * dx + cos_r * dy
 
 
-def closest_point_on_rect(obstacle: Obstacle, t_s: float, points_m) -> np.ndarray:
-    """Closest point of the (filled) rectangle to each point (P, 2); a point inside is its own."""
-    centre, rot, half = _frame(obstacle, t_s)
-    local = _to_local(points_m, centre, rot)
-    return np.clip(local, -half, half) @ rot.T + centre
+def to_world(x, y, cos_r, sin_r) -> tuple[np.ndarray, np.ndarray]:
+    """World (x, y) of a vector given in a rectangle's frame (the inverse of :func:`to_local`)."""
+    return cos_r * x - sin_r * y, sin_r * x + cos_r * y
 
 
-def point_in_rect(obstacle: Obstacle, t_s: float, points_m) -> np.ndarray:
-    """(P,) bool: the point is inside or on the boundary of the rectangle."""
-    centre, rot, half = _frame(obstacle, t_s)
-    local = _to_local(points_m, centre, rot)
-    return np.all(np.abs(local) <= half, axis=1)
+def frame(obstacle: Obstacle, t_s) -> tuple[np.ndarray, float, float, np.ndarray]:
+    """(centre, cos and sin of the rotation, half size (2,) [m]) of the obstacle at ``t_s``.
+
+    ``t_s`` is a time (centre (2,)) or one time per point (K,) (centres (K, 2)).
+    """
+    rot = obstacle.rotation_rad
+    return _centre(obstacle, t_s), math.cos(rot), math.sin(rot), 0.5 * obstacle.size_m
 
 
-def distance_to_rect(obstacle: Obstacle, t_s: float, points_m) -> np.ndarray:
-    """(P,) signed distance [m] from each point to the rectangle's boundary (< 0 inside)."""
-    centre, rot, half = _frame(obstacle, t_s)
-    local = np.abs(_to_local(points_m, centre, rot)) - half
-    outside = np.linalg.norm(np.maximum(local, 0.0), axis=1)
-    inside = np.minimum(np.max(local, axis=1), 0.0)
+def center_over(obstacle: Obstacle, times_s) -> np.ndarray:
+    """Centres (K, 2) [m] of the obstacle at the times (K,)."""
+    times = np.asarray(times_s, dtype=float).reshape(-1)
+    return obstacle.center_m[None, :] + obstacle.velocity_mps[None, :] * (
+        times[:, None] - obstacle.t_ref_s)
+
+
+def corners_over(obstacle: Obstacle, times_s) -> np.ndarray:
+    """Corners (K, 4, 2) [m] of the obstacle at the times (K,), in the order of
+    :meth:`Obstacle.corners_at` (the rectangle moves without turning)."""
+    base = obstacle.corners_at(obstacle.t_ref_s) - obstacle.center_m  # (4, 2)
+    return center_over(obstacle, times_s)[:, None, :] + base[None]
+
+
+def _centre(obstacle: Obstacle, t_s) -> np.ndarray:
+    if np.ndim(t_s) == 0:
+        return obstacle.center_at(t_s)
+    return center_over(obstacle, t_s)
+
+
+def _points(points_m) -> np.ndarray:
+    return np.asarray(points_m, dtype=float).reshape(-1, 2)
+
+
+def _local_points(obstacle: Obstacle, t_s, points_m):
+    """(x, y, centre, cos, sin, half) of points (P, 2) in the obstacle's frame at ``t_s``."""
+    centre, c, s, half = frame(obstacle, t_s)
+    x, y = to_local(_points(points_m) - centre, c, s)
+    return x, y, centre, c, s, half
+
+
+# ---------------------------------------------------------------- boxes in their own frame
+
+
+def box_distance(x, y, half_x, half_y, *, signed: bool = True) -> np.ndarray:
+    """Distance [m] from local points (x, y) to the filled box |x| <= half_x, |y| <= half_y
+    (broadcasting): signed (< 0 inside: minus the depth) or not (0 inside)."""
+    qx = np.abs(x) - half_x
+    qy = np.abs(y) - half_y
+    outside = np.hypot(np.maximum(qx, 0.0), np.maximum(qy, 0.0))
+    if not signed:
+        return outside
+    inside = np.minimum(np.maximum(qx, qy), 0.0)
     return outside + inside
 
 
-def segments_intersect_rect(obstacle: Obstacle, t_s: float, a_m, b_m) -> np.ndarray:
-    """(S,) bool: closed segment a[s]-b[s] meets the closed rectangle (Liang-Barsky, batched)."""
-    centre, rot, half = _frame(obstacle, t_s)
-    a = _to_local(a_m, centre, rot)
-    d = _to_local(b_m, centre, rot) - a
-    t0 = np.zeros(a.shape[0])
-    t1 = np.ones(a.shape[0])
-    ok = np.ones(a.shape[0], dtype=bool)
-    for axis in (0, 1):
-        for sign in (-1.0, 1.0):
-            p = sign * d[:, axis]
-            q = half[axis] - sign * a[:, axis]
-            zero = p == 0.0
-            ok &= ~(zero & (q < 0.0))
-            with np.errstate(divide="ignore", invalid="ignore"):
-                r = np.where(zero, 0.0, q / np.where(zero, 1.0, p))
-            t0 = np.where(~zero & (p < 0.0), np.maximum(t0, r), t0)
-            t1 = np.where(~zero & (p > 0.0), np.minimum(t1, r), t1)
+def _clip_constraints(ax, ay, dx, dy, half_x, half_y):
+    """Liang-Barsky: the segment a + u d meets the box where p u <= q for these four (p, q)."""
+    return ((-dx, half_x + ax), (dx, half_x - ax), (-dy, half_y + ay), (dy, half_y - ay))
+
+
+def box_meets_segments(ax, ay, dx, dy, half_x, half_y) -> np.ndarray:
+    """Bool (broadcast shape): the closed local segment a + u d, u in [0, 1], meets the closed
+    box (Liang-Barsky, vectorised; the scalar form is :func:`box_meets_segment`)."""
+    shape = np.broadcast(ax, ay, dx, dy, half_x, half_y).shape
+    t0 = np.zeros(shape)
+    t1 = np.ones(shape)
+    ok = np.ones(shape, dtype=bool)
+    for p, q in _clip_constraints(ax, ay, dx, dy, half_x, half_y):
+        zero = p == 0.0
+        ok &= ~(zero & (q < 0.0))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            r = np.where(zero, 0.0, q / np.where(zero, 1.0, p))
+        t0 = np.where(~zero & (p < 0.0), np.maximum(t0, r), t0)
+        t1 = np.where(~zero & (p > 0.0), np.minimum(t1, r), t1)
     return ok & (t0 <= t1)
 
 
-def segment_intersects_rect(obstacle: Obstacle, t_s: float, a_m, b_m) -> bool:
-    """True iff the closed segment a-b [m] meets the closed rectangle at ``t_s``."""
-    return bool(segments_intersect_rect(obstacle, t_s, np.reshape(a_m, (1, 2)),
-                                        np.reshape(b_m, (1, 2)))[0])
-
-
-def segment_distance_to_rect(obstacle: Obstacle, t_s: float, a_m, b_m) -> np.ndarray:
-    """(S,) distance [m] between segments a[s]-b[s] and the filled rectangle (0 if they meet)."""
-    a = np.asarray(a_m, dtype=float).reshape(-1, 2)
-    b = np.asarray(b_m, dtype=float).reshape(-1, 2)
-    hit = segments_intersect_rect(obstacle, t_s, a, b)
-    da = np.maximum(distance_to_rect(obstacle, t_s, a), 0.0)
-    db = np.maximum(distance_to_rect(obstacle, t_s, b), 0.0)
-    corners = obstacle.corners_at(t_s)  # (4, 2)
-    d = b - a
-    dd = np.maximum(np.einsum("si,si->s", d, d), 1e-300)
-    rel = corners[None, :, :] - a[:, None, :]  # (S, 4, 2)
-    u = np.clip(np.einsum("sci,si->sc", rel, d) / dd[:, None], 0.0, 1.0)
-    foot = a[:, None, :] + u[..., None] * d[:, None, :]
-    dc = np.min(np.linalg.norm(foot - corners[None], axis=2), axis=1)
-    out = np.minimum(np.minimum(da, db), dc)
-    return np.where(hit, 0.0, out)
-
-
-def segment_distance_scalar(obstacle: Obstacle, t_s: float, a_m, b_m) -> float:
-    """:func:`segment_distance_to_rect` for one segment, in plain floats (fast for one call)."""
-    c, s = math.cos(obstacle.rotation_rad), math.sin(obstacle.rotation_rad)
-    cen = obstacle.center_at(t_s)
-    hx, hy = 0.5 * float(obstacle.size_m[0]), 0.5 * float(obstacle.size_m[1])
-    ax, ay = float(a_m[0]) - cen[0], float(a_m[1]) - cen[1]
-    bx, by = float(b_m[0]) - cen[0], float(b_m[1]) - cen[1]
-    ax, ay = c * ax + s * ay, -s * ax + c * ay
-    bx, by = c * bx + s * by, -s * bx + c * by
-    dx, dy = bx - ax, by - ay
+def box_meets_segment(ax: float, ay: float, dx: float, dy: float, half_x: float,
+                      half_y: float) -> bool:
+    """:func:`box_meets_segments` for one segment in plain floats (stops at the first miss)."""
     t0, t1 = 0.0, 1.0
-    hit = True
-    for p, q in ((-dx, hx + ax), (dx, hx - ax), (-dy, hy + ay), (dy, hy - ay)):
+    for p, q in _clip_constraints(ax, ay, dx, dy, half_x, half_y):
         if p == 0.0:
             if q < 0.0:
-                hit = False
-                break
+                return False
             continue
         r = q / p
         if p < 0.0:
@@ -121,9 +138,86 @@ def segment_distance_scalar(obstacle: Obstacle, t_s: float, a_m, b_m) -> float:
         else:
             t1 = min(t1, r)
         if t0 > t1:
-            hit = False
-            break
-    if hit:
+            return False
+    return True
+
+
+# ---------------------------------------------------------------- one obstacle, many points
+
+
+def closest_point_on_rect(obstacle: Obstacle, t_s, points_m) -> np.ndarray:
+    """Closest point of the (filled) rectangle to each point (P, 2); a point inside is its own."""
+    x, y, centre, c, s, half = _local_points(obstacle, t_s, points_m)
+    wx, wy = to_world(np.clip(x, -half[0], half[0]), np.clip(y, -half[1], half[1]), c, s)
+    return np.column_stack([wx, wy]) + centre
+
+
+def point_in_rect(obstacle: Obstacle, t_s, points_m) -> np.ndarray:
+    """(P,) bool: the point is inside or on the boundary of the rectangle."""
+    x, y, _, _, _, half = _local_points(obstacle, t_s, points_m)
+    return (np.abs(x) <= half[0]) & (np.abs(y) <= half[1])
+
+
+def distance_to_rect(obstacle: Obstacle, t_s, points_m, *, signed: bool = True) -> np.ndarray:
+    """(P,) distance [m] from each point to the rectangle: signed (< 0 inside) or not (0 inside).
+
+    ``t_s`` is one time, or one time per point (P,) (a plan's rows against a moving obstacle).
+    """
+    x, y, _, _, _, half = _local_points(obstacle, t_s, points_m)
+    return box_distance(x, y, half[0], half[1], signed=signed)
+
+
+# ---------------------------------------------------------------- one obstacle, segments
+
+
+def segments_intersect_rect(obstacle: Obstacle, t_s: float, a_m, b_m) -> np.ndarray:
+    """(S,) bool: closed segment a[s]-b[s] meets the closed rectangle (Liang-Barsky, batched)."""
+    ax, ay, centre, c, s, half = _local_points(obstacle, t_s, a_m)
+    bx, by = to_local(_points(b_m) - centre, c, s)
+    return box_meets_segments(ax, ay, bx - ax, by - ay, half[0], half[1])
+
+
+def segment_distance_to_rect(obstacle: Obstacle, t_s: float, a_m, b_m) -> np.ndarray:
+    """(S,) distance [m] between segments a[s]-b[s] and the filled rectangle (0 if they meet);
+    the batched form of :func:`segment_distance_scalar`."""
+    ax, ay, centre, c, s, half = _local_points(obstacle, t_s, a_m)
+    bx, by = to_local(_points(b_m) - centre, c, s)
+    hx, hy = half[0], half[1]
+    dx, dy = bx - ax, by - ay
+    hit = box_meets_segments(ax, ay, dx, dy, hx, hy)
+    best = np.minimum(box_distance(ax, ay, hx, hy, signed=False),
+                      box_distance(bx, by, hx, hy, signed=False))
+    dd = dx * dx + dy * dy
+    dd = np.where(dd > 0.0, dd, 1.0)  # a point segment: u = 0, its own end
+    for cx, cy in ((hx, hy), (-hx, hy), (-hx, -hy), (hx, -hy)):
+        u = np.clip(((cx - ax) * dx + (cy - ay) * dy) / dd, 0.0, 1.0)
+        best = np.minimum(best, np.hypot(ax + u * dx - cx, ay + u * dy - cy))
+    return np.where(hit, 0.0, best)
+
+
+def _local_segment(obstacle: Obstacle, t_s: float, a_m, b_m):
+    """Plain floats (ax, ay, bx, by, half_x, half_y) of one segment in the obstacle's frame."""
+    centre = obstacle.center_at(t_s)
+    cx, cy = float(centre[0]), float(centre[1])
+    c, s = math.cos(obstacle.rotation_rad), math.sin(obstacle.rotation_rad)
+    ax, ay = float(a_m[0]) - cx, float(a_m[1]) - cy
+    bx, by = float(b_m[0]) - cx, float(b_m[1]) - cy
+    ax, ay = c * ax + s * ay, -s * ax + c * ay
+    bx, by = c * bx + s * by, -s * bx + c * by
+    return ax, ay, bx, by, 0.5 * float(obstacle.size_m[0]), 0.5 * float(obstacle.size_m[1])
+
+
+def segment_intersects_rect(obstacle: Obstacle, t_s: float, a_m, b_m) -> bool:
+    """True iff the closed segment a-b [m] meets the closed rectangle at ``t_s`` (plain floats)."""
+    ax, ay, bx, by, hx, hy = _local_segment(obstacle, t_s, a_m, b_m)
+    return box_meets_segment(ax, ay, bx - ax, by - ay, hx, hy)
+
+
+def segment_distance_scalar(obstacle: Obstacle, t_s: float, a_m, b_m) -> float:
+    """:func:`segment_distance_to_rect` for one segment, in plain floats (fast for one call)."""
+    ax, ay, bx, by, hx, hy = _local_segment(obstacle, t_s, a_m, b_m)
+    dx, dy = bx - ax, by - ay
+    if box_meets_segment(ax, ay, dx, dy, hx, hy):
         return 0.0
 
     def box(px: float, py: float) -> float:
@@ -137,6 +231,80 @@ def segment_distance_scalar(obstacle: Obstacle, t_s: float, a_m, b_m) -> float:
             u = min(max(((cx - ax) * dx + (cy - ay) * dy) / dd, 0.0), 1.0)
             best = min(best, math.hypot(ax + u * dx - cx, ay + u * dy - cy))
     return best
+
+
+def line_of_sight(a_m, b_m, obstacles: Sequence[Obstacle], t_s: float) -> bool:
+    """True iff the segment a-b crosses no radio-blocking obstacle at ``t_s``."""
+    return not any(
+        ob.blocks_radio and segment_intersects_rect(ob, t_s, a_m, b_m) for ob in obstacles
+    )
+
+
+# ---------------------------------------------------------------- many rectangles as arrays
+
+
+@dataclass(frozen=True, eq=False)
+class RectArrays:
+    """L rectangles as arrays [m]: the vectorised form of a sequence of obstacles.
+
+    ``centers_m`` (L, 2) at the reference times ``t_ref_s`` (L,), ``velocities_mps`` (L, 2),
+    ``cos`` and ``sin`` (L,) of the rotations, ``half_m`` (L, 2) half sizes, ``radius_m`` (L,)
+    from the centre to a corner and ``ids`` (L,) the obstacle ids. Build with :meth:`of`.
+    """
+
+    centers_m: np.ndarray
+    velocities_mps: np.ndarray
+    t_ref_s: np.ndarray
+    cos: np.ndarray
+    sin: np.ndarray
+    half_m: np.ndarray
+    radius_m: np.ndarray
+    ids: np.ndarray
+
+    @classmethod
+    def of(cls, obstacles: Sequence[Obstacle]) -> RectArrays:
+        rot = np.array([ob.rotation_rad for ob in obstacles], dtype=float)
+        half = np.array([0.5 * ob.size_m for ob in obstacles]).reshape(-1, 2)
+        return cls(centers_m=np.array([ob.center_m for ob in obstacles]).reshape(-1, 2),
+                   velocities_mps=np.array([ob.velocity_mps for ob in obstacles]).reshape(-1, 2),
+                   t_ref_s=np.array([ob.t_ref_s for ob in obstacles], dtype=float),
+                   cos=np.cos(rot), sin=np.sin(rot), half_m=half,
+                   radius_m=np.hypot(half[:, 0], half[:, 1]),
+                   ids=np.array([ob.obstacle_id for ob in obstacles], dtype=int))
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+    def centers_at(self, t_s: float | None = None) -> np.ndarray:
+        """Centres (L, 2) [m] at ``t_s`` (None: at their reference times)."""
+        if t_s is None:
+            return self.centers_m
+        return self.centers_m + self.velocities_mps * (t_s - self.t_ref_s)[:, None]
+
+    def centers_over(self, times_s) -> np.ndarray:
+        """Centres (L, K, 2) [m] at the times (K,)."""
+        times = np.asarray(times_s, dtype=float).reshape(-1)
+        return self.centers_m[:, None, :] + self.velocities_mps[:, None, :] * (
+            times[None, :, None] - self.t_ref_s[:, None, None])
+
+
+def distance_to_rects(points_m, rects: RectArrays, t_s: float | None = None, *,
+                      signed: bool = True) -> np.ndarray:
+    """(P, L) distance [m] from P points to L rectangles at ``t_s`` (None: at their reference
+    times): signed (< 0 inside) or not (0 inside). :func:`distance_to_rect` for many."""
+    d = _points(points_m)[:, None, :] - rects.centers_at(t_s)[None, :, :]
+    x, y = to_local(d, rects.cos, rects.sin)
+    return box_distance(x, y, rects.half_m[:, 0], rects.half_m[:, 1], signed=signed)
+
+
+def predicted_obstacles(
+    obstacles: Sequence[Obstacle], t0_s: float, ts_s: float, horizon: int
+) -> np.ndarray:
+    """Centres (n_obstacles, horizon + 1, 2) [m] at t0 + k ts, k = 0..horizon."""
+    return RectArrays.of(obstacles).centers_over(t0_s + ts_s * np.arange(horizon + 1))
+
+
+# ---------------------------------------------------------------- separating hyperplanes
 
 
 def _planes_local(local: np.ndarray, half: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -218,28 +386,19 @@ def hyperplanes_many(
     """:func:`hyperplanes` for several obstacles at once: normals (O, K, 2), offsets (O, K)."""
     n_o = len(obstacles)
     times = np.asarray(times_s, dtype=float).reshape(-1)
-    pts = np.asarray(points_m, dtype=float).reshape(-1, 2)
+    pts = _points(points_m)
     K = pts.shape[0]
     if n_o == 0:
         return np.zeros((0, K, 2)), np.zeros((0, K))
-    ang = np.array([ob.rotation_rad for ob in obstacles])
-    cs, sn = np.cos(ang), np.sin(ang)
-    half = np.array([0.5 * ob.size_m for ob in obstacles])  # (O, 2)
-    c0 = np.array([ob.center_m for ob in obstacles])
-    vel = np.array([ob.velocity_mps for ob in obstacles])
-    tref = np.array([ob.t_ref_s for ob in obstacles])
-    centres = c0[:, None, :] + vel[:, None, :] * (times[None, :, None] - tref[:, None, None])
-    d = pts[None, :, :] - centres  # (O, K, 2)
-    # local = R^T d with R = [[c, -s], [s, c]]
-    lx = cs[:, None] * d[..., 0] + sn[:, None] * d[..., 1]
-    ly = -sn[:, None] * d[..., 0] + cs[:, None] * d[..., 1]
+    rects = RectArrays.of(obstacles)
+    cs, sn = rects.cos[:, None], rects.sin[:, None]
+    centres = rects.centers_over(times)  # (O, K, 2)
+    lx, ly = to_local(pts[None, :, :] - centres, cs, sn)
     local = np.stack([lx, ly], axis=-1).reshape(-1, 2)
-    half_rows = np.repeat(half, K, axis=0)
+    half_rows = np.repeat(rects.half_m, K, axis=0)
     normal, q = _planes_local(local, half_rows)
     if heading is not None and tilt_rad > 0.0:
-        hw = np.asarray(heading, dtype=float).reshape(-1, 2)
-        hx = cs[:, None] * hw[None, :, 0] + sn[:, None] * hw[None, :, 1]
-        hy = -sn[:, None] * hw[None, :, 0] + cs[:, None] * hw[None, :, 1]
+        hx, hy = to_local(np.asarray(heading, dtype=float).reshape(-1, 2)[None, :, :], cs, sn)
         hl = np.stack([hx, hy], axis=-1).reshape(-1, 2)
         hn = np.hypot(hl[:, 0], hl[:, 1])
         hl = hl / np.maximum(hn, 1e-12)[:, None]
@@ -263,26 +422,7 @@ def hyperplanes_many(
     normal = normal.reshape(n_o, K, 2)
     q = q.reshape(n_o, K, 2)
     # back to the world frame: n_w = R n, offset = n_l . q_l + n_w . centre
-    nwx = cs[:, None] * normal[..., 0] - sn[:, None] * normal[..., 1]
-    nwy = sn[:, None] * normal[..., 0] + cs[:, None] * normal[..., 1]
+    nwx, nwy = to_world(normal[..., 0], normal[..., 1], cs, sn)
     offsets = (normal[..., 0] * q[..., 0] + normal[..., 1] * q[..., 1]
                + nwx * centres[..., 0] + nwy * centres[..., 1])
     return np.stack([nwx, nwy], axis=-1), offsets
-
-
-def predicted_obstacles(
-    obstacles: Sequence[Obstacle], t0_s: float, ts_s: float, horizon: int
-) -> np.ndarray:
-    """Centres (n_obstacles, horizon + 1, 2) [m] at t0 + k ts, k = 0..horizon."""
-    times = t0_s + ts_s * np.arange(horizon + 1)
-    out = np.empty((len(obstacles), horizon + 1, 2))
-    for i, ob in enumerate(obstacles):
-        out[i] = ob.center_m[None, :] + ob.velocity_mps[None, :] * (times[:, None] - ob.t_ref_s)
-    return out
-
-
-def line_of_sight(a_m, b_m, obstacles: Sequence[Obstacle], t_s: float) -> bool:
-    """True iff the segment a-b crosses no radio-blocking obstacle at ``t_s``."""
-    return not any(
-        ob.blocks_radio and segment_intersects_rect(ob, t_s, a_m, b_m) for ob in obstacles
-    )

@@ -14,7 +14,7 @@ member's view once the views agree.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Hashable, Iterable, Mapping
+from collections.abc import Callable, Hashable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -125,3 +125,107 @@ class GroupTracker:
             self._pending, self._count = None, 0
             return GroupView(cand, cand[0], True)
         return GroupView(self._members, self._members[0], False)
+
+
+# ---------------------------------------------------------------- partitions of the swarm
+#
+# What the ground station, the launcher's observer, the report and the harness make of everyone's
+# views: whether they agree, the partition they form, and how one partition became the next.
+
+Partition = tuple[tuple[int, ...], ...]  # sorted groups, each sorted
+
+
+def normalise_partition(groups: Iterable[Iterable[int]]) -> Partition:
+    """``groups`` as a :data:`Partition`: each group sorted, the groups sorted; empty ones dropped."""
+    return tuple(sorted(tuple(sorted(int(i) for i in g)) for g in groups if g))
+
+
+def mutual_components(views: Mapping[int, Iterable[int]]) -> Partition:
+    """Groups from possibly disagreeing views: components of "i lists j and j lists i".
+
+    Only vehicles that have a view take part; a member listed by nobody else stays alone.
+    """
+    sets = {i: set(v) | {i} for i, v in views.items()}
+    parent = {i: i for i in sets}
+
+    def find(a: int) -> int:
+        while parent[a] != a:
+            parent[a] = parent[parent[a]]
+            a = parent[a]
+        return a
+
+    for i, vi in sets.items():
+        for j in vi:
+            if j != i and j in sets and i in sets[j]:
+                ra, rb = find(i), find(j)
+                if ra != rb:
+                    parent[max(ra, rb)] = min(ra, rb)
+    comps: dict[int, list[int]] = {}
+    for i in sets:
+        comps.setdefault(find(i), []).append(i)
+    return normalise_partition(comps.values())
+
+
+def views_agree(views: Mapping[int, Iterable[int]]) -> bool:
+    """True if the views form a partition: every vehicle's view is exactly its group's.
+
+    A vehicle counts as a member of its own view; a listed member without a view of its own
+    (not reported, or gone) does not make the views disagree.
+    """
+    sets = {i: frozenset(v) | {i} for i, v in views.items()}
+    for vi in sets.values():
+        for j in vi:
+            if sets.get(j, vi) != vi:
+                return False
+    return True
+
+
+def agreed_partition(views: Mapping[int, Iterable[int]], *,
+                     closed: bool = False) -> Partition | None:
+    """The partition the views form, or None while they disagree.
+
+    The views (each including its vehicle) form a partition when no vehicle is in two different
+    views: then they agree (:func:`views_agree`), and a listed member without a view of its own
+    (not reported, or gone) is in one group only. With ``closed``, also None while some listed
+    member has no view of its own.
+    """
+    groups = {frozenset(int(j) for j in v) | {i} for i, v in views.items()}
+    members = [j for g in groups for j in g]
+    if len(members) != len(set(members)):
+        return None
+    if closed and not set(members) <= set(views):
+        return None
+    return normalise_partition(groups)
+
+
+def change_kind(before: Sequence[Sequence[int]], after: Sequence[Sequence[int]]) -> str:
+    """How the partition ``before`` became ``after``: "split" if ``after`` has more groups,
+    "merge" if fewer, "regroup" otherwise (same number of groups; also when nothing changed,
+    which callers that care test first)."""
+    if len(after) > len(before):
+        return "split"
+    if len(after) < len(before):
+        return "merge"
+    return "regroup"
+
+
+@dataclass(frozen=True)
+class GroupChange:
+    """The partition changed at control step ``step`` (time ``t_s``) [s] into ``groups``."""
+
+    step: int
+    t_s: float
+    kind: str  # "split" | "merge" | "regroup"
+    groups: Partition
+
+
+def group_changes(partitions: Iterable[tuple[int, float, Partition]]) -> list[GroupChange]:
+    """The changes along a sequence of (step, t_s, partition): one per partition that differs
+    from the one before it (the first one is the start, not a change)."""
+    out: list[GroupChange] = []
+    prev: Partition | None = None
+    for step, t_s, groups in partitions:
+        if prev is not None and groups != prev:
+            out.append(GroupChange(int(step), float(t_s), change_kind(prev, groups), groups))
+        prev = groups
+    return out

@@ -1,40 +1,47 @@
-"""In-process synchronous run of M agents (no network), for tests and benchmarks.
+"""In-process synchronous run of M vehicles (no network), for tests and benchmarks.
 
-Every control period of ``planner.ts_s`` the harness does what the onboard loops and the ground
-station do together, in one process and in a fixed order, so runs are deterministic:
+Every control period of ``planner.ts_s`` the harness runs one control update of each of M
+:class:`onboard.core.AgentCore` (the decisions of the onboard processes, phase by phase, in
+lockstep: every core's prediction, then every core's coordination, ...), in one process and in
+a fixed order, so runs are deterministic. Around the cores it stands in for the rest of the
+system:
 
-1. links: i hears j iff they are within ``radio.range_m`` and the segment between them crosses
-   no radio-blocking obstacle (when ``radio.emulate``; otherwise everyone hears everyone);
-2. symmetric neighbour sets (up to ``planner.max_neighbours`` nearest of the same group);
-3. every agent's ADMM step (``init_iterations`` at the first step, then ``admm_iterations``),
-   exchanging AdmmX and AdmmDual objects directly;
-4. class keys (reference start = centre of the agents it hears and itself, reference end = the
-   mission goal centre), group reports and group trackers;
-5. when the groups change: a simple allocation (what the ground station does): a circular
-   sub-formation per group, laterally offset at the goal, slots matched by minimum total
-   distance; the full formation at the goal once merged;
-6. every vehicle flies the first input of its plan exactly (the double integrator).
+1. the radio: i hears j iff they are within ``radio.range_m`` and the segment between them
+   crosses no radio-blocking obstacle (when ``radio.emulate``; otherwise everyone hears
+   everyone). Every message a phase sends reaches the cores that hear its sender and expect it;
+2. the world: the scenario's obstacles, as one world message; every process is alive;
+3. the ground station: when the cores' group views agree on a new partition, a simple
+   allocation (:meth:`Harness._allocate`: a circular sub-formation per group, laterally offset
+   at the goal, slots matched by minimum total distance; the full formation at the goal once
+   merged), handed to the cores as assignments at their next update;
+4. the vehicles: every vehicle flies the first input of its plan exactly (the double
+   integrator).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
-import time
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
+from typing import TypeVar
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
+from onboard import wire
+from onboard.agent import timed_ms
+from onboard.core import AgentCore, UpdateTimings
 from onboard.planner import geometry
 from onboard.planner.admm import AdmmAgent
 from onboard.planner.dynamics import step as dyn_step
-from onboard.planner.grouping import GroupTracker
-from onboard.planner.hsignature import ClassRelation, agent_class_key, key_obstacles
-from onboard.planner.metrics import fitness_deg, neighbour_set
+from onboard.planner.grouping import change_kind
 from onboard.scenario import Scenario, circle_offsets
 
 log = logging.getLogger(__name__)
+
+_M = TypeVar("_M")
 
 
 @dataclass
@@ -76,34 +83,39 @@ class HarnessResult:
 
 
 class Harness:
-    """M agents of a scenario flown in-process."""
+    """M vehicles of a scenario flown in-process, each decided by its own :class:`AgentCore`.
+
+    ``iterations`` replaces ``planner.admm_iterations``; ``link_filter`` the scenario's
+    ``radio.emulate``; ``regroup=False`` keeps the destinations after a split or merge.
+    """
 
     def __init__(self, scenario: Scenario, *, backend: str | None = None,
                  iterations: int | None = None, link_filter: bool | None = None,
                  regroup: bool = True, key_blocking_only: bool = True) -> None:
+        if iterations is not None:
+            planner = dataclasses.replace(scenario.planner, admm_iterations=int(iterations))
+            scenario = dataclasses.replace(scenario, planner=planner)
         self.sc = scenario
         self.cfg = scenario.planner
         self.M = scenario.vehicles.count
-        self.m = int(iterations or self.cfg.admm_iterations)
         self.link_filter = scenario.radio.emulate if link_filter is None else bool(link_filter)
         self.regroup = regroup
         self.obstacles = scenario.obstacles_at_start()
-        # the class key counts the obstacles that break radio links (see key_obstacles())
-        self.key_obstacles = key_obstacles(self.obstacles, blocking_only=key_blocking_only)
+        self.world = wire.WorldMsg(sender=wire.SIM_ID, t_s=0.0,
+                                   bottom_left_m=np.array(scenario.world.bottom_left, dtype=float),
+                                   top_right_m=np.array(scenario.world.top_right, dtype=float),
+                                   obstacles=self.obstacles)
         self.goal_center = np.asarray(scenario.goal.center, dtype=float)
-        self.axis = self.goal_center - np.asarray(scenario.vehicles.formation.center, dtype=float)
-        self.agents = [AdmmAgent(i, self.cfg, scenario.vehicles, backend=backend)
-                       for i in range(self.M)]
+        self.cores = [
+            AgentCore(i, scenario, key_blocking_only=key_blocking_only,
+                      planner=AdmmAgent(i, self.cfg, scenario.vehicles, backend=backend))
+            for i in range(self.M)
+        ]
         self.pos = scenario.start_positions().copy()
         self.vel = np.zeros((self.M, 2))
         self.dest = scenario.goal_positions().copy()
-        self.trackers = [GroupTracker(i, self.cfg.split_hysteresis, self.cfg.merge_hysteresis,
-                                      initial_members=range(self.M)) for i in range(self.M)]
         self.groups: tuple[tuple[int, ...], ...] = (tuple(range(self.M)),)
-        self.views: list[tuple[int, ...]] = [tuple(range(self.M))] * self.M
-        self.keys: list[tuple] = [()] * self.M
-        self.last_x: dict[int, object] = {}
-        self.step_index = 0
+        self.assignments: dict[int, wire.Assignment] = {}  # the newest one of each vehicle
         self.epoch = 0
 
     # ------------------------------------------------------------ pieces
@@ -150,11 +162,59 @@ class Harness:
         for r, c in zip(rows, cols, strict=True):
             self.dest[idx[r]] = slots[c]
 
+    def _assign(self, groups: tuple[tuple[int, ...], ...], t_s: float) -> None:
+        """The allocation's destinations (``self.dest``) as one assignment per vehicle."""
+        for g in groups:
+            centre = self.dest[list(g)].mean(axis=0)
+            for i in g:
+                self.assignments[i] = wire.Assignment(
+                    sender=wire.GROUND_ID, t_s=t_s, receiver=i, epoch=self.epoch,
+                    group_id=min(g), members=tuple(g), destination_m=self.dest[i].copy(),
+                    group_center_m=centre,
+                    offsets_m={j: self.dest[i] - self.dest[j] for j in g if j != i})
+
+    # ------------------------------------------------------------ one control update of all
+
+    def _update(self, k: int, t_s: float, heard: Mapping[int, set[int]]
+                ) -> tuple[list[wire.Telemetry], list[UpdateTimings], int]:
+        """Every core's control update at step ``k``, phase by phase, the radio in between;
+        each core's telemetry and wall times (every phase of it in ``total_ms``), and the
+        number of ADMM iterations."""
+        cores, n = self.cores, self.M
+        tm = [UpdateTimings() for _ in cores]
+        states, _ = _each(tm, [c.begin_update for c in cores], [k] * n, [t_s] * n,
+                          list(self.pos.copy()), list(self.vel.copy()),
+                          [self.assignments.get(i) for i in range(n)])
+        sent = dict(enumerate(states))
+        _each(tm, [c.states_arrived for c in cores],
+              [_radio(heard[i], sent, heard[i]) for i in range(n)], [range(n)] * n,
+              [self.world] * n)
+        iterations = cores[0].iterations
+        for _ in range(iterations):
+            xs, took = _each(tm, [c.predict for c in cores])
+            for t, ms in zip(tm, took, strict=True):
+                t.prediction_ms += ms
+            sent = {j: out.messages[0] for j, out in enumerate(xs)}
+            duals, took = _each(tm, [c.x_arrived for c in cores],
+                                [_radio(heard[i], sent, xs[i].expect) for i in range(n)])
+            for t, ms in zip(tm, took, strict=True):
+                t.coordination_ms += ms
+            to = [{j: d for j, out in enumerate(duals) for d in out.messages if d.receiver == i}
+                  for i in range(n)]
+            _each(tm, [c.duals_arrived for c in cores],
+                  [_radio(heard[i], to[i], duals[i].expect) for i in range(n)])
+        reports, took = _each(tm, [c.classify for c in cores])
+        for t, ms in zip(tm, took, strict=True):
+            t.hsignature_ms += ms
+        sent = {j: out.messages[0] for j, out in enumerate(reports)}
+        _each(tm, [c.reports_arrived for c in cores],
+              [_radio(heard[i], sent, reports[i].expect) for i in range(n)])
+        return [c.finish(tm[i], {}) for i, c in enumerate(cores)], tm, iterations
+
     # ------------------------------------------------------------ the loop
 
     def run(self, max_steps: int = 600, *, stop_on_arrival: bool = True) -> HarnessResult:
         ts = self.cfg.ts_s
-        tol = self.sc.goal.arrival_tolerance_m
         traj = [self.pos.copy()]
         vels = [self.vel.copy()]
         inputs = []
@@ -164,98 +224,30 @@ class Harness:
                             min_obstacle_clearance_m=float("inf"), fitness_deg_total=0.0)
         for k in range(max_steps):
             t = k * ts
-            heard = self.heard(t)
-            group_of = {i: self.views[i][0] for i in range(self.M)}
-            for i in range(self.M):  # only mutual members count as the same group
-                if any(i not in self.views[j] for j in self.views[i]):
-                    group_of[i] = -1 - i
-            nbrs = neighbour_set({i: self.pos[i] for i in range(self.M)}, heard, group_of,
-                                 k=self.cfg.max_neighbours)
-            obstacles_now = self.obstacles
-            t_upd = np.zeros(self.M)
-            t_pred = np.zeros(self.M)
-            t_coord = np.zeros(self.M)
-            for i, ag in enumerate(self.agents):
-                t0 = time.perf_counter()
-                ag.set_goal(self.dest[i])
-                ag.set_neighbours({j: self.dest[i] - self.dest[j] for j in nbrs[i]})
-                others = {j: self.last_x.get(j, self.pos[j]) for j in heard[i]}
-                ag.begin_step(k, t, self.pos[i], self.vel[i], obstacles_now, others)
-                t_upd[i] += time.perf_counter() - t0
-            iters = self.cfg.init_iterations if k == 0 and self.cfg.init_iterations > 0 else self.m
-            for _ in range(iters):
-                xs = {}
-                for i, ag in enumerate(self.agents):
-                    t0 = time.perf_counter()
-                    xs[i] = ag.predict()
-                    dt = time.perf_counter() - t0
-                    t_pred[i] += dt
-                    t_upd[i] += dt
-                duals = {}
-                for i, ag in enumerate(self.agents):
-                    t0 = time.perf_counter()
-                    ag.receive_x({j: xs[j] for j in ag.neighbours})
-                    duals[i] = ag.coordinate()
-                    dt = time.perf_counter() - t0
-                    t_coord[i] += dt
-                    t_upd[i] += dt
-                for i, ag in enumerate(self.agents):
-                    t0 = time.perf_counter()
-                    ag.receive_dual({j: duals[j][i] for j in ag.neighbours if i in duals[j]})
-                    t_upd[i] += time.perf_counter() - t0
-                self.last_x = dict(xs)
+            telemetry, tm, iterations = self._update(k, t, self.heard(t))
             if k > 0:
-                res.update_ms.extend((t_upd * 1e3).tolist())
-                res.prediction_ms.extend((t_pred * 1e3 / iters).tolist())
-                res.coordination_ms.extend((t_coord * 1e3 / iters).tolist())
-            # class keys and group views
-            for i, ag in enumerate(self.agents):
-                self.keys[i] = agent_class_key(ag.plan.positions_m, self.goal_center,
-                                               self.key_obstacles, axis_m=self.axis, t_s=t)
-            reports = {i: (self.keys[i], heard[i]) for i in range(self.M)}
-            relation = ClassRelation(self.goal_center, self.key_obstacles, axis_m=self.axis,
-                                     t_s=t)
-            where = {i: self.pos[i] for i in range(self.M)}
-            for i, tr in enumerate(self.trackers):
-                view = tr.update(self.keys[i], {j: reports[j] for j in heard[i]}, heard[i],
-                                 positions=where, same=relation.same)
-                self.views[i] = view.members
-            groups = self._consistent_groups()
-            if groups is not None and groups != self.groups:
-                kind = "split" if len(groups) > len(self.groups) else (
-                    "merge" if len(groups) < len(self.groups) else "regroup")
-                res.events.append(GroupEvent(k, t, kind, groups))
-                log.info("step %d t=%.1f s: %s into %s", k, t, kind, groups)
-                self.groups = groups
-                if self.regroup:
-                    self._allocate(groups)
+                res.update_ms.extend(x.total_ms for x in tm)
+                res.prediction_ms.extend(x.prediction_ms / iterations for x in tm)
+                res.coordination_ms.extend(x.coordination_ms / iterations for x in tm)
+            self._regroup(k, t, res)
             res.groups_per_step.append(self.groups)
             # metrics of this update
-            offs = {(i, j): self.dest[i] - self.dest[j] for i in range(self.M) for j in nbrs[i]}
-            res.fitness_deg_total += fitness_deg({i: self.pos[i] for i in range(self.M)}, nbrs, offs)
-            res.residuals.append(tuple(float(np.mean([a.residuals[q] for a in self.agents]))
-                                       for q in (0, 1)))
+            res.fitness_deg_total += sum(m.fitness_deg for m in telemetry)
+            res.residuals.append((float(np.mean([m.primal_residual for m in telemetry])),
+                                  float(np.mean([m.dual_residual for m in telemetry]))))
+            plans = [c.plan for c in self.cores if c.plan is not None]
+            res.fallbacks += sum(int(p.fallback) for p in plans)
+            res.max_slack_m = max([res.max_slack_m, *(p.slack_max for p in plans)])
             # fly
-            u = np.array([ag.plan.inputs_mps2[0] for ag in self.agents])
-            for ag in self.agents:
-                res.fallbacks += int(ag.plan.fallback)
-                res.max_slack_m = max(res.max_slack_m, ag.plan.slack_max)
-            for sub in range(1, 5):  # continuous-motion referee at quarter steps
-                tau = ts * sub / 4.0
-                p_sub = self.pos + tau * self.vel + 0.5 * tau * tau * u
-                res.min_vehicle_distance_m = min(res.min_vehicle_distance_m,
-                                                 _min_pair(p_sub))
-                for ob in self.obstacles:
-                    d = float(np.min(geometry.distance_to_rect(ob, t + tau, p_sub)))
-                    res.min_obstacle_clearance_m = min(res.min_obstacle_clearance_m, d)
+            u = np.array([p.inputs_mps2[0] for p in plans])
+            self._referee(t, u, res)
             self.pos, self.vel = dyn_step(self.pos, self.vel, u, ts_s=ts)
             traj.append(self.pos.copy())
             vels.append(self.vel.copy())
             inputs.append(u)
             res.steps = k + 1
             res.t_s = (k + 1) * ts
-            if len(self.groups) == 1 and np.all(np.linalg.norm(self.pos - self.dest, axis=1) < tol) \
-                    and np.all(np.linalg.norm(self.vel, axis=1) < self.sc.goal.arrival_speed_mps):
+            if self._arrived():
                 res.arrived = True
                 if stop_on_arrival:
                     break
@@ -264,15 +256,64 @@ class Harness:
         res.inputs_mps2 = np.array(inputs)
         return res
 
+    def _regroup(self, k: int, t_s: float, res: HarnessResult) -> None:
+        """A partition the group views agree on that differs from the current one: an event,
+        and (with ``regroup``) a new allocation, assigned to the vehicles."""
+        groups = self._consistent_groups()
+        if groups is None or groups == self.groups:
+            return
+        kind = change_kind(self.groups, groups)
+        res.events.append(GroupEvent(k, t_s, kind, groups))
+        log.info("step %d t=%.1f s: %s into %s", k, t_s, kind, groups)
+        self.groups = groups
+        if self.regroup:
+            self._allocate(groups)
+            self._assign(groups, t_s)
+
+    def _referee(self, t_s: float, u: np.ndarray, res: HarnessResult) -> None:
+        """Separations and clearances of the motion under inputs ``u``, at quarter steps."""
+        ts = self.cfg.ts_s
+        for sub in range(1, 5):
+            tau = ts * sub / 4.0
+            p_sub = self.pos + tau * self.vel + 0.5 * tau * tau * u
+            res.min_vehicle_distance_m = min(res.min_vehicle_distance_m, _min_pair(p_sub))
+            for ob in self.obstacles:
+                d = float(np.min(geometry.distance_to_rect(ob, t_s + tau, p_sub)))
+                res.min_obstacle_clearance_m = min(res.min_obstacle_clearance_m, d)
+
+    def _arrived(self) -> bool:
+        """One group, every vehicle within tolerance of its destination and slow."""
+        near = np.linalg.norm(self.pos - self.dest, axis=1) < self.sc.goal.arrival_tolerance_m
+        slow = np.linalg.norm(self.vel, axis=1) < self.sc.goal.arrival_speed_mps
+        return len(self.groups) == 1 and bool(np.all(near) and np.all(slow))
+
     def _consistent_groups(self) -> tuple[tuple[int, ...], ...] | None:
-        """The partition the views agree on, or None while they disagree."""
-        seen: dict[int, tuple[int, ...]] = {}
-        for i, v in enumerate(self.views):
+        """The partition the cores' group views agree on, or None while they disagree."""
+        views = [c.group_members for c in self.cores]
+        for v in views:
             for j in v:
-                if self.views[j] != v:
+                if views[j] != v:
                     return None
-            seen[i] = v
-        return tuple(sorted(set(seen.values())))
+        return tuple(sorted(set(views)))
+
+
+def _each(tm: list[UpdateTimings], calls: Sequence[Callable[..., _M]],
+          *per_call: Sequence[object]) -> tuple[list[_M], list[float]]:
+    """``calls[i](*(a[i] for a in per_call))`` for every core i, timed; the results and the
+    wall time of each [ms] (also added to ``tm[i].total_ms``)."""
+    out, took = [], []
+    for i, call in enumerate(calls):
+        res, ms = timed_ms(call, *(a[i] for a in per_call))
+        tm[i].total_ms += ms
+        out.append(res)
+        took.append(ms)
+    return out, took
+
+
+def _radio(heard: set[int], sent: Mapping[int, _M], expect: Iterable[int]) -> dict[int, _M]:
+    """What a receiver that hears ``heard`` gets of the messages ``sent`` (sender -> message)
+    by the senders it ``expect``s."""
+    return {j: sent[j] for j in sorted(expect) if j in heard and j in sent}
 
 
 def _min_pair(p: np.ndarray) -> float:

@@ -23,19 +23,26 @@ radio-blocking obstacles count (:func:`key_obstacles`). No formation centre is n
 relation does not change when an agent hears a different set of vehicles.
 
 The scalar H (the paper's (11)-(12)) is computed in closed form by partial fractions, in the
-world box scaled to [-1, 1] with residues in log space, cached per obstacle set. It is for
-reports and small worlds only: its residues span hundreds of orders of magnitude for large
-obstacle counts (see DESIGN.md), so it is never used as the key.
+world box scaled to [-1, 1] with residues in log space (kept per obstacle set by an
+:class:`ObstacleCache`). It is for reports and small worlds only: its residues span hundreds
+of orders of magnitude for large obstacle counts (30 at 100 obstacles, 267 at 1000, cancelling
+to within 1e-5), so in double precision it cannot tell paths apart around most obstacles of a
+large world, and it is never used as the key.
+
+Callers that compute keys step after step own an :class:`ObstacleCache` and pass it as
+``cache=``; this module keeps no state of its own.
 """
 
 from __future__ import annotations
 
 import itertools
 import math
+import operator
 from collections.abc import Sequence
 
 import numpy as np
 
+from onboard.planner import geometry
 from onboard.world import Obstacle
 
 TWO_PI = 2.0 * math.pi
@@ -58,71 +65,55 @@ def _segment_angles(a: np.ndarray, b: np.ndarray, xi: np.ndarray) -> np.ndarray:
     return np.arctan2(cross, dot)
 
 
-_ARRAY_CACHE: dict[tuple, tuple] = {}
+class ObstacleCache:
+    """What the class keys and the scalar H compute once per obstacle set and then reuse.
+
+    Owned by whoever computes keys step after step (an agent core, a harness), and passed as
+    ``cache=`` to :func:`class_key`, :func:`plan_class_key`, :func:`agent_class_key`,
+    :class:`ClassRelation` and :func:`h_scalar`; without one they compute everything afresh.
+
+    - :meth:`rects`: the obstacles' arrays (:class:`geometry.RectArrays`), kept for the last
+      ``size`` obstacle sets. A set is matched by its obstacles themselves: the cache holds
+      them, and an :class:`Obstacle` is immutable, so the same objects in the same order are
+      the same rectangles (no ``id()`` that a later object could reuse).
+    - :meth:`residues`: the scalar H's residues, keyed by the value of the points and the box.
+    """
+
+    def __init__(self, size: int = 8, residue_size: int = 256) -> None:
+        self.size = int(size)
+        self.residue_size = int(residue_size)
+        self._rects: list[tuple[tuple[Obstacle, ...], geometry.RectArrays]] = []
+        self._residues: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
+
+    def rects(self, obstacles: Sequence[Obstacle]) -> geometry.RectArrays:
+        for held, arrays in reversed(self._rects):
+            if len(held) == len(obstacles) and all(map(operator.is_, held, obstacles)):
+                return arrays
+        arrays = geometry.RectArrays.of(obstacles)
+        self._rects.append((tuple(obstacles), arrays))
+        if len(self._rects) > self.size:
+            del self._rects[0]
+        return arrays
+
+    def residues(self, xi_c: np.ndarray, bl_c: complex, tr_c: complex
+                 ) -> tuple[np.ndarray, np.ndarray]:
+        key = xi_c.tobytes() + np.array([bl_c, tr_c]).tobytes()
+        hit = self._residues.get(key)
+        if hit is None:
+            if len(self._residues) >= self.residue_size:
+                del self._residues[next(iter(self._residues))]
+            hit = self._residues[key] = _residues(xi_c, bl_c, tr_c)
+        return hit
 
 
-def _rect_arrays(obstacles: Sequence[Obstacle], t_s: float | None):
-    """(centres (L, 2) at t_s, rotations (L,), half sizes (L, 2), ids (L,)), cached per
-    obstacle set (the cache holds the obstacles, so their ids stay unique)."""
-    key = tuple(map(id, obstacles))
-    hit = _ARRAY_CACHE.get(key)
-    if hit is None:
-        c0 = np.array([ob.center_m for ob in obstacles]).reshape(-1, 2)
-        vel = np.array([ob.velocity_mps for ob in obstacles]).reshape(-1, 2)
-        tref = np.array([ob.t_ref_s for ob in obstacles])
-        rot = np.array([ob.rotation_rad for ob in obstacles])
-        half = np.array([0.5 * ob.size_m for ob in obstacles]).reshape(-1, 2)
-        ids = np.array([ob.obstacle_id for ob in obstacles], dtype=int)
-        if len(_ARRAY_CACHE) > 64:
-            _ARRAY_CACHE.clear()
-        hit = _ARRAY_CACHE[key] = (tuple(obstacles), c0, vel, tref, rot, half, ids)
-    _, c0, vel, tref, rot, half, ids = hit
-    centres = c0 if t_s is None else c0 + vel * (t_s - tref)[:, None]
-    return centres, rot, half, ids
-
-
-def _segment_rect_distance(a: np.ndarray, b: np.ndarray, centres: np.ndarray, rot: np.ndarray,
-                           half: np.ndarray) -> np.ndarray:
-    """(L,) distance between one segment a-b and each of L rectangles (0 if they meet)."""
-    c, s = np.cos(rot), np.sin(rot)
-
-    def local(p):
-        d = p[None, :] - centres
-        return np.column_stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]])
-
-    la, lb = local(a), local(b)
-    d = lb - la
-    t0 = np.zeros(len(centres))
-    t1 = np.ones(len(centres))
-    ok = np.ones(len(centres), dtype=bool)
-    for axis in (0, 1):
-        for sign in (-1.0, 1.0):
-            p = sign * d[:, axis]
-            q = half[:, axis] - sign * la[:, axis]
-            zero = p == 0.0
-            ok &= ~(zero & (q < 0.0))
-            r = np.where(zero, 0.0, q / np.where(zero, 1.0, p))
-            t0 = np.where(~zero & (p < 0.0), np.maximum(t0, r), t0)
-            t1 = np.where(~zero & (p > 0.0), np.minimum(t1, r), t1)
-    hit = ok & (t0 <= t1)
-
-    def box_dist(p):
-        return np.linalg.norm(np.maximum(np.abs(p) - half, 0.0), axis=1)
-
-    best = np.minimum(box_dist(la), box_dist(lb))
-    dd = max(float(d[0] @ d[0]), 1e-300)
-    for sx in (-1.0, 1.0):
-        for sy in (-1.0, 1.0):
-            corner = np.column_stack([sx * half[:, 0], sy * half[:, 1]])
-            u = np.clip(np.einsum("li,li->l", corner - la, d) / dd, 0.0, 1.0)
-            foot = la + u[:, None] * d
-            best = np.minimum(best, np.linalg.norm(foot - corner, axis=1))
-    return np.where(hit, 0.0, best)
+def _rects(obstacles: Sequence[Obstacle], cache: ObstacleCache | None) -> geometry.RectArrays:
+    return geometry.RectArrays.of(obstacles) if cache is None else cache.rects(obstacles)
 
 
 def class_key(path_m, obstacles: Sequence[Obstacle] | np.ndarray, ids: Sequence[int] | None = None,
               *, virtual: Sequence[int] | None = (), margin_m: float = DEFAULT_MARGIN_M,
-              t_s: float | None = None, axis_m=None) -> tuple[tuple[int, int], ...]:
+              t_s: float | None = None, axis_m=None, cache: ObstacleCache | None = None
+              ) -> tuple[tuple[int, int], ...]:
     """Sparse winding numbers ((obstacle_id, winding), ...) of path + closing segment.
 
     ``obstacles``: Obstacle objects (xi = their centre at ``t_s``, or at their reference time
@@ -131,7 +122,8 @@ def class_key(path_m, obstacles: Sequence[Obstacle] | np.ndarray, ids: Sequence[
     s of the path's segments path[s] -> path[s+1] that are not flown; the closing segment is
     always virtual (``virtual=None`` makes every segment virtual). ``axis_m`` (2,) fixes the
     side virtual segments take round obstacles they pass through (its left); default: from the
-    path's start to its end. See the module docstring.
+    path's start to its end. ``cache`` keeps the obstacles' arrays between calls. See the
+    module docstring.
     """
     path = np.asarray(path_m, dtype=float).reshape(-1, 2)
     if path.shape[0] < 2:
@@ -139,24 +131,28 @@ def class_key(path_m, obstacles: Sequence[Obstacle] | np.ndarray, ids: Sequence[
     if isinstance(obstacles, np.ndarray) or (len(obstacles) and not isinstance(obstacles[0], Obstacle)):
         xi = np.asarray(obstacles, dtype=float).reshape(-1, 2)
         idarr = np.arange(len(xi)) if ids is None else np.asarray(ids, dtype=int)
-        rects = None
-    else:
-        if len(obstacles) == 0:
-            return ()
-        xi, rot, half, own_ids = _rect_arrays(obstacles, t_s)
-        idarr = own_ids if ids is None else np.asarray(ids)
-        rects = (rot, half)
+        return _winding_key(path, xi, np.zeros(len(xi)), idarr, virtual, margin_m, axis_m)
+    if len(obstacles) == 0:
+        return ()
+    rects = _rects(obstacles, cache)
+    idarr = rects.ids if ids is None else np.asarray(ids)
+    return _winding_key(path, rects.centers_at(t_s), rects.radius_m, idarr, virtual, margin_m,
+                        axis_m)
+
+
+def _winding_key(path: np.ndarray, xi: np.ndarray, reach: np.ndarray, idarr: np.ndarray,
+                 virtual: Sequence[int] | None, margin_m: float, axis_m
+                 ) -> tuple[tuple[int, int], ...]:
+    """:func:`class_key` of a path (P >= 2, 2) round points xi (L, 2) of obstacles reaching
+    ``reach`` (L,) [m] from them, with ids ``idarr`` (L,)."""
     # prune obstacles outside the loop's bounding box (+ margin): their winding is zero
     lo = path.min(axis=0) - margin_m
     hi = path.max(axis=0) + margin_m
-    reach = np.zeros(len(xi)) if rects is None else np.hypot(rects[1][:, 0], rects[1][:, 1])
     keep = np.all((xi + reach[:, None] >= lo) & (xi - reach[:, None] <= hi), axis=1)
     if not np.any(keep):
         return ()
     xi = xi[keep]
     idarr = idarr[keep]
-    if rects is not None:
-        rects = (rects[0][keep], rects[1][keep])
     a = np.vstack([path[:-1], path[-1:]])
     b = np.vstack([path[1:], path[:1]])
     phi = _segment_angles(a, b, xi)  # (L, S)
@@ -190,20 +186,20 @@ def class_key(path_m, obstacles: Sequence[Obstacle] | np.ndarray, ids: Sequence[
 
 
 def plan_path(formation_center_m, plan_positions_m, goal_center_m) -> np.ndarray:
-    """The closed-up path of DESIGN.md: (reference start) -> plan -> (reference end), (P, 2)."""
+    """The closed-up path (reference start) -> plan -> (reference end), (P, 2)."""
     return np.vstack([np.reshape(formation_center_m, (1, 2)),
                       np.asarray(plan_positions_m, dtype=float).reshape(-1, 2),
                       np.reshape(goal_center_m, (1, 2))])
 
 
 def plan_class_key(ref_start_m, plan_positions_m, ref_end_m, obstacles: Sequence[Obstacle], *,
-                   t_s: float | None = None, margin_m: float = DEFAULT_MARGIN_M, axis_m=None
-                   ) -> tuple[tuple[int, int], ...]:
+                   t_s: float | None = None, margin_m: float = DEFAULT_MARGIN_M, axis_m=None,
+                   cache: ObstacleCache | None = None) -> tuple[tuple[int, int], ...]:
     """Class key of a plan closed up by :func:`plan_path`; the two connections are virtual."""
     path = plan_path(ref_start_m, plan_positions_m, ref_end_m)
     n = path.shape[0]
     return class_key(path, obstacles, virtual=(0, n - 2), margin_m=margin_m, t_s=t_s,
-                     axis_m=axis_m)
+                     axis_m=axis_m, cache=cache)
 
 
 DEFAULT_DECIDE_M = 3.0
@@ -226,7 +222,8 @@ def key_obstacles(obstacles: Sequence[Obstacle], *, blocking_only: bool = True
 
 def agent_class_key(plan_positions_m, goal_center_m, obstacles: Sequence[Obstacle], *,
                     axis_m, t_s: float | None = None, margin_m: float = DEFAULT_MARGIN_M,
-                    decide_m: float = DEFAULT_DECIDE_M) -> tuple[tuple[int, int], ...]:
+                    decide_m: float = DEFAULT_DECIDE_M, cache: ObstacleCache | None = None
+                    ) -> tuple[tuple[int, int], ...]:
     """The key an agent reports for its plan (rows from its own position at k = 0).
 
     The loop is (its position) -> plan -> mission goal centre -> straight back to its position;
@@ -242,7 +239,8 @@ def agent_class_key(plan_positions_m, goal_center_m, obstacles: Sequence[Obstacl
     because of where the straight tails to the goal happen to cross an obstacle tens of metres
     ahead, and makes all agents of one side decide before the group splits.
 
-    Two agents' keys are compared with :class:`ClassRelation`.
+    Two agents' keys are compared with :class:`ClassRelation`; ``cache`` keeps the obstacles'
+    arrays between calls.
     """
     plan = np.asarray(plan_positions_m, dtype=float).reshape(-1, 2)
     ax = np.asarray(axis_m, dtype=float).reshape(2)
@@ -255,7 +253,8 @@ def agent_class_key(plan_positions_m, goal_center_m, obstacles: Sequence[Obstacl
         return ()
     path = np.vstack([plan, np.reshape(goal_center_m, (1, 2))])
     n = path.shape[0]
-    nz = dict(class_key(path, obs, virtual=(n - 2,), margin_m=margin_m, t_s=t_s, axis_m=axis_m))
+    nz = dict(class_key(path, obs, virtual=(n - 2,), margin_m=margin_m, t_s=t_s, axis_m=axis_m,
+                        cache=cache))
     return tuple(sorted((ob.obstacle_id, nz.get(ob.obstacle_id, 0)) for ob in obs))
 
 
@@ -280,20 +279,30 @@ class ClassRelation:
     keeps the relation exact and stable while a group passes an obstacle; the joining segment
     p_j -> p_i is a clear line of sight whenever the two hear each other, so it never passes
     through a radio-blocking tower.
+
+    The relation computes the obstacles' arrays once, on its first triangle (from ``cache``
+    when given).
     """
 
     def __init__(self, goal_center_m, obstacles: Sequence[Obstacle], *, axis_m,
-                 t_s: float | None = None, margin_m: float = DEFAULT_MARGIN_M) -> None:
+                 t_s: float | None = None, margin_m: float = DEFAULT_MARGIN_M,
+                 cache: ObstacleCache | None = None) -> None:
         self.goal = np.asarray(goal_center_m, dtype=float).reshape(2)
         self.obstacles = tuple(obstacles)
         self.axis = np.asarray(axis_m, dtype=float).reshape(2)
         self.t_s = t_s
         self.margin = float(margin_m)
+        self._cache = cache
+        self._rects: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # xi, reach, ids
 
     def triangle(self, pos_i, pos_j) -> dict[int, int]:
+        if not self.obstacles:
+            return {}
+        if self._rects is None:
+            rects = _rects(self.obstacles, self._cache)
+            self._rects = (rects.centers_at(self.t_s), rects.radius_m, rects.ids)
         path = np.vstack([np.reshape(pos_j, (1, 2)), self.goal[None, :], np.reshape(pos_i, (1, 2))])
-        return dict(class_key(path, self.obstacles, virtual=None, margin_m=self.margin,
-                              t_s=self.t_s, axis_m=self.axis))
+        return dict(_winding_key(path, *self._rects, None, self.margin, self.axis))
 
     def same(self, key_i, pos_i, key_j, pos_j) -> bool:
         ki, kj = dict(key_i), dict(key_j)
@@ -306,19 +315,24 @@ class ClassRelation:
 
 # ---------------------------------------------------------------- the scalar H-signature
 
-_RESIDUE_CACHE: dict[bytes, tuple] = {}
-
-
 def _scaled(z: np.ndarray, centre: complex, scale: float) -> np.ndarray:
     return (z - centre) / scale
 
 
-def _residues(xi_c: np.ndarray, bl_c: complex, tr_c: complex):
+def _scaled_inputs(path_m, xi_m, bottom_left, top_right):
+    """(path (P,), points xi (L,), BL, TR) as complex numbers scaled by :func:`world_scaling`."""
+    path = np.asarray(path_m, dtype=float).reshape(-1, 2)
+    xi = np.asarray(xi_m, dtype=float).reshape(-1, 2)
+    centre, scale = world_scaling(bottom_left, top_right)
+    zc = _scaled(path[:, 0] + 1j * path[:, 1], centre, scale)
+    xc = _scaled(xi[:, 0] + 1j * xi[:, 1], centre, scale)
+    bl = _scaled(complex(*np.asarray(bottom_left, dtype=float)), centre, scale)
+    tr = _scaled(complex(*np.asarray(top_right, dtype=float)), centre, scale)
+    return zc, xc, bl, tr
+
+
+def _residues(xi_c: np.ndarray, bl_c: complex, tr_c: complex) -> tuple[np.ndarray, np.ndarray]:
     """Log-residues of F(z) = f0(z) / prod (z - xi) and its polynomial part (scaled coords)."""
-    key = xi_c.tobytes() + np.array([bl_c, tr_c]).tobytes()
-    hit = _RESIDUE_CACHE.get(key)
-    if hit is not None:
-        return hit
     L = len(xi_c)
     diff = xi_c[:, None] - xi_c[None, :]
     np.fill_diagonal(diff, 1.0)
@@ -331,11 +345,7 @@ def _residues(xi_c: np.ndarray, bl_c: complex, tr_c: complex):
     den = np.poly(xi_c) if L else np.array([1.0 + 0j])
     quot, _ = np.polydiv(f0_poly, den)
     quot_int = np.polyint(quot) if L <= 4 else np.array([0.0 + 0j])
-    out = (log_a, quot_int)
-    if len(_RESIDUE_CACHE) > 256:
-        _RESIDUE_CACHE.clear()
-    _RESIDUE_CACHE[key] = out
-    return out
+    return log_a, quot_int
 
 
 def world_scaling(bottom_left, top_right) -> tuple[complex, float]:
@@ -346,23 +356,19 @@ def world_scaling(bottom_left, top_right) -> tuple[complex, float]:
     return complex(c[0], c[1]), 0.5 * float(np.max(tr - bl))
 
 
-def h_scalar(path_m, xi_m, bottom_left, top_right) -> complex:
+def h_scalar(path_m, xi_m, bottom_left, top_right, *, cache: ObstacleCache | None = None
+             ) -> complex:
     """The paper's H-signature of an open path, in world-box-scaled coordinates.
 
     H = integral over the path of F(z) dz, F(z) = f0(z) / prod_l (z - xi_l) and
     f0 = (z - BL)^2 (z - TR)^2, with z scaled by :func:`world_scaling`. By partial fractions
     H = sum_l A_l (ln|z_e - xi_l| - ln|z_s - xi_l| + i theta_l) (+ the integral of the
     polynomial part when there are at most four obstacles), theta_l the angle the path sweeps
-    around xi_l. May overflow to inf/nan for very many obstacles; report only.
+    around xi_l. May overflow to inf/nan for very many obstacles; report only. ``cache`` keeps
+    the residues per obstacle set.
     """
-    path = np.asarray(path_m, dtype=float).reshape(-1, 2)
-    xi = np.asarray(xi_m, dtype=float).reshape(-1, 2)
-    centre, scale = world_scaling(bottom_left, top_right)
-    zc = _scaled(path[:, 0] + 1j * path[:, 1], centre, scale)
-    xc = _scaled(xi[:, 0] + 1j * xi[:, 1], centre, scale)
-    bl = _scaled(complex(*np.asarray(bottom_left, dtype=float)), centre, scale)
-    tr = _scaled(complex(*np.asarray(top_right, dtype=float)), centre, scale)
-    log_a, quot_int = _residues(xc, bl, tr)
+    zc, xc, bl, tr = _scaled_inputs(path_m, xi_m, bottom_left, top_right)
+    log_a, quot_int = _residues(xc, bl, tr) if cache is None else cache.residues(xc, bl, tr)
     theta = swept_angles(np.column_stack([zc.real, zc.imag]), np.column_stack([xc.real, xc.imag]))
     lnr = np.log(np.abs(zc[-1] - xc)) - np.log(np.abs(zc[0] - xc))
     with np.errstate(over="ignore", invalid="ignore"):
@@ -374,13 +380,7 @@ def h_scalar(path_m, xi_m, bottom_left, top_right) -> complex:
 def h_scalar_quadrature(path_m, xi_m, bottom_left, top_right, points_per_segment: int = 64
                         ) -> complex:
     """Numeric Gauss-Legendre quadrature of the same integral (for tests on small worlds)."""
-    path = np.asarray(path_m, dtype=float).reshape(-1, 2)
-    xi = np.asarray(xi_m, dtype=float).reshape(-1, 2)
-    centre, scale = world_scaling(bottom_left, top_right)
-    zc = _scaled(path[:, 0] + 1j * path[:, 1], centre, scale)
-    xc = _scaled(xi[:, 0] + 1j * xi[:, 1], centre, scale)
-    bl = _scaled(complex(*np.asarray(bottom_left, dtype=float)), centre, scale)
-    tr = _scaled(complex(*np.asarray(top_right, dtype=float)), centre, scale)
+    zc, xc, bl, tr = _scaled_inputs(path_m, xi_m, bottom_left, top_right)
     nodes, weights = np.polynomial.legendre.leggauss(points_per_segment)
     total = 0.0 + 0.0j
     for za, zb in itertools.pairwise(zc):

@@ -1,4 +1,4 @@
-"""The metrics of DESIGN.md ("Metrics"), one definition each."""
+"""The metrics of a run, one definition each (docs/ARCHITECTURE.md, "Metrics")."""
 
 from __future__ import annotations
 
@@ -8,29 +8,38 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 
 
+def fitness_term_deg(pos_m: np.ndarray, neighbour_pos: Mapping[int, np.ndarray],
+                     offsets_m: Mapping[int, np.ndarray]) -> float:
+    """One agent's share of the paper's fitness [deg]: for each neighbour j (``neighbour_pos``)
+    the angle between (p_j - p_i) and the desired direction of j seen from i, which is -dx_ij
+    with dx_ij = desired p_i - p_j (``offsets_m[j]``). Neighbours without an offset or at
+    (or with an offset of) zero distance contribute nothing. This is what each vehicle reports
+    in its telemetry every control update."""
+    total = 0.0
+    for j, pj in neighbour_pos.items():
+        dx = offsets_m.get(j)
+        if dx is None:
+            continue
+        a = pj - pos_m
+        b = -dx
+        na, nb = float(np.hypot(*a)), float(np.hypot(*b))
+        if na < 1e-9 or nb < 1e-9:
+            continue
+        c = float(np.clip(np.dot(a, b) / (na * nb), -1.0, 1.0))
+        total += math.degrees(math.acos(c))
+    return total
+
+
 def fitness_deg(positions_m: Mapping[int, np.ndarray], neighbours: Mapping[int, Sequence[int]],
                 offsets_m: Mapping[tuple[int, int], np.ndarray]) -> float:
-    """The paper's fitness of one control update [deg] (lower is better).
-
-    For every agent i and each neighbour j: the angle between (p_j - p_i) and the desired
-    direction of j seen from i, which is -dx_ij with dx_ij = desired p_i - p_j
-    (``offsets_m[(i, j)]``). Summed over agents and neighbours. Pairs without an offset or
-    with coincident points contribute nothing.
-    """
+    """The paper's fitness of one control update [deg] (lower is better): the sum over agents
+    i of :func:`fitness_term_deg` with i's neighbours j and offsets ``offsets_m[(i, j)]``."""
     total = 0.0
     for i, nbrs in neighbours.items():
         pi = np.asarray(positions_m[i], dtype=float)
-        for j in nbrs:
-            d = offsets_m.get((i, j))
-            if d is None or j not in positions_m:
-                continue
-            actual = np.asarray(positions_m[j], dtype=float) - pi
-            want = -np.asarray(d, dtype=float)
-            na, nw = float(np.hypot(*actual)), float(np.hypot(*want))
-            if na < 1e-12 or nw < 1e-12:
-                continue
-            c = float(np.dot(actual, want)) / (na * nw)
-            total += math.degrees(math.acos(max(-1.0, min(1.0, c))))
+        near = {j: np.asarray(positions_m[j], dtype=float) for j in nbrs if j in positions_m}
+        offs = {j: np.asarray(offsets_m[(i, j)], dtype=float) for j in near if (i, j) in offsets_m}
+        total += fitness_term_deg(pi, near, offs)
     return total
 
 

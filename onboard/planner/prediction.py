@@ -247,17 +247,22 @@ class _Layout:
         return self.vals.copy(), self.lba.copy(), self.uba.copy()
 
 
-_LAYOUTS: dict[tuple, _Layout] = {}
+class QpLayouts:
+    """The QP layouts (sparsity pattern and CasADi solver) built so far, by shape and count of
+    used slots. Each :class:`QpPredictor` owns one; predictors in one process (the agents of
+    a harness) may share one, as a CasADi Function holds no state between calls."""
 
+    def __init__(self) -> None:
+        self._layouts: dict[tuple, _Layout] = {}
 
-def _layout(**key) -> _Layout:
-    """Layouts are shared by every predictor of the same shape in the process (a CasADi
-    Function holds no state between calls)."""
-    k = tuple(sorted(key.items()))
-    lay = _LAYOUTS.get(k)
-    if lay is None:
-        lay = _LAYOUTS[k] = _Layout(**key)
-    return lay
+    def get(self, *, N: int, ts: float, n_obs: int, n_sep: int, amax: float, vmax: float,
+            solver: str) -> _Layout:
+        key = (N, ts, n_obs, n_sep, amax, vmax, solver)
+        lay = self._layouts.get(key)
+        if lay is None:
+            lay = self._layouts[key] = _Layout(N=N, ts=ts, n_obs=n_obs, n_sep=n_sep, amax=amax,
+                                               vmax=vmax, solver=solver)
+        return lay
 
 
 class QpPredictor(_Base):
@@ -268,11 +273,13 @@ class QpPredictor(_Base):
     second-order equality rows in p and u (velocities eliminated), the Hessian is diagonal. Only the avoidance rows'
     coefficients and the bounds change between solves. One fixed sparsity (and solver) is
     built per count of used obstacle and separation slots, lazily, so unused slots cost
-    nothing.
+    nothing; they are kept in ``layouts`` (its own unless one to share is given).
     """
 
-    def __init__(self, *, solver: str = "piqp", hyperplane_updates: int = 1, **kw) -> None:
+    def __init__(self, *, solver: str = "piqp", hyperplane_updates: int = 1,
+                 layouts: QpLayouts | None = None, **kw) -> None:
         super().__init__(**kw)
+        self.layouts = QpLayouts() if layouts is None else layouts
         N = self.N
         self.updates = int(hyperplane_updates)
         self.solver_name = solver
@@ -294,8 +301,8 @@ class QpPredictor(_Base):
     def _get(self, n_obs: int, n_sep: int):
         hit = self._buffers.get((n_obs, n_sep))
         if hit is None:
-            lay = _layout(N=self.N, ts=self.ts, n_obs=n_obs, n_sep=n_sep, amax=self.amax,
-                          vmax=self.vmax, solver=self.solver_name)
+            lay = self.layouts.get(N=self.N, ts=self.ts, n_obs=n_obs, n_sep=n_sep,
+                                   amax=self.amax, vmax=self.vmax, solver=self.solver_name)
             hit = self._buffers[(n_obs, n_sep)] = (lay, lay.copy_buffers())
         return hit
 
@@ -498,9 +505,7 @@ class IpoptPredictor(_Base):
             corners = np.zeros((O * N, 8))
             times = prob.t0_s + self.times_rel
             for o, ob in enumerate(prob.obstacles[:O]):
-                base = ob.corners_at(ob.t_ref_s) - ob.center_m  # (4, 2)
-                cen = ob.center_m[None, :] + ob.velocity_mps[None, :] * (times[:, None] - ob.t_ref_s)
-                corners[o * N:(o + 1) * N] = (cen[:, None, :] + base[None]).reshape(N, 8)
+                corners[o * N:(o + 1) * N] = geometry.corners_over(ob, times).reshape(N, 8)
             par = np.concatenate([
                 prob.p0, prob.v0, prob.W, prob.m.reshape(-1, order="F"),
                 corners.reshape(-1, order="F"), active.astype(float), [prob.clearance_m],

@@ -8,7 +8,10 @@ number and publishes it on its key. Inbound, every sample passes, in this order:
    sender/receiver in the payload must match the key (``rejected_auth.sender_mismatch``),
    replay guard (``rejected_auth.replay``);
 3. link emulation when a :class:`LinkFilter` is given -> ``dropped_link.<reason>``, then the
-   configured latency;
+   radio's delay (``radio.delayed``; in lockstep in simulated time: the message is held until
+   this vehicle's own newest AgentState reaches its ``t_s`` plus the delay, and a wait counts
+   it as not coming now) and duplicates (``radio.duplicated``; the copy meets the replay
+   guard again);
 4. storage (latest per sender, ADMM buffers per (step, iteration)), waiters are woken,
    optional callbacks run.
 
@@ -20,6 +23,8 @@ by one per message, so a restarted process is not taken for a replay by its peer
 
 from __future__ import annotations
 
+import heapq
+import itertools
 import logging
 import threading
 import time
@@ -77,7 +82,14 @@ class SwarmBus:
         self._seq_lock = threading.Lock()
         self._cv = threading.Condition()
         self._guard = ReplayGuard()
-        self._delay = DelayLine(link.latency_s) if link is not None and link.latency_s > 0 else None
+        wall_delays = link is not None and link.delays and not link.lockstep
+        self._delay = DelayLine(link.latency_s) if wall_delays else None
+        # lockstep: messages the radio delays, held until this vehicle's simulated time (its
+        # newest own AgentState) reaches their due time; a heap of (due_s, sender, ident, seq,
+        # is_copy, n, dec, msg)
+        self._held: list[tuple] = []
+        self._held_count = itertools.count()
+        self._sim_now_s = float("-inf")
         self._states: dict[int, AgentState] = {}
         self._groups: dict[int, GroupReport] = {}
         self._telemetry: dict[int, Telemetry] = {}
@@ -85,8 +97,9 @@ class SwarmBus:
         self._assignment: Assignment | None = None
         self._x: dict[tuple[int, int], dict[int, AdmmX]] = {}
         self._dual: dict[tuple[int, int], dict[int, AdmmDual]] = {}
-        # newest (step, iteration) the link filter dropped, per (message type, sender): a wait
-        # need not run into its deadline for a message the emulated radio is known to have lost
+        # newest (step, iteration) the link filter dropped, or held for later (lockstep delay),
+        # per (message type, sender): a wait need not run into its deadline for a message the
+        # emulated radio is known to have lost or to deliver only after this update
         self._link_dropped: dict[tuple[type, int], tuple[int, int]] = {}
         # messages held back until the AgentStates of their step are known (link emulation)
         self._pending: list[tuple[float, wire.Decoded, object]] = []
@@ -107,6 +120,7 @@ class SwarmBus:
             "malformed": defaultdict(int),
             "rejected_auth": defaultdict(int),
             "dropped_link": defaultdict(int),
+            "radio": defaultdict(int),
         }
         self._counter_lock = threading.Lock()
 
@@ -156,6 +170,8 @@ class SwarmBus:
             self._token = None
         if self._delay is not None:
             self._delay.close()
+        with self._pending_lock:
+            self._held.clear()
         with self._cv:
             self._cv.notify_all()
 
@@ -188,7 +204,16 @@ class SwarmBus:
         with self._counter_lock:
             self._counters["sent"] += 1  # type: ignore[operator]
         if self.link is not None and isinstance(msg, AgentState):
+            if own and self.link.lockstep:
+                with self._pending_lock:
+                    self._sim_now_s = max(self._sim_now_s, float(msg.t_s))
             self._release_pending()
+            self._release_due()
+
+    def set_own_position(self, pos_m: np.ndarray) -> None:
+        """Where this vehicle is now [m], for the link emulation (a no-op without one)."""
+        if self.link is not None:
+            self.link.set_own_position(pos_m)
 
     # ------------------------------------------------------------ inbound
 
@@ -253,20 +278,72 @@ class SwarmBus:
             self._release_pending()
 
     def _through_link(self, dec: wire.Decoded, msg: object) -> None:
-        """Judge one message with the link filter, then store it (after the latency, if any)."""
+        """Judge one message with the link filter, then store it (after the radio's delay, if
+        any, and a duplicate after its own)."""
         assert self.link is not None
-        reason = self.link.allows(
-            dec.sender, dec.seq, t_s=dec.t_s, ident=_ident(msg), step=_step_of(msg)
-        )
+        ident = _ident(msg)
+        reason = self.link.allows(dec.sender, dec.seq, t_s=dec.t_s, ident=ident, step=_step_of(msg))
         if reason is not None:
             self._count("dropped_link", reason)
             self._note_link_drop(msg)
             return
         radio = dec.sender not in wire.SERVICE_IDS and dec.sender != self.self_id
-        if self._delay is not None and radio:
-            self._delay.submit(lambda: self._store(msg))
+        if not (radio and self.link.delays):
+            self._store(msg)
+            return
+        delay_s, copy_s = self.link.timing(dec.sender, dec.seq, ident=ident)
+        if delay_s > 0.0:
+            self._count("radio", "delayed")
+        self._deliver_after(delay_s, dec, msg, copy=False)
+        if copy_s is not None:
+            self._count("radio", "duplicated")
+            self._deliver_after(copy_s, dec, msg, copy=True)
+
+    def _deliver_after(self, delay_s: float, dec: wire.Decoded, msg: object, *, copy: bool) -> None:
+        """Store ``msg`` (or, for a duplicate, hand the copy to the replay guard) after
+        ``delay_s``: in lockstep once this vehicle's simulated time reaches ``t_s + delay_s``
+        (held until then, and a wait does not hold out for it), else in wall time."""
+        assert self.link is not None
+        if delay_s > 0.0 and self.link.lockstep:
+            due_s = dec.t_s + delay_s
+            with self._pending_lock:
+                hold = due_s > self._sim_now_s and len(self._held) < MAX_PENDING
+                if hold:
+                    key = (due_s, dec.sender, _ident(msg) or (), dec.seq, copy)
+                    heapq.heappush(self._held, (*key, next(self._held_count), dec, msg))
+            if hold:
+                if not copy:
+                    self._note_link_drop(msg)  # will not come in this update
+                return
+        elif delay_s > 0.0 and self._delay is not None:
+            self._delay.submit(lambda: self._arrive(dec, msg, copy=copy), delay_s)
+            return
+        self._arrive(dec, msg, copy=copy)  # no delay (or already due): at once
+
+    def _arrive(self, dec: wire.Decoded, msg: object, *, copy: bool) -> None:
+        if not copy:
+            self._store(msg)
+            return
+        # a duplicate from the radio is one more received sample, which the replay guard refuses
+        with self._counter_lock:
+            self._counters["received"] += 1  # type: ignore[operator]
+        if not self._guard.accept(dec.sender, dec.seq):
+            self._count("rejected_auth", "replay")
             return
         self._store(msg)
+
+    def _release_due(self) -> None:
+        """Lockstep: deliver the held messages whose due time has come, earliest first (ties in
+        the order of sender, identity and seq, so the order repeats)."""
+        with self._pending_lock:
+            due = []
+            while self._held and self._held[0][0] <= self._sim_now_s:
+                due.append(heapq.heappop(self._held))
+        for entry in due:
+            try:
+                self._arrive(entry[-2], entry[-1], copy=entry[4])
+            except Exception:
+                log.exception("delayed message could not be handled")
 
     def _release_pending(self) -> None:
         """Judge the held-back messages whose step's positions are now known, or that waited
@@ -328,7 +405,8 @@ class SwarmBus:
 
     def _lost(self, cls: type, j: int, step: int, iteration: int = 0) -> bool:
         """True if ``j``'s message of this (step, iteration) will not come: the link filter
-        dropped it or a later one, or ``j``'s liveliness token went (its process is gone)."""
+        dropped it or a later one, or holds it or a later one until it is due (lockstep
+        delay), or ``j``'s liveliness token went (its process is gone)."""
         return j in self._gone or self._link_dropped.get((cls, j), (-1, -1)) >= (step, iteration)
 
     def _store_assignment(self, msg: Assignment) -> None:
@@ -423,8 +501,10 @@ class SwarmBus:
     def counters(self) -> Counters:
         """A snapshot of the message counters as one flat dict: ``sent``, ``received``,
         ``consumed`` and one ``<group>.<reason>`` entry per drop reason seen, for the groups
-        ``malformed``, ``rejected_auth`` and ``dropped_link`` (e.g. ``"dropped_link.range"``).
-        Totals are not included, so summing every key with a group prefix gives the total."""
+        ``malformed``, ``rejected_auth`` and ``dropped_link`` (e.g. ``"dropped_link.range"``),
+        and ``radio.delayed`` / ``radio.duplicated`` for what the emulated radio did to messages
+        it let through. Totals are not included, so summing every key with a drop group's
+        prefix gives that group's total."""
         out = Counters()
         with self._counter_lock:
             for k, v in self._counters.items():
@@ -440,7 +520,8 @@ class SwarmBus:
         return self.counters
 
     def drops(self, group: str) -> dict[str, int]:
-        """Counts per reason of one group: ``"malformed"``, ``"rejected_auth"``, ``"dropped_link"``."""
+        """Counts per reason of one group: ``"malformed"``, ``"rejected_auth"``,
+        ``"dropped_link"`` or ``"radio"``."""
         if group not in COUNTER_GROUPS:
             raise ValueError(f"unknown counter group {group!r}")
         with self._counter_lock:
@@ -461,6 +542,19 @@ class SwarmBus:
                 # while messages are held back, look again soon: they may time out meanwhile
                 self._cv.wait(min(remaining, 0.05) if self._pending else remaining)
 
+    def _wait_latest(self, cls: type, table: dict, step: int, peers: Iterable[int],
+                     timeout_s: float) -> tuple[dict, set[int]]:
+        """The newest message of ``cls`` per peer in ``table`` once it is of ``step`` or later."""
+        want = set(peers)
+
+        def fresh(j: int) -> bool:
+            return j in table and table[j].step >= step
+
+        self._wait(lambda: all(fresh(j) or self._lost(cls, j, step) for j in want), timeout_s)
+        with self._cv:
+            got = {j: table[j] for j in want if fresh(j)}
+        return got, want - set(got)
+
     def wait_states(
         self, step: int, peers: Iterable[int], timeout_s: float
     ) -> tuple[dict[int, AgentState], set[int]]:
@@ -469,45 +563,13 @@ class SwarmBus:
         Every wait returns at the deadline at the latest, and earlier once each peer has either
         arrived, had that message dropped by the link emulation, or lost its liveliness token (then
         it is "missed")."""
-        want = set(peers)
-
-        def ready() -> bool:
-            return all(
-                (j in self._states and self._states[j].step >= step)
-                or self._lost(AgentState, j, step)
-                for j in want
-            )
-
-        self._wait(ready, timeout_s)
-        with self._cv:
-            got = {
-                j: self._states[j]
-                for j in want
-                if j in self._states and self._states[j].step >= step
-            }
-        return got, want - set(got)
+        return self._wait_latest(AgentState, self._states, step, peers, timeout_s)
 
     def wait_group_reports(
         self, step: int, peers: Iterable[int], timeout_s: float
     ) -> tuple[dict[int, GroupReport], set[int]]:
         """Group reports with ``report.step >= step`` from ``peers``; returns (got, missed)."""
-        want = set(peers)
-
-        def ready() -> bool:
-            return all(
-                (j in self._groups and self._groups[j].step >= step)
-                or self._lost(GroupReport, j, step)
-                for j in want
-            )
-
-        self._wait(ready, timeout_s)
-        with self._cv:
-            got = {
-                j: self._groups[j]
-                for j in want
-                if j in self._groups and self._groups[j].step >= step
-            }
-        return got, want - set(got)
+        return self._wait_latest(GroupReport, self._groups, step, peers, timeout_s)
 
     def _wait_round(
         self,
@@ -574,7 +636,7 @@ class SwarmBus:
             return bool(predicate())
 
 
-COUNTER_GROUPS = ("malformed", "rejected_auth", "dropped_link")
+COUNTER_GROUPS = ("malformed", "rejected_auth", "dropped_link", "radio")
 
 
 class Counters(dict):

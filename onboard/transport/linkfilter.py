@@ -2,8 +2,8 @@
 
 A message from vehicle j is consumed by vehicle i only if j is within ``radio.range_m`` of i,
 the straight segment between them crosses no obstacle with ``blocks_radio`` (at the time the
-message refers to, moving obstacles included), and a seeded pseudo-random draw does not lose
-it. Positions are those the messages carry (AgentState and Telemetry ``pos_m``, AdmmX
+message refers to, moving obstacles included; :func:`onboard.planner.geometry.line_of_sight`),
+and a seeded pseudo-random draw does not lose it. Positions are those the messages carry (AgentState and Telemetry ``pos_m``, AdmmX
 ``positions_m[0]``), the receiver's own position is set by its control loop. Messages from the
 ground station or the simulator are never filtered: they do not travel over vehicle radios.
 
@@ -13,90 +13,62 @@ and a run repeats whatever order the messages arrive in; the bus holds a message
 (:meth:`LinkFilter.ready_for`) until those states, or at least some position of each vehicle,
 are known, and judges it on the newest positions after a short deadline.
 
-The loss draw is a hash of (seed, sender, receiver, message identity), so the same message is
-lost in every run whatever the arrival order. Added latency is applied by :class:`DelayLine`.
-On a real vehicle the radio does all this and the filter is off.
+What the radio itself does to a message that geometry lets through (independent and burst
+loss, delay with jitter, duplicates) is decided by :class:`onboard.transport.radio.RadioModel`
+from (seed, sender, receiver, message identity) alone, so the same message meets the same fate
+in every run whatever the arrival order: :meth:`LinkFilter.allows` adds its losses ("loss",
+"burst") to the geometric verdict, :meth:`LinkFilter.timing` gives the delay and a duplicate's
+delay, which the bus applies: in simulated time in lockstep (``lockstep=True``: a message is
+consumed once the receiver's own newest AgentState is at least as late as the message's ``t_s``
+plus its delay), else in wall time through a :class:`DelayLine`. On a real vehicle the radio
+does all this and the filter is off.
 """
 
 from __future__ import annotations
 
-import hashlib
 import heapq
 import itertools
 import logging
-import struct
 import threading
 import time
 from collections.abc import Callable, Iterable
 
 import numpy as np
 
+from onboard.planner import geometry
 from onboard.scenario import RadioConfig
+from onboard.transport.radio import DEFAULT_ITERATIONS, RadioModel
+from onboard.transport.radio import loss_draw as loss_draw  # re-exported
 from onboard.wire import SERVICE_IDS, WorldMsg
 from onboard.world import Obstacle
 
 log = logging.getLogger(__name__)
 
-DROP_REASONS = ("range", "blocked", "loss", "unknown_position")
+DROP_REASONS = ("range", "blocked", "loss", "burst", "unknown_position")
 KEEP_STEP_POSITIONS = 32  # per vehicle, the AgentState positions of this many recent steps
-
-
-def segment_hits_box(p0_m: np.ndarray, p1_m: np.ndarray, obstacle: Obstacle, t_s: float) -> bool:
-    """True iff the closed segment p0-p1 [m] meets the closed rectangle of ``obstacle`` at t_s."""
-    c, s = np.cos(obstacle.rotation_rad), np.sin(obstacle.rotation_rad)
-    centre = obstacle.center_at(t_s)
-    half = 0.5 * obstacle.size_m
-
-    def to_local(p: np.ndarray) -> np.ndarray:
-        d = np.asarray(p, dtype=float) - centre
-        return np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1]])
-
-    a, b = to_local(p0_m), to_local(p1_m)
-    d = b - a
-    t0, t1 = 0.0, 1.0
-    for axis in (0, 1):  # Liang-Barsky clipping against |x| <= hx, |y| <= hy
-        for sign in (-1.0, 1.0):
-            # constraint: sign * (a + t d)[axis] <= half[axis]
-            p = sign * d[axis]
-            q = half[axis] - sign * a[axis]
-            if p == 0.0:
-                if q < 0.0:
-                    return False
-                continue
-            r = q / p
-            if p < 0.0:
-                t0 = max(t0, r)
-            else:
-                t1 = min(t1, r)
-            if t0 > t1:
-                return False
-    return True
-
-
-def loss_draw(seed: int, sender: int, receiver: int, ident: Iterable[int]) -> float:
-    """A uniform number in [0, 1) fixed by its arguments (SHA-256 based)."""
-    h = hashlib.sha256()
-    h.update(struct.pack("<qqq", int(seed), int(sender), int(receiver)))
-    for v in ident:
-        h.update(struct.pack("<q", int(v) & 0x7FFFFFFFFFFFFFFF))
-    return int.from_bytes(h.digest()[:8], "little") / 2.0**64
 
 
 class LinkFilter:
     """Decides, per inbound message, whether vehicle ``self_id`` hears it. Thread-safe."""
 
-    def __init__(self, self_id: int, radio: RadioConfig, *, seed: int) -> None:
+    def __init__(
+        self,
+        self_id: int,
+        radio: RadioConfig,
+        *,
+        seed: int,
+        lockstep: bool = False,
+        iterations: int = DEFAULT_ITERATIONS,
+    ) -> None:
+        """``lockstep``: delays count in simulated time (see the module docstring);
+        ``iterations``: ADMM iterations of a control update (the burst channel's slots)."""
         if radio.range_m <= 0.0:
             raise ValueError(f"radio.range_m must be positive, got {radio.range_m}")
-        if not 0.0 <= radio.loss_probability <= 1.0:
-            raise ValueError(
-                f"radio.loss_probability must be in [0, 1], got {radio.loss_probability}"
-            )
-        if radio.latency_s < 0.0:
-            raise ValueError(f"radio.latency_s must be >= 0, got {radio.latency_s}")
         self.self_id = int(self_id)
         self.radio = radio
         self.seed = int(seed)
+        self.lockstep = bool(lockstep)
+        self.model = RadioModel(radio, self.seed, iterations=iterations)
         self._lock = threading.Lock()
         self._own_pos: np.ndarray | None = None
         self._positions: dict[int, np.ndarray] = {}
@@ -110,6 +82,21 @@ class LinkFilter:
     @property
     def latency_s(self) -> float:
         return float(self.radio.latency_s)
+
+    @property
+    def delays(self) -> bool:
+        """True if the radio may deliver a message later than at once (delay or duplicate)."""
+        return self.model.delays
+
+    def timing(
+        self, sender: int, seq: int, *, ident: Iterable[int] | None = None
+    ) -> tuple[float, float | None]:
+        """(delay [s], delay of a duplicate [s] or None) of a consumed message from ``sender``
+        (``ident`` as for :meth:`allows`); no delay for the ground station, simulator and self."""
+        if sender in SERVICE_IDS or sender == self.self_id:
+            return 0.0, None
+        key = tuple(ident) if ident is not None else (seq,)
+        return self.model.timing(sender, self.self_id, key)
 
     def set_own_position(self, pos_m: np.ndarray) -> None:
         p = np.asarray(pos_m, dtype=float).reshape(2)
@@ -194,9 +181,8 @@ class LinkFilter:
             return "unknown_position"
         if float(np.hypot(*(other - own))) > self.radio.range_m:
             return "range"
-        for ob in blockers:
-            if segment_hits_box(own, other, ob, t_s):
-                return "blocked"
+        if not geometry.line_of_sight(own, other, blockers, t_s):
+            return "blocked"
         return None
 
     def allows(
@@ -210,23 +196,23 @@ class LinkFilter:
     ) -> str | None:
         """None if the message is consumed, else the drop reason (and it is counted).
 
-        ``ident`` identifies the message for the loss draw independently of ``seq`` (the bus
-        passes (type, step, iteration) when the message has a step, so that runs repeat).
+        ``ident`` identifies the message for the radio's draws independently of ``seq`` (the
+        bus passes (type, step, iteration) when the message has a step, so that runs repeat).
         """
         if sender in SERVICE_IDS or sender == self.self_id:
             return None
         reason = self.judge(sender, t_s, step)
-        if reason is None and self.radio.loss_probability > 0.0:
+        if reason is None:
             key = tuple(ident) if ident is not None else (seq,)
-            if loss_draw(self.seed, sender, self.self_id, key) < self.radio.loss_probability:
-                reason = "loss"
+            reason = self.model.lost(sender, self.self_id, key)
         with self._lock:
             self.counters["consumed" if reason is None else reason] += 1
         return reason
 
 
 class DelayLine:
-    """Runs callbacks after a fixed wall-clock delay, in order, on one daemon thread."""
+    """Runs callbacks after a wall-clock delay (``delay_s``, or one per callback), in the order
+    they fall due, on one daemon thread."""
 
     def __init__(self, delay_s: float, name: str = "link-delay") -> None:
         self.delay_s = float(delay_s)
@@ -237,11 +223,12 @@ class DelayLine:
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
         self._thread.start()
 
-    def submit(self, fn: Callable[[], None]) -> None:
+    def submit(self, fn: Callable[[], None], delay_s: float | None = None) -> None:
+        due = time.monotonic() + (self.delay_s if delay_s is None else max(0.0, delay_s))
         with self._cv:
             if self._closed:
                 return
-            heapq.heappush(self._heap, (time.monotonic() + self.delay_s, next(self._count), fn))
+            heapq.heappush(self._heap, (due, next(self._count), fn))
             self._cv.notify()
 
     def _run(self) -> None:

@@ -8,10 +8,16 @@ endpoints, when given, are applied on top of it.
 
 Quality of service is chosen per key: ADMM exchanges and assignments are *express* (sent at
 once, not batched) at interactive priority; states, group reports and the world at data-high
-priority, telemetry at low priority. All use congestion control DROP: with BLOCK a peer that
-stops reading (frozen, its socket full) stalled every ``put`` for 5 s in a measurement here,
-which would freeze the control loop; a message dropped under congestion is handled by the
-bounded waits like any other loss.
+priority, telemetry at low priority. In flight (and real-time simulation) they use congestion
+control DROP: with BLOCK a peer that stops reading (frozen, its socket full) stalled every
+``put`` for 5 s in a measurement here, which would freeze the control loop; a message dropped
+under congestion is handled by the bounded waits like any other loss. A *lossless* transport
+(``lossless=True``, what every process of a lockstep simulation opens) uses BLOCK instead: in
+lockstep nothing may depend on how loaded the machine is, so a full transmit queue delays the
+sender rather than dropping a sample that a vehicle or the recorder would otherwise have seen
+(a recorder starved of CPU used to miss ADMM messages that the vehicles used, and the replay
+of such a recording could not reproduce the flight). Simulated time waits for the vehicles, so
+the delay changes nothing but the wall time.
 
 Port plan on one machine (:func:`mesh_endpoints`, default base 7447): agent i listens on
 base + i, the ground station on base + 100, the simulator on base + 101, the recorder on
@@ -119,28 +125,27 @@ def _apply_endpoints(cfg: zenoh.Config, listen: Sequence[str], connect: Sequence
         cfg.insert_json5("connect/endpoints", json.dumps(list(connect)))
 
 
-def _qos(key: str) -> dict:
-    """Publisher options by key. Everything uses congestion control DROP: with BLOCK, a peer that
-    stops reading (frozen process, full socket) stalled ``put`` for 5 s here, which would freeze
-    the control loop; a dropped message is what the bounded ADMM wait already tolerates."""
-    drop = zenoh.CongestionControl.DROP
+def _qos(key: str, *, lossless: bool = False) -> dict:
+    """Publisher options by key (see the module docstring): express and interactive priority for
+    the ADMM exchanges and assignments, low priority for telemetry; congestion control DROP, or
+    BLOCK for a lossless (lockstep) transport."""
+    cc = zenoh.CongestionControl.BLOCK if lossless else zenoh.CongestionControl.DROP
     if "/admm/" in key or "/gs/assign/" in key:
-        return {
-            "express": True,
-            "congestion_control": drop,
-            "priority": zenoh.Priority.INTERACTIVE_HIGH,
-        }
+        return {"express": True, "congestion_control": cc, "priority": zenoh.Priority.INTERACTIVE_HIGH}
     if key.endswith("/telemetry"):
-        return {"congestion_control": drop, "priority": zenoh.Priority.DATA_LOW}
-    return {"congestion_control": drop, "priority": zenoh.Priority.DATA_HIGH}
+        return {"congestion_control": cc, "priority": zenoh.Priority.DATA_LOW}
+    return {"congestion_control": cc, "priority": zenoh.Priority.DATA_HIGH}
 
 
 class ZenohTransport:
     """A Zenoh peer session behind the :class:`Transport` interface. Thread-safe."""
 
-    def __init__(self, session: zenoh.Session, description: str = "") -> None:
+    def __init__(
+        self, session: zenoh.Session, description: str = "", *, lossless: bool = False
+    ) -> None:
         self._session = session
         self.description = description
+        self.lossless = bool(lossless)  # BLOCK instead of DROP under congestion (lockstep)
         self._lock = threading.Lock()
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._entities: list[Closer] = []
@@ -155,8 +160,12 @@ class ZenohTransport:
         listen: Sequence[str] = (),
         connect: Sequence[str] = (),
         lease_ms: int = 1000,
+        lossless: bool = False,
     ) -> ZenohTransport:
-        """Open a peer session (see the module docstring); ConfigError if it cannot be opened."""
+        """Open a peer session (see the module docstring); ConfigError if it cannot be opened.
+
+        ``lossless`` makes every publisher block instead of dropping when a transmit queue is
+        full: for lockstep simulation, where a run must not depend on the machine's load."""
         if config_file:
             try:
                 cfg = zenoh.Config.from_file(str(config_file))
@@ -176,7 +185,7 @@ class ZenohTransport:
         except Exception as e:
             raise ConfigError(f"zenoh: cannot open a session ({desc}): {e}") from e
         log.debug("zenoh session open: %s", desc)
-        return cls(session, desc)
+        return cls(session, desc, lossless=lossless)
 
     # ------------------------------------------------------------ Transport
 
@@ -189,7 +198,8 @@ class ZenohTransport:
                 with self._lock:
                     pub = self._publishers.get(key)
                     if pub is None:
-                        pub = self._session.declare_publisher(key, **_qos(key))
+                        pub = self._session.declare_publisher(
+                            key, **_qos(key, lossless=self.lossless))
                         self._publishers[key] = pub
             pub.put(payload)
         except Exception as e:  # closed session, bad key: count and log, never raise into loops
@@ -269,6 +279,33 @@ class ZenohTransport:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def open_transport(
+    *,
+    config_file: str | None,
+    base_port: int | None,
+    count: int,
+    role: int | str,
+    listen: Sequence[str] = (),
+    connect: Sequence[str] = (),
+    lease_ms: int = 1000,
+    lossless: bool = False,
+) -> ZenohTransport:
+    """Open a peer session the way every tool does: from a Zenoh configuration file, or else on
+    the one-machine port plan (:func:`mesh_endpoints` of ``role`` in a swarm of ``count``
+    vehicles from ``base_port``).
+
+    Explicit ``listen``/``connect`` endpoints are applied on top of the file, and without a file
+    replace the plan's; with ``base_port`` None there is no plan (only the explicit endpoints).
+    ``lease_ms`` and ``lossless`` as in :meth:`ZenohTransport.open`. ConfigError if the role,
+    the ports or the file are not usable or the session cannot be opened.
+    """
+    if not config_file and base_port is not None:
+        plan_listen, plan_connect = mesh_endpoints(base_port, count, role)
+        listen, connect = listen or plan_listen, connect or plan_connect
+    return ZenohTransport.open(config_file=config_file, listen=listen, connect=connect,
+                               lease_ms=lease_ms, lossless=lossless)
 
 
 def _quiet(fn: Callable[[], object]) -> None:

@@ -12,8 +12,6 @@ import time
 from collections import deque
 from collections.abc import Callable
 
-os.environ.setdefault("MAVLINK20", "1")
-
 from pymavlink import mavutil
 
 MASK_VELOCITY = 0x0DC7
@@ -24,6 +22,7 @@ FRAME_LOCAL_NED = 1
 class VehicleClient:
     def __init__(self, port: int, system_id: int, dialect: str = "common") -> None:
         self.system_id = system_id
+        os.environ["MAVLINK20"] = "1"  # pymavlink's wire protocol, read when the dialect is set
         self.conn = mavutil.mavlink_connection(
             f"udpin:0.0.0.0:{port}", source_system=255, source_component=190, dialect=dialect
         )

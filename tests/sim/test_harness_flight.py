@@ -34,27 +34,33 @@ def _arrived_in_formation(sc, h, res):
     assert np.max(cost[rows, cols]) < 1e-9
 
 
-@pytest.mark.parametrize("count", [None, 4])
-def test_corridor_squeezes_through_the_gap(count):
-    sc = load_scenario("corridor", count=count)
+def _fly_safely(name: str, max_steps: int, count: int | None = None):
+    """The scenario flown by the harness: safe, and arrived in formation."""
+    sc = load_scenario(name, count=count)
     h = Harness(sc)
-    res = h.run(250)
+    res = h.run(max_steps)
     _check_safe(sc, res)
     _arrived_in_formation(sc, h, res)
-    assert res.splits == 0 and res.merges == 0
-    # inside the walls (x in [10.5, 13.5]) every vehicle is in the 3 m gap: the formation shrank
+    return sc, res
+
+
+def _squeezed(sc, res, x_m: tuple[float, float], half_gap_m: float) -> None:
+    """Inside the walls (x in ``x_m``) every vehicle is in the gap: the formation shrank."""
     P = res.positions_m.reshape(-1, 2)
-    inside = (P[:, 0] > 10.5) & (P[:, 0] < 13.5)
+    inside = (P[:, 0] > x_m[0]) & (P[:, 0] < x_m[1])
     assert inside.any()
-    assert np.all(np.abs(P[inside, 1]) <= 1.5 - sc.vehicles.radius_m)
+    assert np.all(np.abs(P[inside, 1]) <= half_gap_m - sc.vehicles.radius_m)
+
+
+@pytest.mark.parametrize("count", [None, 4])
+def test_corridor_squeezes_through_the_gap(count):
+    sc, res = _fly_safely("corridor", 250, count)
+    assert res.splits == 0 and res.merges == 0
+    _squeezed(sc, res, (10.5, 13.5), 1.5)  # the 3 m gap
 
 
 def test_tower_splits_in_two_and_merges_once_past():
-    sc = load_scenario("tower")
-    h = Harness(sc)
-    res = h.run(300)
-    _check_safe(sc, res)
-    _arrived_in_formation(sc, h, res)
+    sc, res = _fly_safely("tower", 300)
     kinds = [e.kind for e in res.events]
     assert kinds == ["split", "merge"], [(e.step, e.kind, e.groups) for e in res.events]
     split, merge = res.events
@@ -67,15 +73,7 @@ def test_tower_splits_in_two_and_merges_once_past():
 
 
 def test_paper_twelve_vehicles():
-    sc = load_scenario("paper")
-    h = Harness(sc)
-    res = h.run(400)
-    _check_safe(sc, res)
-    _arrived_in_formation(sc, h, res)
+    sc, res = _fly_safely("paper", 400)
     kinds = [e.kind for e in res.events]
     assert kinds == ["split", "merge"], [(e.step, e.kind, e.groups) for e in res.events]
-    # the formation shrinks through the 4 m corridor gap (walls at x in [14, 18])
-    P = res.positions_m.reshape(-1, 2)
-    inside = (P[:, 0] > 14.0) & (P[:, 0] < 18.0)
-    assert inside.any()
-    assert np.all(np.abs(P[inside, 1]) <= 2.0 - sc.vehicles.radius_m)
+    _squeezed(sc, res, (14.0, 18.0), 2.0)  # the 4 m corridor gap

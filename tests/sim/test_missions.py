@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import re
 import shutil
 import subprocess
 import sys
 
 import pytest
 
-from tests.sim.conftest import fly
+from tests.sim.missions import fly
 
 pytestmark = pytest.mark.sim
 
@@ -106,12 +107,19 @@ def test_kill_one_vehicle_mid_flight(tmp_path):
 
 
 def test_onboard_replay_verify(tower_mission, tmp_path):
+    """Every vehicle's flight replays exactly, and a lockstep recording lacks nothing that a
+    vehicle sent or used, however loaded the machine was (the transports are lossless)."""
     rec = tower_mission.out / "traffic.mcap"
-    ok = subprocess.run([sys.executable, "-m", "onboard.cli", "replay", str(rec), "--id", "1",
-                         "--scenario", "tower", "--verify"], capture_output=True, text=True,
-                        timeout=120)
-    assert ok.returncode == 0, ok.stdout + ok.stderr
-    assert "match" in ok.stdout
+    for i in range(tower_mission.summary["n_agents"]):
+        ok = subprocess.run([sys.executable, "-m", "onboard.cli", "replay", str(rec), "--id",
+                             str(i), "--scenario", "tower", "--verify", "--log-level", "WARNING"],
+                            capture_output=True, text=True, timeout=120)
+        assert ok.returncode == 0, f"vehicle {i}:\n{ok.stdout}{ok.stderr}"
+        m = re.search(r"(\d+) control updates match \((\d+) messages compared, (\d+) not in the "
+                      r"recording", ok.stdout)
+        assert m, ok.stdout
+        updates, compared, missing = map(int, m.groups())
+        assert updates > 50 and compared > updates and missing == 0, ok.stdout
     # an altered copy: one vehicle's recorded plan moved by 1 cm
     from tests.sim.mcap_edit import shift_one_plan
 

@@ -8,14 +8,10 @@ import numpy as np
 import pytest
 
 from onboard import wire
-from onboard.agent import (
-    fitness_term_deg,
-    follow_plan,
-    initial_mission,
-    mission_from_assignment,
-    shift_plan,
-)
+from onboard.agent import WaitBudget, follow_plan
+from onboard.core import initial_mission, mission_from_assignment, shift_plan
 from onboard.errors import ConfigError
+from onboard.planner.metrics import fitness_term_deg
 from onboard.scenario import load_scenario
 from sim_bridge.launcher import Observer, formation_scale, parse_kill, partition_events
 
@@ -156,27 +152,33 @@ def test_parse_kill():
     assert math.isfinite(parse_kill("0@0").t_s)
 
 
-class _SilentBus:
-    """A bus on which nothing arrives (the agent only asks it for waits here)."""
+class _Clock:
+    """A wall clock the test advances by hand [s]."""
 
-    link = None
+    def __init__(self) -> None:
+        self.now_s = 100.0
+
+    def __call__(self) -> float:
+        return self.now_s
 
 
 @pytest.mark.parametrize("lockstep", [False, True])
 def test_update_waits_share_one_budget_in_real_time(lockstep):
-    import time
-
-    from onboard.agent import OnboardAgent
-
     sc = load_scenario("empty", count=2)
-    agent = OnboardAgent(0, sc, autopilot=None, bus=_SilentBus(), lockstep=lockstep)
-    budget = sc.planner.update_budget_fraction * sc.planner.ts_s
-    agent._update_deadline = time.perf_counter() + budget
-    first = agent._wait_s()
-    agent._update_deadline = time.perf_counter() - 1e-3  # the budget is spent
-    spent = agent._wait_s()
+    clock = _Clock()
+    budget = WaitBudget.for_planner(sc.planner, lockstep=lockstep, clock=clock)
+    share = sc.planner.update_budget_fraction * sc.planner.ts_s
+    budget.start()
+    first = budget.wait_s()
+    clock.now_s += 0.5 * share
+    half = budget.wait_s()
+    clock.now_s += share  # the budget is spent
+    spent = budget.wait_s()
     if lockstep:  # simulated time waits for the vehicles: only the timeout against a dead peer
-        assert first == spent == sc.planner.lockstep_exchange_timeout_s
+        assert first == half == spent == sc.planner.lockstep_exchange_timeout_s
     else:
-        assert 0.0 < first <= min(budget, sc.planner.exchange_timeout_s)
+        assert first == pytest.approx(min(share, sc.planner.exchange_timeout_s))
+        assert half == pytest.approx(min(0.5 * share, sc.planner.exchange_timeout_s))
         assert spent == 0.0
+    budget.start()  # the next update starts with the whole budget again
+    assert budget.wait_s() == first

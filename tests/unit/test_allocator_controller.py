@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from groundstation.controller import ControllerCore, mutual_components, views_agree
+from groundstation.controller import ControllerCore
 from onboard import wire
 from onboard.scenario import load_scenario
 
@@ -39,14 +39,6 @@ def tower():
 
 def _positions(sc, shift_x: float):
     return {i: p for i, p in enumerate(sc.start_positions() + np.array([shift_x, 0.0]))}
-
-
-def test_mutual_components_and_agreement() -> None:
-    assert mutual_components({0: (0, 1), 1: (0, 1), 2: (2,)}) == ((0, 1), (2,))
-    # 0 claims 2 but 2 does not claim 0
-    assert mutual_components({0: (0, 1, 2), 1: (0, 1), 2: (2, 3), 3: (2, 3)}) == ((0, 1), (2, 3))
-    assert views_agree({0: (0, 1), 1: (0, 1), 2: (2,)})
-    assert not views_agree({0: (0, 1, 2), 1: (0, 1), 2: (2,)})
 
 
 def test_no_assignment_while_the_swarm_stays_whole(tower) -> None:

@@ -60,12 +60,11 @@ def test_key_from_env_and_load_fallback(monkeypatch, tmp_path, caplog) -> None:
     f.write_text("a-file-key-that-is-long-enough")
     assert SwarmKey.load(f).secret == b"a-file-key-that-is-long-enough"  # file wins over env
     monkeypatch.delenv("SWARM_KEY")
-    monkeypatch.setattr(auth, "_warned_unauthenticated", False)
     with caplog.at_level(logging.WARNING, logger="onboard.auth"):
         assert SwarmKey.load(None) is None
-        assert SwarmKey.load(None) is None
+        assert SwarmKey.load(None, warn_if_missing=False) is None
     warnings = [r for r in caplog.records if "unauthenticated" in r.getMessage()]
-    assert len(warnings) == 1
+    assert len(warnings) == 1  # the process's own load says so; a quiet look-up does not
 
 
 def test_sign_verify() -> None:

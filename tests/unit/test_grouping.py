@@ -6,7 +6,17 @@ import numpy as np
 import pytest
 
 from onboard.planner import geometry
-from onboard.planner.grouping import GroupTracker, candidate_group
+from onboard.planner.grouping import (
+    GroupChange,
+    GroupTracker,
+    agreed_partition,
+    candidate_group,
+    change_kind,
+    group_changes,
+    mutual_components,
+    normalise_partition,
+    views_agree,
+)
 from onboard.planner.hsignature import ClassRelation, agent_class_key
 from onboard.world import Obstacle
 
@@ -102,3 +112,50 @@ def test_tower_split_then_merge_without_flapping(seed):
     # of the tower (the front agents are then at x = 1 + 1.6 t < 12.5)
     assert len(split_steps) == 1
     assert 1.0 + 1.6 * 0.2 * split_steps.pop() < 12.5
+
+
+# ---------------------------------------------------------------- partitions
+
+
+def test_change_kind_counts_groups():
+    assert change_kind([[0, 1, 2, 3]], [[0, 1], [2, 3]]) == "split"
+    assert change_kind([[0, 1], [2, 3]], [[0, 1, 2, 3]]) == "merge"
+    assert change_kind([[0, 1], [2, 3]], [[0, 2], [1, 3]]) == "regroup"
+    assert change_kind([[0, 1]], [[0, 1]]) == "regroup"  # equal: the caller tests first
+
+
+def test_normalise_partition_sorts_and_drops_empty_groups():
+    assert normalise_partition([{3, 2}, (), [1, 0]]) == ((0, 1), (2, 3))
+
+
+def test_mutual_components_and_agreement():
+    assert mutual_components({0: (0, 1), 1: (0, 1), 2: (2,)}) == ((0, 1), (2,))
+    # 0 claims 2 but 2 does not claim 0
+    assert mutual_components({0: (0, 1, 2), 1: (0, 1), 2: (2, 3), 3: (2, 3)}) == ((0, 1), (2, 3))
+    assert views_agree({0: (0, 1), 1: (0, 1), 2: (2,)})
+    assert not views_agree({0: (0, 1, 2), 1: (0, 1), 2: (2,)})
+    # a listed member without a view does not make the views disagree
+    assert views_agree({0: (0, 1, 5), 1: (0, 1, 5)})
+
+
+def test_agreed_partition():
+    assert agreed_partition({0: (0, 1), 1: (1, 0), 2: (2,)}) == ((0, 1), (2,))
+    assert agreed_partition({0: (0, 1, 2), 1: (0, 1), 2: (2,)}) is None
+    assert agreed_partition({}) == ()
+    # 5 has no view (gone): one group may still list it, two may not
+    assert agreed_partition({0: (0, 5), 1: (1,)}) == ((0, 5), (1,))
+    assert agreed_partition({0: (0, 5), 1: (1, 5)}) is None
+    # closed: every listed member must have reported
+    assert agreed_partition({0: (0, 5), 1: (1,)}, closed=True) is None
+    assert agreed_partition({0: (0, 1), 1: (0, 1)}, closed=True) == ((0, 1),)
+
+
+def test_group_changes_name_each_change():
+    parts = [(0, 0.0, ((0, 1, 2, 3),)), (5, 1.0, ((0, 1, 2, 3),)), (10, 2.0, ((0, 1), (2, 3))),
+             (15, 3.0, ((0, 2), (1, 3))), (20, 4.0, ((0, 1, 2, 3),))]
+    assert group_changes(parts) == [
+        GroupChange(10, 2.0, "split", ((0, 1), (2, 3))),
+        GroupChange(15, 3.0, "regroup", ((0, 2), (1, 3))),
+        GroupChange(20, 4.0, "merge", ((0, 1, 2, 3),)),
+    ]
+    assert group_changes([]) == [] and group_changes(parts[:1]) == []

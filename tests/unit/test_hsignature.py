@@ -5,6 +5,7 @@ import pytest
 
 from onboard.planner.hsignature import (
     ClassRelation,
+    ObstacleCache,
     agent_class_key,
     class_key,
     h_scalar,
@@ -160,3 +161,41 @@ def test_class_key_independent_of_obstacle_order():
     assert key  # this plan winds round some of them
     order = rng.permutation(len(obstacles))
     assert class_key(plan, [obstacles[k] for k in order]) == key
+
+
+def test_obstacle_cache_gives_the_same_keys_and_holds_sets_by_their_obstacles():
+    rng = np.random.default_rng(4)
+    obstacles = [Obstacle(i, rng.uniform([-30, -10], [30, 10]), [1.0, 0.7], blocks_radio=True,
+                          velocity_mps=[0.2 * (i % 2), 0.0]) for i in range(40)]
+    plan = np.c_[np.linspace(-20, 20, 30), 5 * np.sin(np.linspace(0, 4, 30))]
+    goal, axis = np.array([25.0, 0.0]), np.array([1.0, 0.0])
+    cache = ObstacleCache(size=2)
+    for t in (None, 3.0):
+        assert (plan_class_key([-22.0, 0.0], plan, goal, obstacles, t_s=t, cache=cache)
+                == plan_class_key([-22.0, 0.0], plan, goal, obstacles, t_s=t))
+        assert (agent_class_key(plan, goal, obstacles, axis_m=axis, t_s=t, cache=cache)
+                == agent_class_key(plan, goal, obstacles, axis_m=axis, t_s=t))
+        with_cache = ClassRelation(goal, obstacles, axis_m=axis, t_s=t, cache=cache)
+        without = ClassRelation(goal, obstacles, axis_m=axis, t_s=t)
+        for pi, pj in rng.uniform([-20, -8], [20, 8], (10, 2, 2)):
+            assert with_cache.triangle(pi, pj) == without.triangle(pi, pj)
+    arrays = cache.rects(obstacles)
+    assert cache.rects(list(obstacles)) is arrays  # the same obstacles: the same arrays
+    # equal ids but a moved obstacle: a different set, computed afresh
+    moved = [*obstacles[:-1], Obstacle(39, obstacles[-1].center_m + 1.0, [1.0, 0.7])]
+    assert cache.rects(moved) is not arrays
+    np.testing.assert_array_equal(cache.rects(moved).centers_m[-1], obstacles[-1].center_m + 1.0)
+    cache.rects(obstacles[:5])
+    assert cache.rects(obstacles) is not arrays  # only the last two sets are kept
+
+
+def test_scalar_h_with_a_cache_is_the_same():
+    rng = np.random.default_rng(1)
+    bl, tr = np.array([-10.0, -20.0]), np.array([70.0, 20.0])
+    xi = np.c_[rng.uniform(5, 55, 6), rng.uniform(-10, 10, 6)]
+    path = np.c_[np.linspace(-5, 65, 40), 14.0 * np.sin(np.linspace(0, 3, 40))]
+    cache = ObstacleCache(residue_size=1)
+    h = h_scalar(path, xi, bl, tr)
+    assert h_scalar(path, xi, bl, tr, cache=cache) == h
+    assert h_scalar(path, xi, bl, tr, cache=cache) == h  # from the cache
+    assert h_scalar(path, xi[:3], bl, tr, cache=cache) == h_scalar(path, xi[:3], bl, tr)

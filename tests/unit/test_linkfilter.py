@@ -10,11 +10,12 @@ import numpy as np
 import pytest
 
 from onboard import wire
+from onboard.planner.geometry import segment_intersects_rect
 from onboard.recording import ReplayTransport
 from onboard.scenario import RadioConfig, load_scenario
 from onboard.transport import bus as bus_module
 from onboard.transport.bus import SwarmBus
-from onboard.transport.linkfilter import LinkFilter, loss_draw, segment_hits_box
+from onboard.transport.linkfilter import LinkFilter, loss_draw
 from onboard.world import Obstacle
 
 pytestmark = pytest.mark.unit
@@ -71,20 +72,20 @@ def _clear_of_boundaries(p0, p1, obstacles, t_s: float, margin: float = 1e-6) ->
 
 def test_segment_box_basic_cases() -> None:
     box = Obstacle(0, np.array([0.0, 0.0]), np.array([2.0, 2.0]))
-    assert segment_hits_box(np.array([-5.0, 0.0]), np.array([5.0, 0.0]), box, 0.0)
-    assert not segment_hits_box(np.array([-5.0, 1.5]), np.array([5.0, 1.5]), box, 0.0)
-    assert segment_hits_box(np.array([0.0, 0.0]), np.array([0.1, 0.1]), box, 0.0)  # inside
-    assert not segment_hits_box(np.array([-5.0, 0.0]), np.array([-2.0, 0.0]), box, 0.0)  # short
+    assert segment_intersects_rect(box, 0.0, np.array([-5.0, 0.0]), np.array([5.0, 0.0]))
+    assert not segment_intersects_rect(box, 0.0, np.array([-5.0, 1.5]), np.array([5.0, 1.5]))
+    assert segment_intersects_rect(box, 0.0, np.array([0.0, 0.0]), np.array([0.1, 0.1]))  # inside
+    assert not segment_intersects_rect(box, 0.0, np.array([-5.0, 0.0]), np.array([-2.0, 0.0]))  # short
     rotated = Obstacle(1, np.array([0.0, 0.0]), np.array([2.0, 2.0]), rotation_rad=np.pi / 4)
     # 45-degree box reaches sqrt(2) along the axes
-    assert segment_hits_box(np.array([-5.0, 1.3]), np.array([5.0, 1.3]), rotated, 0.0)
-    assert not segment_hits_box(np.array([-5.0, 1.3]), np.array([5.0, 1.3]), box, 0.0)
+    assert segment_intersects_rect(rotated, 0.0, np.array([-5.0, 1.3]), np.array([5.0, 1.3]))
+    assert not segment_intersects_rect(box, 0.0, np.array([-5.0, 1.3]), np.array([5.0, 1.3]))
     moving = Obstacle(
         2, np.array([0.0, 10.0]), np.array([2.0, 2.0]), velocity_mps=np.array([0.0, -1.0])
     )
     seg = (np.array([-5.0, 0.0]), np.array([5.0, 0.0]))
-    assert not segment_hits_box(*seg, moving, 0.0)
-    assert segment_hits_box(*seg, moving, 10.0)
+    assert not segment_intersects_rect(moving, 0.0, *seg)
+    assert segment_intersects_rect(moving, 10.0, *seg)
 
 
 def test_segment_box_matches_oracle_on_random_cases() -> None:
@@ -102,7 +103,7 @@ def test_segment_box_matches_oracle_on_random_cases() -> None:
         p0, p1 = rng.uniform(-8, 8, 2), rng.uniform(-8, 8, 2)
         if not _clear_of_boundaries(p0, p1, [ob], t_s):
             continue
-        assert segment_hits_box(p0, p1, ob, t_s) == oracle_blocked(p0, p1, ob, t_s)
+        assert segment_intersects_rect(ob, t_s, p0, p1) == oracle_blocked(p0, p1, ob, t_s)
         checked += 1
     assert checked > 2900
 

@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 
+from onboard.planner import geometry
 from onboard.world import Obstacle
 from sim_bridge import physics
 from sim_bridge.autopilot import (
@@ -18,7 +19,7 @@ from sim_bridge.autopilot import (
     px4_custom_mode,
     px4_decode_custom_mode,
 )
-from sim_bridge.referee import Referee, rectangle_distance
+from sim_bridge.referee import Referee
 
 pytestmark = pytest.mark.unit
 
@@ -115,13 +116,13 @@ def test_invalid_parameters_are_refused():
 
 
 def test_rectangle_distance_with_rotation():
-    c = np.array([[0.0, 0.0]])
-    half = np.array([[1.0, 0.5]])
+    flat = geometry.RectArrays.of([Obstacle(0, [0.0, 0.0], [2.0, 1.0])])
     pts = np.array([[2.0, 0.0], [0.0, 0.0], [0.0, 1.5], [2.0, 1.5]])
-    d = rectangle_distance(pts, c, half, np.cos([0.0]), np.sin([0.0]))[:, 0]
+    d = geometry.distance_to_rects(pts, flat, 0.0)[:, 0]
     assert d == pytest.approx([1.0, -0.5, 1.0, math.hypot(1.0, 1.0)])
     # rotated by 90 degrees the long side points along y
-    d = rectangle_distance(np.array([[0.0, 1.5]]), c, half, np.cos([math.pi / 2]), np.sin([math.pi / 2]))
+    turned = geometry.RectArrays.of([Obstacle(0, [0.0, 0.0], [2.0, 1.0], rotation_rad=math.pi / 2)])
+    d = geometry.distance_to_rects(np.array([[0.0, 1.5]]), turned, 0.0)
     assert d[0, 0] == pytest.approx(0.5)
 
 

@@ -8,7 +8,7 @@ import pytest
 
 from onboard.planner import geometry
 from onboard.planner.admm import AdmmAgent
-from onboard.planner.prediction import IpoptPredictor
+from onboard.planner.prediction import IpoptPredictor, QpLayouts
 from onboard.planner.types import SolveStatus
 from onboard.scenario import PlannerConfig, VehiclesConfig
 from onboard.world import Obstacle
@@ -106,3 +106,25 @@ def test_slack_keeps_an_infeasible_start_solvable():
     plan = agent.plan
     assert plan.ok and plan.slack_max > 0.0
     assert np.all(np.isfinite(plan.positions_m))
+
+
+def test_predictors_own_their_layouts_or_share_one():
+    cfg = dataclasses.replace(PlannerConfig(), escape_tilt_deg=0.0)
+    own_a = AdmmAgent(0, cfg, VehiclesConfig())
+    own_b = AdmmAgent(1, cfg, VehiclesConfig())
+    assert own_a.predictor.layouts is not own_b.predictor.layouts
+    shared = QpLayouts()
+    a = AdmmAgent(0, cfg, VehiclesConfig(), qp_layouts=shared)
+    b = AdmmAgent(1, cfg, VehiclesConfig(), qp_layouts=shared)
+    assert a.predictor.layouts is shared and b.predictor.layouts is shared
+    key = dict(N=a.N, ts=a.ts, n_obs=a.predictor.O, n_sep=a.predictor.S,
+               amax=a.predictor.amax, vmax=a.predictor.vmax, solver=a.predictor.solver_name)
+    assert shared.get(**key) is shared.get(**key)
+    # one plan whichever layouts the predictor uses
+    plans = []
+    for agent in (own_a, a, b):
+        agent.set_goal([22.0, 0.5])
+        agent.begin_step(0, 0.0, [0.0, 0.8], [0.5, 0.0], OBSTACLES, {})
+        plans.append(agent.predict().positions_m)
+    np.testing.assert_array_equal(plans[0], plans[1])
+    np.testing.assert_array_equal(plans[1], plans[2])

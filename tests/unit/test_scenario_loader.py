@@ -104,3 +104,56 @@ def test_count_and_set_overrides():
     assert "sim.nonsense" in _one_line_error("empty", overrides=["sim.nonsense=1"])
     assert "expected section.key=value" in _one_line_error("empty", overrides=["sim.seed"])
     assert "sim.seed" in _one_line_error("empty", overrides=["sim.seed=-3"])
+
+
+def test_radio_and_start_jitter_fields_load_and_default_to_off():
+    s = load_scenario("tower")
+    r = s.radio
+    assert (r.jitter_s, r.burst_loss_probability, r.duplicate_probability) == (0.0, 0.0, 0.0)
+    assert s.vehicles.start_jitter_m == 0.0
+    s = load_scenario("tower", overrides=[
+        "radio.jitter_s=0.02", "radio.burst_loss_probability=0.1", "radio.mean_burst_length=5",
+        "radio.duplicate_probability=0.01", "vehicles.start_jitter_m=0.2"])
+    r = s.radio
+    assert (r.jitter_s, r.burst_loss_probability, r.mean_burst_length) == (0.02, 0.1, 5.0)
+    assert r.duplicate_probability == 0.01 and s.vehicles.start_jitter_m == 0.2
+
+
+@pytest.mark.parametrize(("item", "field"), [
+    ("radio.jitter_s=-0.01", "radio.jitter_s"),
+    ("radio.jitter_s=6.0", "radio.jitter_s"),
+    ("radio.burst_loss_probability=1.0", "radio.burst_loss_probability"),
+    ("radio.burst_loss_probability=-0.1", "radio.burst_loss_probability"),
+    ("radio.mean_burst_length=0.5", "radio.mean_burst_length"),
+    ("radio.mean_burst_length=2000.0", "radio.mean_burst_length"),
+    ("radio.duplicate_probability=1.0", "radio.duplicate_probability"),
+    ("radio.duplicate_probability=-0.5", "radio.duplicate_probability"),
+    ("radio.jitter_s=\"much\"", "radio.jitter_s"),
+    ("vehicles.start_jitter_m=-0.1", "vehicles.start_jitter_m"),
+    ("vehicles.start_jitter_m=nan", "vehicles.start_jitter_m"),
+])
+def test_bad_radio_and_start_jitter_values_are_refused_with_the_field_named(item, field):
+    msg = _one_line_error("tower", overrides=[item])
+    assert field in msg and "expected" in msg
+
+
+def test_bursts_shorter_than_independent_losses_are_refused():
+    msg = _one_line_error("tower", overrides=["radio.burst_loss_probability=0.5",
+                                              "radio.mean_burst_length=1.5"])
+    assert "radio.mean_burst_length" in msg and "1.5" in msg and "[2," in msg
+    s = load_scenario("tower", overrides=["radio.burst_loss_probability=0.5",
+                                          "radio.mean_burst_length=2"])
+    assert s.radio.mean_burst_length == 2.0
+
+
+def test_start_jitter_offsets_lie_in_the_disc_and_follow_the_seed():
+    from sim_bridge.physics import start_offsets
+
+    def offsets(seed: int) -> np.ndarray:
+        return start_offsets(np.random.default_rng([seed, 1]), 2000, 0.2)
+
+    a = offsets(1)
+    assert a.shape == (2000, 2) and np.all(np.hypot(a[:, 0], a[:, 1]) <= 0.2)
+    r = np.hypot(a[:, 0], a[:, 1])
+    assert abs(np.mean(r <= 0.1) - 0.25) < 0.04  # uniform in the disc: a quarter within r / 2
+    assert np.array_equal(offsets(1), a) and not np.array_equal(offsets(2), a)

@@ -18,6 +18,10 @@ pytestmark = pytest.mark.unit
 KEY = SwarmKey(b"unit-test-swarm-key-0123456789")
 
 
+INPUTS = wire.UpdateInputs(alive=(1, 2, 3, 5), states=(1, 2, 3), xs=((1, 2, 3), (1, 3), ()),
+                           duals=((1, 3), (1,), ()), reports=(2, 3), world_t_s=2.5, epoch=4)
+
+
 def _rng() -> np.random.Generator:
     return np.random.default_rng(1234)
 
@@ -76,6 +80,7 @@ def sample_messages() -> list[object]:
             arrived=False,
             counters={"dropped_link.range": 3, "malformed.msgpack": 1},
             members=(1, 2, 6),
+            inputs=INPUTS,
         ),
         wire.Assignment(
             sender=wire.GROUND_ID,
@@ -352,16 +357,64 @@ def test_world_obstacle_validation() -> None:
     assert e.value.reason == "range"
 
 
-def test_old_telemetry_without_members_still_decodes() -> None:
-    tel = next(m for m in sample_messages() if isinstance(m, wire.Telemetry))
-    payload = wire.encode(tel, seq=1)
+def _telemetry() -> wire.Telemetry:
+    return next(m for m in sample_messages() if isinstance(m, wire.Telemetry))
 
-    def drop_members(h: list) -> None:
-        if len(h[5]) == 13:
-            h[5].pop()
 
-    dec = wire.decode(_repack(payload, drop_members))
-    assert dec.msg.members == ()
+@pytest.mark.parametrize("dropped", [1, 2], ids=["without inputs", "without members"])
+def test_old_telemetry_without_optional_fields_still_decodes(dropped: int) -> None:
+    payload = wire.encode(_telemetry(), seq=1)
+
+    def drop(h: list) -> None:
+        assert len(h[5]) == 14
+        del h[5][14 - dropped:]
+
+    dec = wire.decode(_repack(payload, drop))
+    assert dec.msg.inputs is None
+    assert dec.msg.members == (() if dropped == 2 else (1, 2, 6))
+
+
+@pytest.mark.parametrize(
+    "inputs",
+    [
+        wire.UpdateInputs(),  # nothing used: no peer heard, no world, the initial mission
+        dataclasses.replace(INPUTS, world_t_s=0.0, epoch=0),
+    ],
+)
+def test_telemetry_inputs_round_trip(inputs: wire.UpdateInputs) -> None:
+    tel = dataclasses.replace(_telemetry(), inputs=inputs)
+    assert wire.decode(wire.encode(tel, seq=3)).msg.inputs == inputs
+
+
+@pytest.mark.parametrize(
+    ("inputs", "match"),
+    [
+        (dataclasses.replace(INPUTS, states=(-1,)), "inputs.states"),
+        (dataclasses.replace(INPUTS, xs=((wire.MAX_AGENTS,),)), "inputs.xs"),
+        (dataclasses.replace(INPUTS, world_t_s=float("nan")), "inputs.world_t_s"),
+        (dataclasses.replace(INPUTS, epoch=-1), "inputs.epoch"),
+        (dataclasses.replace(INPUTS, duals=((),) * (wire.MAX_LIST + 1)), "inputs.duals"),
+    ],
+)
+def test_encode_refuses_bad_inputs(inputs: wire.UpdateInputs, match: str) -> None:
+    with pytest.raises(wire.EncodeError, match=match):
+        wire.encode(dataclasses.replace(_telemetry(), inputs=inputs), seq=1)
+
+
+@pytest.mark.parametrize(
+    ("mutate", "reason"),
+    [
+        (_set((5, 13), [[], [], [], []]), "schema"),  # too few fields
+        (_set((5, 13, 2), [[1], "x"]), "schema"),  # an iteration that is not a list of ids
+        (_set((5, 13, 1), [2, wire.MAX_AGENTS]), "range"),
+        (_set((5, 13, 5), float("inf")), "nonfinite"),
+        (_set((5, 13, 6), -2), "range"),
+    ],
+)
+def test_decode_refuses_bad_inputs(mutate, reason: str) -> None:
+    with pytest.raises(DecodeError) as e:
+        wire.decode(_repack(wire.encode(_telemetry(), seq=1), mutate))
+    assert e.value.reason == reason
 
 
 def test_peek_header() -> None:

@@ -1,0 +1,494 @@
+"""AgentCore: one vehicle's control update (the paper's Algorithm 2) as a sans-IO state machine.
+
+The core decides; it never blocks, sleeps, reads a clock or touches a bus. A driver feeds it
+what arrived and sends what it returns. One control update is a fixed sequence of phases, one
+method each; every exchange phase returns an :class:`Outgoing` (the messages to send and the
+senders whose answer the next phase consumes), so the driver knows whom to wait for::
+
+    state = core.begin_update(k, t_s, pos_m, vel_mps, assignment)   # publish state
+    core.states_arrived(states, alive, world)           # states of step k of `alive` vehicles
+    for it in range(core.iterations):
+        out = core.predict()                            # send out.messages (the AdmmX) ...
+        out = core.x_arrived(xs)                        # ... x of out.expect; send the duals
+        core.duals_arrived(duals)                       # duals of out.expect
+    out = core.classify()                               # send the GroupReport
+    core.reports_arrived(reports)                       # reports of out.expect
+    telemetry = core.finish(timings, counters)          # send; fly core.plan
+
+Calling a phase out of turn raises RuntimeError. What an update consumed (the senders of every
+message passed in, the world's t_s, the epoch flown) goes out in ``Telemetry.inputs``, so that
+``swarm-onboard replay --verify`` can feed exactly those inputs again.
+
+The drivers: :class:`onboard.agent.OnboardAgent` (bus waits, the real-time budget of the
+waits, wall-time measurement, the autopilot), :func:`onboard.replay.verify` (the recorded
+inputs) and :class:`onboard.planner.harness.Harness` (M cores in one process with an emulated
+radio). Wall times are measured by the driver and handed to :meth:`AgentCore.finish`.
+"""
+
+from __future__ import annotations
+
+import enum
+import logging
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from onboard import wire
+from onboard.planner import hsignature
+from onboard.planner.admm import AdmmAgent
+from onboard.planner.grouping import GroupTracker
+from onboard.planner.metrics import fitness_term_deg
+from onboard.planner.types import SolveStatus
+from onboard.scenario import Scenario
+from onboard.world import Obstacle
+
+log = logging.getLogger(__name__)
+
+
+# ---------------------------------------------------------------- mission state
+
+
+@dataclass(frozen=True)
+class Mission:
+    """What the vehicle is asked to do: its group, destination and formation offsets."""
+
+    epoch: int
+    group_id: int
+    members: tuple[int, ...]
+    destination_m: np.ndarray  # (2,) its own slot at the destination
+    group_center_m: np.ndarray  # (2,) its group's formation centre at the destination
+    offsets_m: Mapping[int, np.ndarray]  # j -> desired (p_i - p_j)
+
+
+def initial_mission(scenario: Scenario, agent_id: int) -> Mission:
+    """Epoch 0: every vehicle in one group, the scenario's formation at the mission goal."""
+    slots = scenario.goal_positions()
+    n = len(slots)
+    return Mission(
+        epoch=0,
+        group_id=0,
+        members=tuple(range(n)),
+        destination_m=slots[agent_id].copy(),
+        group_center_m=np.asarray(scenario.goal.center, dtype=float),
+        offsets_m={j: slots[agent_id] - slots[j] for j in range(n) if j != agent_id},
+    )
+
+
+def mission_from_assignment(a: wire.Assignment) -> Mission:
+    return Mission(
+        epoch=a.epoch,
+        group_id=a.group_id,
+        members=tuple(sorted(a.members)),
+        destination_m=np.asarray(a.destination_m, dtype=float),
+        group_center_m=np.asarray(a.group_center_m, dtype=float),
+        offsets_m={int(j): np.asarray(v, dtype=float) for j, v in a.offsets_m.items()},
+    )
+
+
+def shift_plan(plan_m: np.ndarray, steps: int = 1) -> np.ndarray:
+    """The plan moved ``steps`` samples forward in time, its last sample repeated."""
+    if steps <= 0 or len(plan_m) == 0:
+        return plan_m
+    steps = min(steps, len(plan_m) - 1)
+    return np.concatenate([plan_m[steps:], np.repeat(plan_m[-1:], steps, axis=0)])
+
+
+# ---------------------------------------------------------------- what the core hands out
+
+
+@dataclass(frozen=True)
+class Outgoing:
+    """What an exchange phase asks of the driver: publish ``messages`` (in order), then collect
+    the answers of ``expect`` (the senders the next phase consumes) and pass them on."""
+
+    messages: tuple[object, ...]
+    expect: frozenset[int]
+
+
+@dataclass(frozen=True)
+class FlightPlan:
+    """The plan to fly: row k at ``t0_s + k * ts_s`` (positions and velocities (H, 2), inputs
+    (N, 2)); ``fallback`` when it is not this update's solver answer."""
+
+    t0_s: float
+    positions_m: np.ndarray
+    velocities_mps: np.ndarray
+    inputs_mps2: np.ndarray
+    status: SolveStatus
+    slack_max: float
+    fallback: bool
+
+
+@dataclass
+class UpdateTimings:
+    """Wall times of one control update [ms], measured by the driver."""
+
+    prediction_ms: float = 0.0
+    coordination_ms: float = 0.0
+    waiting_ms: float = 0.0
+    hsignature_ms: float = 0.0
+    total_ms: float = 0.0
+
+
+class _Phase(enum.Enum):
+    IDLE = "begin_update"
+    STATES = "states_arrived"
+    PREDICT = "predict"
+    X = "x_arrived"
+    DUALS = "duals_arrived"
+    CLASSIFY = "classify"
+    REPORTS = "reports_arrived"
+    FINISH = "finish"
+
+
+@dataclass
+class _Update:
+    """The scratch state of the update in progress."""
+
+    step: int
+    t_s: float
+    pos_m: np.ndarray
+    vel_mps: np.ndarray
+    alive: set[int] = field(default_factory=set)
+    obstacles: tuple[Obstacle, ...] = ()
+    world_t_s: float | None = None
+    proposal: tuple[int, ...] = ()
+    iteration: int = 0
+    iterations: int = 0
+    expect: frozenset[int] = frozenset()
+    xs_used: list[tuple[int, ...]] = field(default_factory=list)
+    duals_used: list[tuple[int, ...]] = field(default_factory=list)
+    reports_used: tuple[int, ...] = ()
+    relation: hsignature.ClassRelation | None = None
+
+
+# ---------------------------------------------------------------- the core
+
+
+class AgentCore:
+    """Vehicle ``agent_id``'s decisions, one control update at a time (see the module doc).
+
+    ``planner`` defaults to an :class:`AdmmAgent` of the scenario. ``key_blocking_only``: the
+    class key counts the radio-blocking obstacles only (see ``hsignature.key_obstacles``).
+    """
+
+    def __init__(self, agent_id: int, scenario: Scenario, *, planner: AdmmAgent | None = None,
+                 key_blocking_only: bool = True) -> None:
+        self.id = int(agent_id)
+        self.scenario = scenario
+        self.cfg = scenario.planner
+        self.key_blocking_only = key_blocking_only
+        self.planner = planner or AdmmAgent(agent_id, scenario.planner, scenario.vehicles)
+        self.key_cache = hsignature.ObstacleCache()  # the class keys' arrays per obstacle set
+        n = scenario.vehicles.count
+        self.groups = GroupTracker(agent_id, self.cfg.split_hysteresis,
+                                   self.cfg.merge_hysteresis, initial_members=range(n))
+        self.mission = initial_mission(scenario, agent_id)
+        self.planner.set_goal(self.mission.destination_m)
+        self.goal_center_m = np.asarray(scenario.goal.center, dtype=float)
+        # the mission axis (start centre -> goal centre), the same for every vehicle
+        self.axis_m = self.goal_center_m - np.asarray(scenario.vehicles.formation.center,
+                                                      dtype=float)
+        self.step = -1
+        self.updates = 0  # control updates finished
+        self.mode = "init"
+        self.health = wire.HEALTH_OK
+        self.arrived = False
+        self.group_members: tuple[int, ...] = tuple(range(n))
+        self.group_id = 0
+        self.neighbours: tuple[int, ...] = ()
+        self.heard: set[int] = set()
+        self.last_plans: dict[int, np.ndarray] = {}
+        self.last_positions: dict[int, np.ndarray] = {}
+        self.lost_agents: dict[int, np.ndarray] = {}
+        self.hclass: tuple[tuple[int, int], ...] = ()
+        self.fitness_deg = 0.0
+        self.fallbacks = 0
+        self.plan: FlightPlan | None = None
+        self._phase = _Phase.IDLE
+        self._u: _Update | None = None
+
+    # ------------------------------------------------------------ outside an update
+
+    def state_message(self, step: int, t_s: float, pos_m: np.ndarray,
+                      vel_mps: np.ndarray) -> wire.AgentState:
+        """The vehicle's state to publish (at an update, and between updates)."""
+        return wire.AgentState(sender=self.id, t_s=float(t_s), pos_m=pos_m, vel_mps=vel_mps,
+                               mode=self.mode, health=int(self.health), step=int(step))
+
+    def took_control(self) -> None:
+        """The driver has taken control of the autopilot: the vehicle flies."""
+        self.mode = "flying"
+
+    def stopping(self) -> None:
+        self.mode = "stopping"
+
+    def autopilot_lost(self) -> wire.AgentState:
+        """No heartbeat of the autopilot: planning stops; returns the state to publish."""
+        if not self.health & wire.HEALTH_AUTOPILOT_LOST:
+            log.error("agent %d: autopilot heartbeat lost; planning stopped", self.id)
+            self.health |= wire.HEALTH_AUTOPILOT_LOST
+            self.mode = "no_autopilot"
+        p = self.last_positions.get(self.id, np.zeros(2))
+        return self.state_message(self.step, -1.0, p, np.zeros(2))
+
+    def autopilot_back(self) -> None:
+        """A position came: if the autopilot had been lost, the vehicle flies again."""
+        if self.health & wire.HEALTH_AUTOPILOT_LOST:
+            log.warning("agent %d: autopilot heartbeat back", self.id)
+            self.health &= ~wire.HEALTH_AUTOPILOT_LOST
+            self.mode = "flying"
+
+    @property
+    def iterations(self) -> int:
+        """ADMM iterations of the update in progress (more at the first update)."""
+        return self._current().iterations
+
+    # ------------------------------------------------------------ phases of one update
+
+    def begin_update(self, step: int, t_s: float, pos_m: np.ndarray, vel_mps: np.ndarray,
+                     assignment: wire.Assignment | None) -> wire.AgentState:
+        """Start control step ``step`` from the vehicle's own position and velocity at ``t_s``;
+        fly ``assignment`` (the newest one received, if any) once its step has come. Returns
+        the state of this step to publish; the driver then collects the states of this step."""
+        self._advance(_Phase.IDLE, _Phase.STATES)
+        self._u = _Update(step, t_s, pos_m, vel_mps)
+        self.step = step
+        self.last_positions[self.id] = pos_m
+        if assignment is not None:
+            self._apply_assignment(step, assignment)
+        return self.state_message(step, t_s, pos_m, vel_mps)
+
+    def states_arrived(self, states: Mapping[int, wire.AgentState], alive: Iterable[int],
+                       world: wire.WorldMsg | None) -> None:
+        """The states of this step that came (the vehicles heard), the vehicles whose process
+        is alive, and the newest world message (None: plan with the scenario's obstacles).
+        Starts the planner's step (time-shift warm start)."""
+        self._advance(_Phase.STATES, _Phase.PREDICT)
+        u = self._current()
+        u.alive = set(alive) - {self.id}
+        heard = [j for j in sorted(states) if j in u.alive]
+        for j in heard:
+            self.last_positions[j] = np.asarray(states[j].pos_m, dtype=float)
+        self.heard = set(heard)
+        # vehicles whose process died: keep clear of where they were last heard (they hold)
+        for j in list(self.last_positions):
+            if j != self.id and j not in u.alive:
+                self.lost_agents[j] = self.last_positions[j]
+        for j in u.alive:
+            self.lost_agents.pop(j, None)
+        if world is None:
+            u.obstacles = self.scenario.obstacles_at_start()
+            self.health |= wire.HEALTH_NO_WORLD
+        else:
+            u.obstacles, u.world_t_s = world.obstacles, world.t_s
+            self.health &= ~wire.HEALTH_NO_WORLD
+        others: dict[int, np.ndarray] = {}
+        for j in self.heard:
+            plan = self.last_plans.get(j)
+            others[j] = shift_plan(plan) if plan is not None else self.last_positions[j]
+        for j, pj in self.lost_agents.items():
+            others[j] = pj
+        u.proposal = self._propose_neighbours(u.pos_m, set(self.group_members))
+        self.planner.begin_step(u.step, u.t_s, u.pos_m, u.vel_mps, u.obstacles, others)
+        first = self.updates == 0
+        u.iterations = self.cfg.admm_iterations + (self.cfg.init_iterations if first else 0)
+
+    def predict(self) -> Outgoing:
+        """ADMM step 1: the prediction. Send the AdmmX; collect the x of ``expect`` (at the
+        first iteration every vehicle heard, then the neighbours)."""
+        self._advance(_Phase.PREDICT, _Phase.X)
+        u = self._current()
+        x = self.planner.predict()
+        msg = wire.AdmmX(sender=self.id, t_s=x.t_s, step=x.step, iteration=x.iteration,
+                         positions_m=x.positions_m, proposed_neighbours=u.proposal,
+                         group_id=self.group_id)
+        peers = self.heard if u.iteration == 0 else set(self.neighbours)
+        u.expect = frozenset(peers - {self.id})
+        return Outgoing((msg,), u.expect)
+
+    def x_arrived(self, xs: Mapping[int, wire.AdmmX]) -> Outgoing:
+        """ADMM steps 2-4: the x that came (a missing neighbour keeps its last x); at the first
+        iteration the neighbour relation. Send the duals; collect the duals of ``expect``."""
+        self._advance(_Phase.X, _Phase.DUALS)
+        u = self._current()
+        got = {j: xs[j] for j in sorted(xs) if j in u.expect}
+        u.xs_used.append(tuple(got))
+        for j, m in got.items():
+            self.last_plans[j] = np.asarray(m.positions_m, dtype=float)
+        if u.iteration == 0:
+            self._set_neighbours(u.proposal, got)
+        self.planner.receive_x({j: m for j, m in got.items() if j in self.neighbours})
+        duals = self.planner.coordinate()
+        u.expect = frozenset(self.neighbours)
+        return Outgoing(tuple(duals.values()), u.expect)
+
+    def duals_arrived(self, duals: Mapping[int, wire.AdmmDual]) -> None:
+        """ADMM step 5: the duals addressed to this vehicle that came."""
+        u = self._current()
+        last = u.iteration + 1 >= u.iterations
+        self._advance(_Phase.DUALS, _Phase.CLASSIFY if last else _Phase.PREDICT)
+        got = {j: duals[j] for j in sorted(duals) if j in u.expect}
+        u.duals_used.append(tuple(got))
+        self.planner.receive_dual(got)
+        u.iteration += 1
+
+    def classify(self) -> Outgoing:
+        """The plan to fly (the solver's, else a fallback) and its homology class. Send the
+        GroupReport; collect the reports of ``expect`` (the vehicles heard)."""
+        self._advance(_Phase.CLASSIFY, _Phase.REPORTS)
+        u = self._current()
+        self.plan = self._plan_to_fly(u)
+        self.last_plans[self.id] = self.plan.positions_m
+        key_obs = hsignature.key_obstacles(u.obstacles, blocking_only=self.key_blocking_only)
+        self.hclass = hsignature.agent_class_key(self.plan.positions_m, self.goal_center_m,
+                                                 key_obs, axis_m=self.axis_m, t_s=u.t_s,
+                                                 cache=self.key_cache)
+        u.relation = hsignature.ClassRelation(self.goal_center_m, key_obs, axis_m=self.axis_m,
+                                              t_s=u.t_s, cache=self.key_cache)
+        report = wire.GroupReport(sender=self.id, t_s=u.t_s, step=u.step, hclass=self.hclass,
+                                  visible=tuple(sorted(self.heard)), members=self.group_members,
+                                  group_id=self.group_id, epoch=self.mission.epoch)
+        u.expect = frozenset(self.heard)
+        return Outgoing((report,), u.expect)
+
+    def reports_arrived(self, reports: Mapping[int, wire.GroupReport]) -> None:
+        """The group reports that came: the group view (with hysteresis), then arrival."""
+        self._advance(_Phase.REPORTS, _Phase.FINISH)
+        u = self._current()
+        got = {j: reports[j] for j in sorted(reports) if j in u.expect}
+        u.reports_used = tuple(got)
+        where = {j: self.last_positions[j] for j in self.heard | {self.id}}
+        assert u.relation is not None
+        view = self.groups.update(
+            self.hclass, {j: (r.hclass, set(r.visible)) for j, r in got.items()}, self.heard,
+            positions=where, same=u.relation.same,
+        )
+        if view.changed and tuple(view.members) != self.group_members:
+            log.info("agent %d step %d: group %s -> %s", self.id, u.step, self.group_members,
+                     view.members)
+            self.group_members = tuple(view.members)
+            self.group_id = view.group_id
+        # at the destination, slow, and flying a formation that holds every live vehicle (a
+        # sub-formation of a split has not arrived; a vehicle whose process died is not waited for)
+        dist = float(np.hypot(*(u.pos_m - self.mission.destination_m)))
+        speed = float(np.hypot(*u.vel_mps))
+        self.arrived = (
+            dist <= self.scenario.goal.arrival_tolerance_m
+            and speed <= self.scenario.goal.arrival_speed_mps
+            and u.alive | {self.id} <= set(self.mission.members)
+        )
+        if self.arrived and self.mode == "flying":
+            self.mode = "arrived"
+        elif not self.arrived and self.mode == "arrived":
+            self.mode = "flying"
+
+    def finish(self, timings: UpdateTimings, counters: Mapping[str, int]) -> wire.Telemetry:
+        """End the update: the telemetry to publish (with the driver's ``timings`` and the
+        bus's ``counters``), which lists the inputs the update used."""
+        self._advance(_Phase.FINISH, _Phase.IDLE)
+        u = self._current()
+        nb_pos = {j: self.last_positions[j] for j in self.neighbours if j in self.last_positions}
+        self.fitness_deg = fitness_term_deg(u.pos_m, nb_pos, self.mission.offsets_m)
+        primal, dual = self.planner.residuals
+        plan = self.plan
+        assert plan is not None
+        inputs = wire.UpdateInputs(
+            alive=tuple(sorted(u.alive)), states=tuple(sorted(self.heard)),
+            xs=tuple(u.xs_used), duals=tuple(u.duals_used), reports=u.reports_used,
+            world_t_s=u.world_t_s, epoch=self.mission.epoch)
+        self.updates += 1
+        self._u = None
+        log.debug("agent %d step %d: predict %.2f coord %.2f wait %.2f total %.2f ms, nb %s, "
+                  "group %s", self.id, u.step, timings.prediction_ms, timings.coordination_ms,
+                  timings.waiting_ms, timings.total_ms, self.neighbours, self.group_members)
+        return wire.Telemetry(
+            sender=self.id, t_s=u.t_s, step=u.step, mode=self.mode, pos_m=u.pos_m,
+            vel_mps=u.vel_mps, plan_m=plan.positions_m, neighbours=self.neighbours,
+            group_id=self.group_id, epoch=self.mission.epoch,
+            prediction_ms=timings.prediction_ms, coordination_ms=timings.coordination_ms,
+            waiting_ms=timings.waiting_ms, update_ms=timings.total_ms,
+            primal_residual=float(primal), dual_residual=float(dual),
+            fitness_deg=self.fitness_deg, solver_status=plan.status.name.lower(),
+            slack=float(plan.slack_max), arrived=self.arrived,
+            counters={str(a): int(b) for a, b in counters.items()},
+            members=tuple(self.group_members), inputs=inputs,
+        )
+
+    # ------------------------------------------------------------ helpers
+
+    def _advance(self, expected: _Phase, then: _Phase) -> None:
+        if self._phase is not expected:
+            raise RuntimeError(f"AgentCore {self.id}: {expected.value}() called while "
+                               f"{self._phase.value}() is due")
+        self._phase = then
+
+    def _current(self) -> _Update:
+        if self._u is None:
+            raise RuntimeError(f"AgentCore {self.id}: no control update in progress")
+        return self._u
+
+    def _propose_neighbours(self, p: np.ndarray, members: set[int]) -> tuple[int, ...]:
+        cands = [j for j in self.heard if j in members and j in self.last_positions]
+        cands.sort(key=lambda j: (float(np.hypot(*(self.last_positions[j] - p))), j))
+        return tuple(sorted(cands[: self.cfg.max_neighbours]))
+
+    def _set_neighbours(self, proposal: tuple[int, ...], xs: Mapping[int, wire.AdmmX]) -> None:
+        # the pair (i, j) is decided from both proposals alone, so both sides agree even while
+        # their group views differ for a period or two (hysteresis)
+        mine = set(proposal)
+        nbrs = {j for j, m in xs.items() if j in mine or self.id in set(m.proposed_neighbours)}
+        self.neighbours = tuple(sorted(nbrs))
+        self.planner.set_neighbours({j: self._offset(j) for j in self.neighbours})
+
+    def _offset(self, j: int) -> np.ndarray:
+        off = self.mission.offsets_m.get(j)
+        if off is not None:
+            return np.asarray(off, dtype=float)
+        # a neighbour outside the current assignment (e.g. just merged): nominal slots
+        slots = self.scenario.goal_positions()
+        return slots[self.id] - slots[j]
+
+    def _apply_assignment(self, k: int, a: wire.Assignment) -> None:
+        """Fly assignment ``a`` once its ``apply_step`` has come. The ground station names a
+        step a few periods ahead, so every vehicle of a group switches at the same step; one
+        that arrives after its step is flown at once (and said so)."""
+        if a.epoch <= self.mission.epoch or (0 <= k < a.apply_step):
+            return
+        if a.apply_step >= 0 and k > a.apply_step:
+            log.warning("agent %d step %d: assignment epoch %d arrived late (for step %d)",
+                        self.id, k, a.epoch, a.apply_step)
+        self.mission = mission_from_assignment(a)
+        self.planner.set_goal(self.mission.destination_m)
+        # the group view stays the vehicle's own (it may already have moved on); the assignment
+        # gives the destination and the formation offsets
+        log.info("agent %d: assignment epoch %d: group %d %s, destination %s", self.id, a.epoch,
+                 a.group_id, self.mission.members, np.round(self.mission.destination_m, 2))
+
+    def _plan_to_fly(self, u: _Update) -> FlightPlan:
+        """The planner's answer if usable; else the time-shifted previous plan while it lasts,
+        else brake and hold."""
+        result = self.planner.plan
+        if result.ok:
+            self.health &= ~wire.HEALTH_SOLVER_FALLBACK
+            return FlightPlan(u.t_s, np.asarray(result.positions_m, dtype=float),
+                              np.asarray(result.velocities_mps, dtype=float),
+                              result.inputs_mps2, result.status, result.slack_max, False)
+        self.fallbacks += 1
+        self.health |= wire.HEALTH_SOLVER_FALLBACK
+        log.warning("agent %d step %d: planner status %s; flying fallback", self.id, u.step,
+                    result.status.name)
+        prev = self.plan
+        if prev is not None:
+            steps = max(1, round((u.t_s - prev.t0_s) / self.cfg.ts_s))
+            if steps < len(prev.positions_m) - 1:
+                u_prev = prev.inputs_mps2
+                inputs = np.vstack([u_prev[steps:], np.zeros((min(steps, len(u_prev)), 2))])
+                return FlightPlan(u.t_s, shift_plan(prev.positions_m, steps),
+                                  shift_plan(prev.velocities_mps, steps), inputs,
+                                  SolveStatus.ERROR, 0.0, True)
+        hold = self.planner.hold_plan()
+        return FlightPlan(u.t_s, np.asarray(hold.positions_m, dtype=float),
+                          np.asarray(hold.velocities_mps, dtype=float), hold.inputs_mps2,
+                          hold.status, hold.slack_max, True)

@@ -1,0 +1,386 @@
+"""AgentCore: whole control updates of three cores (real planner, real CasADi) connected in
+memory, with a message of each kind going missing; the onboard driver runs the same update."""
+
+from __future__ import annotations
+
+import dataclasses
+import threading
+from collections.abc import Callable, Mapping
+from typing import TypeVar
+
+import numpy as np
+import pytest
+
+from onboard import wire
+from onboard.agent import OnboardAgent, WaitBudget
+from onboard.core import AgentCore, UpdateTimings
+from onboard.planner.dynamics import step as dyn_step
+from onboard.protocols import AgentBus
+from onboard.recording import ReplayTransport
+from onboard.replay import Recording, VerifyCounts, verify
+from onboard.scenario import ObstacleConfig, load_scenario
+from onboard.transport.bus import SwarmBus
+
+pytestmark = pytest.mark.unit
+
+M = TypeVar("M")
+SC = load_scenario("tower", count=3)
+N = SC.vehicles.count
+FIRST_ITERATIONS = SC.planner.admm_iterations + SC.planner.init_iterations
+
+#: drop(kind, sender, receiver, step, iteration) -> True if that message does not arrive
+Drop = Callable[[str, int, int, int, int], bool]
+
+
+def _world(sc=SC) -> wire.WorldMsg:
+    return wire.WorldMsg(sender=wire.SIM_ID, t_s=0.0,
+                         bottom_left_m=np.array(sc.world.bottom_left, dtype=float),
+                         top_right_m=np.array(sc.world.top_right, dtype=float),
+                         obstacles=sc.obstacles_at_start())
+
+
+class Swarm:
+    """Three cores updated in lockstep, phase by phase, over an in-memory bus: every message
+    of a phase reaches every core that expects it unless ``drop`` says it is lost. The
+    vehicles fly the first input of their plans (double integrator)."""
+
+    def __init__(self, sc=SC, drop: Drop | None = None) -> None:
+        self.sc = sc
+        self.drop: Drop = drop or (lambda *_: False)
+        self.cores = [AgentCore(i, sc) for i in range(N)]
+        self.pos = sc.start_positions().copy()
+        self.vel = np.zeros((N, 2))
+        self.world: wire.WorldMsg | None = _world(sc)
+        self.assignments: dict[int, wire.Assignment] = {}
+        self.flown: list[tuple[np.ndarray, np.ndarray]] = []  # (pos, vel) at each update
+        self.states: dict[int, list[wire.AgentState]] = {}
+        self.xs: dict[tuple[int, int], dict[int, wire.AdmmX]] = {}
+        self.duals: dict[tuple[int, int], dict[tuple[int, int], wire.AdmmDual]] = {}
+        self.reports: dict[int, dict[int, wire.GroupReport]] = {}
+        self.telemetry: dict[int, list[wire.Telemetry]] = {}
+
+    def _deliver(self, kind: str, k: int, it: int, receiver: int, expect,
+                 sent: Mapping[int, M]) -> dict[int, M]:
+        return {j: m for j, m in sent.items()
+                if j in expect and not self.drop(kind, j, receiver, k, it)}
+
+    def update(self, k: int) -> list[wire.Telemetry]:
+        t_s = k * self.sc.planner.ts_s
+        cores = self.cores
+        self.flown.append((self.pos.copy(), self.vel.copy()))
+        states = [c.begin_update(k, t_s, self.pos[i].copy(), self.vel[i].copy(),
+                                 None if self.drop("assign", wire.GROUND_ID, i, k, 0)
+                                 else self.assignments.get(i))
+                  for i, c in enumerate(cores)]
+        self.states[k] = states
+        for i, c in enumerate(cores):
+            world = None if self.drop("world", wire.SIM_ID, i, k, 0) else self.world
+            c.states_arrived(self._deliver("state", k, 0, i, set(range(N)) - {i},
+                                           dict(enumerate(states))), range(N), world)
+        for it in range(cores[0].iterations):
+            outs = [c.predict() for c in cores]
+            self.xs[(k, it)] = sent = {i: o.messages[0] for i, o in enumerate(outs)}
+            outs = [c.x_arrived(self._deliver("x", k, it, i, outs[i].expect, sent))
+                    for i, c in enumerate(cores)]
+            self.duals[(k, it)] = {(d.sender, d.receiver): d for o in outs for d in o.messages}
+            for i, c in enumerate(cores):
+                mine = {d.sender: d for o in outs for d in o.messages if d.receiver == i}
+                c.duals_arrived(self._deliver("dual", k, it, i, outs[i].expect, mine))
+        outs = [c.classify() for c in cores]
+        self.reports[k] = sent = {i: o.messages[0] for i, o in enumerate(outs)}
+        for i, c in enumerate(cores):
+            c.reports_arrived(self._deliver("group", k, 0, i, outs[i].expect, sent))
+        self.telemetry[k] = tel = [c.finish(UpdateTimings(), {}) for c in cores]
+        u = np.array([c.plan.inputs_mps2[0] for c in cores])
+        self.pos, self.vel = dyn_step(self.pos, self.vel, u, ts_s=self.sc.planner.ts_s)
+        return tel
+
+    def run(self, steps: int) -> Swarm:
+        for k in range(steps):
+            self.update(k)
+        return self
+
+
+@pytest.fixture(scope="module")
+def reference() -> Swarm:
+    """Four updates with nothing lost."""
+    return Swarm().run(4)
+
+
+def _assert_plan_ok(sc, tel: wire.Telemetry, core: AgentCore | None = None) -> None:
+    """The telemetry's plan is a finite solver answer from where the vehicle was; with the
+    ``core`` (that has just sent ``tel``), its plan is that one and within the bounds."""
+    assert tel.solver_status == "converged" and np.all(np.isfinite(tel.plan_m))
+    np.testing.assert_array_equal(tel.plan_m[0], tel.pos_m)  # row 0: where it is
+    if core is None:
+        return
+    plan = core.plan
+    assert plan is not None and not plan.fallback
+    np.testing.assert_array_equal(tel.plan_m, plan.positions_m)
+    assert np.max(np.linalg.norm(plan.velocities_mps, axis=1)) <= sc.vehicles.max_speed_mps + 1e-6
+    assert np.max(np.linalg.norm(plan.inputs_mps2, axis=1)) <= sc.vehicles.max_accel_mps2 + 1e-6
+
+
+# ---------------------------------------------------------------- nothing lost
+
+
+def test_three_cores_hear_each_other_and_agree(reference: Swarm) -> None:
+    for k, tel in reference.telemetry.items():
+        its = FIRST_ITERATIONS if k == 0 else SC.planner.admm_iterations
+        for i, t in enumerate(tel):
+            others = tuple(j for j in range(N) if j != i)
+            _assert_plan_ok(SC, t, reference.cores[i] if k == max(reference.telemetry) else None)
+            assert t.neighbours == others and t.members == (0, 1, 2) and t.epoch == 0
+            assert t.inputs == wire.UpdateInputs(
+                alive=others, states=others, xs=(others,) * its, duals=(others,) * its,
+                reports=others, world_t_s=0.0, epoch=0)
+            assert reference.states[k][i].step == k and reference.states[k][i].health == 0
+            report = reference.reports[k][i]
+            assert report.visible == others and report.members == (0, 1, 2)
+        # every core sent each neighbour a dual at every iteration, and its x to all
+        for it in range(its):
+            assert set(reference.duals[(k, it)]) == {(i, j) for i in range(N) for j in range(N)
+                                                     if i != j}
+            assert all(x.iteration == it and x.step == k for x in reference.xs[(k, it)].values())
+    # the formation moves towards the goal
+    first, last = reference.flown[0][0], reference.pos
+    assert np.all(last[:, 0] > first[:, 0])
+
+
+def test_the_core_is_deterministic(reference: Swarm) -> None:
+    again = Swarm().run(4)
+    for k in reference.telemetry:
+        for a, b in zip(reference.telemetry[k], again.telemetry[k], strict=True):
+            np.testing.assert_array_equal(a.plan_m, b.plan_m)
+            assert a.inputs == b.inputs and a.fitness_deg == b.fitness_deg
+
+
+def test_phases_out_of_turn_are_refused() -> None:
+    core = AgentCore(0, SC)
+    with pytest.raises(RuntimeError, match="no control update in progress"):
+        _ = core.iterations
+    with pytest.raises(RuntimeError, match=r"predict\(\) called while begin_update\(\) is due"):
+        core.predict()
+    core.begin_update(0, 0.0, SC.start_positions()[0], np.zeros(2), None)
+    with pytest.raises(RuntimeError, match=r"classify\(\) called while states_arrived\(\)"):
+        core.classify()
+
+
+# ---------------------------------------------------------------- one message lost
+
+
+def _lose(kind: str, sender: int, receiver: int, step: int, iteration: int = 0) -> Drop:
+    def drop(kd: str, s: int, r: int, k: int, it: int) -> bool:
+        return (kd, s, r, k, it) == (kind, sender, receiver, step, iteration)
+
+    return drop
+
+
+def test_a_lost_state_means_that_vehicle_is_not_heard(reference: Swarm) -> None:
+    sw = Swarm(drop=_lose("state", 2, 0, step=2)).run(4)
+    t0, t2 = sw.telemetry[2][0], sw.telemetry[2][2]
+    assert t0.inputs.states == (1,) and t0.inputs.alive == (1, 2)  # alive, but not heard
+    assert sw.reports[2][0].visible == (1,)
+    # vehicle 0 neither waits for 2's x nor proposes it; 2 still proposes 0 and pairs with it
+    assert sw.xs[(2, 0)][0].proposed_neighbours == (1,)
+    assert t0.inputs.xs == ((1,), (1,)) and t0.neighbours == (1,)
+    assert t2.neighbours == (0, 1)
+    # 2 waits for duals from 0 that never come (0 does not pair with it this step)
+    assert t2.inputs.duals == ((1,), (1,)) and (0, 2) not in sw.duals[(2, 0)]
+    for i in range(N):
+        _assert_plan_ok(SC, sw.telemetry[2][i])
+    # the step before is untouched, and the next step hears everyone again
+    np.testing.assert_array_equal(sw.telemetry[1][0].plan_m, reference.telemetry[1][0].plan_m)
+    assert sw.telemetry[3][0].inputs.states == (1, 2)
+
+
+def test_a_lost_x_leaves_that_neighbour_out_of_the_iteration(reference: Swarm) -> None:
+    sw = Swarm(drop=_lose("x", 2, 0, step=2, iteration=1)).run(3)
+    t0 = sw.telemetry[2][0]
+    assert t0.inputs.xs == ((1, 2), (1,))  # 2's x of iteration 1 was not used
+    assert all(t.neighbours == tuple(j for j in range(N) if j != i)
+               for i, t in enumerate(sw.telemetry[2]))  # the pairs stand
+    ref_duals, duals = reference.duals[(2, 1)], sw.duals[(2, 1)]
+    # everything before the loss, and all the others do at that iteration, agree
+    for i in range(N):
+        np.testing.assert_array_equal(sw.xs[(2, 1)][i].positions_m,
+                                      reference.xs[(2, 1)][i].positions_m)
+    for pair in [(1, 0), (1, 2), (2, 0), (2, 1)]:
+        np.testing.assert_array_equal(duals[pair].z_m, ref_duals[pair].z_m)
+    # vehicle 0 still answers 2 (with 2's plan of iteration 0), so its duals differ
+    assert (0, 2) in duals
+    assert not np.array_equal(duals[(0, 2)].z_m, ref_duals[(0, 2)].z_m)
+    # the plan it flies is its prediction of that iteration, made before the loss
+    np.testing.assert_array_equal(t0.plan_m, reference.telemetry[2][0].plan_m)
+    for i in range(N):
+        _assert_plan_ok(SC, sw.telemetry[2][i], sw.cores[i])
+
+
+def test_a_lost_dual_keeps_the_last_one(reference: Swarm) -> None:
+    sw = Swarm(drop=_lose("dual", 2, 0, step=2, iteration=0)).run(3)
+    t0 = sw.telemetry[2][0]
+    assert t0.inputs.duals == ((1,), (1, 2))
+    # 0's next prediction uses 2's dual of the step before; the others' do not change
+    assert not np.array_equal(sw.xs[(2, 1)][0].positions_m, reference.xs[(2, 1)][0].positions_m)
+    for i in (1, 2):
+        np.testing.assert_array_equal(sw.xs[(2, 1)][i].positions_m,
+                                      reference.xs[(2, 1)][i].positions_m)
+    for i in range(N):
+        _assert_plan_ok(SC, sw.telemetry[2][i], sw.cores[i])
+
+
+def test_lost_group_reports_split_the_view_only_after_the_hysteresis() -> None:
+    h = SC.planner.split_hysteresis
+
+    def drop(kind: str, s: int, r: int, k: int, _it: int) -> bool:
+        return kind == "group" and (s, r) == (2, 0) and k >= 1
+
+    sw = Swarm(drop=drop).run(1 + h)
+    for k in range(1, 1 + h):
+        tel = sw.telemetry[k][0]
+        assert tel.inputs.reports == (1,)
+        # without 2's report vehicle 0 cannot tell that 2 shares its class
+        assert tel.members == ((0, 1) if k == h else (0, 1, 2)), k
+        assert sw.telemetry[k][1].members == (0, 1, 2)
+
+
+def test_a_lost_world_plans_with_the_scenario_obstacles() -> None:
+    # the world the simulator publishes has a block right ahead of the formation
+    block = ObstacleConfig(center=(5.0, 0.0), size=(1.0, 6.0), name="block")
+    sc = dataclasses.replace(SC, obstacles=(*SC.obstacles, block))
+    with_world = Swarm(sc).run(1)
+    none = Swarm(sc, drop=lambda kind, _s, r, _k, _it: kind == "world" and r == 0)
+    none.world = _world(SC)  # the others hear of a world without the block
+    none.run(1)
+    t0 = none.telemetry[0][0]
+    assert t0.inputs.world_t_s is None
+    assert none.cores[0].health & wire.HEALTH_NO_WORLD
+    assert none.cores[0].state_message(0, 0.1, np.zeros(2), np.zeros(2)).health \
+        == wire.HEALTH_NO_WORLD
+    # vehicle 0 planned with the block (the scenario's obstacles), the others without it
+    def names(swarm: Swarm, i: int) -> set[str]:
+        return {o.name for o in swarm.cores[i].planner.obstacles_in_use}
+
+    assert "block" in names(none, 0) and "block" in names(with_world, 0)
+    assert "block" not in names(none, 1) and "block" in names(with_world, 1)
+    _assert_plan_ok(sc, t0, none.cores[0])
+
+
+def _assignment(i: int, epoch: int, apply_step: int, shift_m: float) -> wire.Assignment:
+    slots = SC.goal_positions() + np.array([0.0, shift_m])
+    return wire.Assignment(
+        sender=wire.GROUND_ID, t_s=0.0, receiver=i, epoch=epoch, group_id=0,
+        members=tuple(range(N)), destination_m=slots[i],
+        group_center_m=np.asarray(SC.goal.center, dtype=float) + np.array([0.0, shift_m]),
+        offsets_m={j: slots[i] - slots[j] for j in range(N) if j != i}, apply_step=apply_step)
+
+
+def test_a_lost_assignment_keeps_the_vehicle_on_its_epoch() -> None:
+    sw = Swarm(drop=lambda kind, _s, r, k, _it: kind == "assign" and r == 2 and k < 3)
+    sw.assignments = {i: _assignment(i, 1, apply_step=2, shift_m=4.0) for i in range(N)}
+    sw.run(4)
+    epochs = {k: [t.epoch for t in tel] for k, tel in sw.telemetry.items()}
+    assert epochs[1] == [0, 0, 0]  # its step has not come
+    assert epochs[2] == [1, 1, 0]  # vehicle 2 has not got it
+    assert epochs[3] == [1, 1, 1]  # it came late: flown at once
+    assert [t.inputs.epoch for t in sw.telemetry[2]] == [1, 1, 0]
+    np.testing.assert_array_equal(sw.cores[0].planner.goal_m, sw.assignments[0].destination_m)
+
+
+# ---------------------------------------------------------------- replay of a core
+
+
+def _recording(sw: Swarm, me: int) -> Recording:
+    """Everything the swarm sent (what a recorder that misses nothing holds), for ``me``."""
+    rec = Recording(me)
+    for msg in (sw.world, *sw.assignments.values()):
+        rec.add(msg)
+    for k in sw.telemetry:
+        for msg in (*sw.states[k], *sw.reports[k].values(), *sw.telemetry[k]):
+            rec.add(msg)
+    for by_sender in (*sw.xs.values(), *sw.duals.values()):
+        for msg in by_sender.values():
+            rec.add(msg)
+    return rec
+
+
+def test_replay_matches_bit_for_bit_on_what_each_update_used(reference: Swarm) -> None:
+    for me in range(N):
+        counts = VerifyCounts()
+        done, diff = verify(SC, _recording(reference, me), tol=0.0, counts=counts)
+        assert diff is None and done == 3  # the last update is left out
+        assert counts.unrecorded == 0 and counts.messages > 0
+    # a message the radio lost at the receiver is in the recording, but not used: not fed
+    lost = Swarm(drop=_lose("x", 2, 0, step=2, iteration=1)).run(4)
+    assert verify(SC, _recording(lost, 0), tol=0.0) == (3, None)
+    # an assignment flown from its step on, one vehicle getting it late
+    late = Swarm(drop=lambda kind, _s, r, k, _it: kind == "assign" and r == 2 and k < 3)
+    late.assignments = {i: _assignment(i, 1, apply_step=2, shift_m=4.0) for i in range(N)}
+    late.run(5)
+    assert all(verify(SC, _recording(late, me), tol=0.0) == (4, None) for me in range(N))
+
+
+def test_replay_says_incomplete_when_the_recording_lacks_an_input(reference: Swarm) -> None:
+    rec = _recording(reference, 1)
+    del rec.xs[(2, 1)][0]  # the recorder missed vehicle 0's x of step 2, iteration 1
+    done, diff = verify(SC, rec, tol=0.0)
+    assert done == 2 and diff is not None and diff.incomplete
+    assert str(diff) == ("step 2: the recording lacks admm/x iteration 1 of vehicle 0, which "
+                         "the vehicle used")
+    rec = _recording(reference, 1)
+    del rec.telemetry[1]
+    done, diff = verify(SC, rec, tol=0.0)
+    assert done == 1 and diff.incomplete and "lacks the telemetry of vehicle 1" in str(diff)
+    rec = _recording(reference, 1)
+    rec.worlds.clear()
+    done, diff = verify(SC, rec, tol=0.0)
+    assert done == 0 and diff.incomplete and "world message of t = 0.0 s" in str(diff)
+
+
+def test_replay_reports_a_mismatch_of_what_the_vehicle_sent(reference: Swarm) -> None:
+    rec = _recording(reference, 1)
+    x = rec.xs[(2, 0)][1]
+    rec.xs[(2, 0)][1] = dataclasses.replace(x, positions_m=x.positions_m + np.array([0.01, 0.0]))
+    done, diff = verify(SC, rec, tol=1e-6)
+    assert done == 2 and diff is not None and not diff.incomplete
+    assert str(diff).startswith("step 2: admm/x iteration 0: plan differs by 0.01 m")
+
+
+# ---------------------------------------------------------------- the onboard driver
+
+
+def test_the_onboard_driver_runs_the_same_updates_over_swarm_buses(reference: Swarm) -> None:
+    """Three OnboardAgents on SwarmBuses of one in-process transport, each update in its own
+    thread (the waits block until the peers' messages came): the telemetry is the lockstep
+    reference's, bit for bit."""
+    transport = ReplayTransport(samples=[])
+    buses = [SwarmBus(transport, SC.swarm_id, i) for i in range(N)]
+    ground = SwarmBus(transport, SC.swarm_id, wire.GROUND_ID, subscribe_admm=False)
+    sim = SwarmBus(transport, SC.swarm_id, wire.SIM_ID, subscribe_admm=False)
+    got: list[wire.Telemetry] = []
+    ground.on(wire.Telemetry, got.append)
+    for b in (*buses, ground, sim):
+        b.start()
+    sim.publish(_world())
+    assert all(isinstance(b, AgentBus) for b in buses)
+    agents = [OnboardAgent(i, SC, autopilot=None, bus=buses[i], lockstep=True)  # type: ignore[arg-type]
+              for i in range(N)]
+    assert agents[0].budget == WaitBudget.for_planner(SC.planner, lockstep=True)
+    for k, (pos, vel) in enumerate(reference.flown):
+        threads = [threading.Thread(target=a.control_update,
+                                    args=(k, k * SC.planner.ts_s, pos[i].copy(), vel[i].copy()))
+                   for i, a in enumerate(agents)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(timeout=30.0)
+        assert not any(t.is_alive() for t in threads)
+    assert len(got) == N * len(reference.flown)
+    for tel in got:
+        ref = reference.telemetry[tel.step][tel.sender]
+        np.testing.assert_array_equal(tel.plan_m, ref.plan_m)
+        assert tel.inputs == ref.inputs and tel.neighbours == ref.neighbours
+        assert tel.update_ms >= tel.prediction_ms + tel.coordination_ms > 0.0
+        assert tel.counters["sent"] > 0
+    for b in (*buses, ground, sim):
+        b.close()

@@ -10,19 +10,29 @@ Its assignments are then compared with the ``gs/assign/*`` samples of the record
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
 from groundstation.controller import Controller
+from groundstation.report import scenario_from_summary
 from onboard import wire
 from onboard.auth import SwarmKey
-from onboard.errors import DecodeError
-from onboard.recording import SOURCE_DATA, RecordedSample, ReplayTransport, read_recording
-from onboard.scenario import Scenario
+from onboard.errors import ConfigError, DecodeError
+from onboard.recording import (
+    SOURCE_DATA,
+    SOURCE_LIVELINESS,
+    RecordedSample,
+    ReplayTransport,
+    read_recording,
+)
+from onboard.scenario import Scenario, builtin_scenarios, load_scenario
+from onboard.transport.bus import SwarmBus
 
 log = logging.getLogger(__name__)
 
@@ -106,9 +116,6 @@ def replay_controller(
     ``alive/<GROUND_ID>``): a fresh one for every such window, as a restarted ground station
     starts afresh. A recording without the ground station's token is replayed whole.
     """
-    from onboard.recording import SOURCE_LIVELINESS
-    from onboard.transport.bus import SwarmBus
-
     sid = swarm_id or scenario.swarm_id
     gs_key = wire.key_alive(sid, wire.GROUND_ID)
     inputs = [s for s in samples if "/gs/assign/" not in s.key]
@@ -160,17 +167,9 @@ def replay_controller(
 def infer_scenario(path: str | os.PathLike[str]) -> Scenario:
     """The scenario of a recording: the parameters in a ``summary.json`` beside it (a launcher
     run folder), else the built-in scenario named like the swarm id of its keys."""
-    import json
-    from pathlib import Path
-
-    from onboard.errors import ConfigError
-    from onboard.scenario import builtin_scenarios, load_scenario
-
     p = Path(path)
     summary = p.parent / "summary.json"
     if summary.exists():
-        from groundstation.report import scenario_from_summary
-
         try:
             sc = scenario_from_summary(json.loads(summary.read_text(encoding="utf-8")))
         except (OSError, ValueError) as e:

@@ -13,7 +13,15 @@ import sys
 import threading
 from collections.abc import Sequence
 
+from onboard import wire
+from onboard.agent import OnboardAgent
+from onboard.auth import SwarmKey
 from onboard.errors import ConfigError
+from onboard.mavlink_adapter import Autopilot
+from onboard.replay import replay_main
+from onboard.scenario import load_scenario
+from onboard.transport.bus import SwarmBus
+from onboard.transport.linkfilter import LinkFilter
 from onboard.transport.zenoh_transport import DEFAULT_BASE_PORT, open_transport
 
 log = logging.getLogger("onboard")
@@ -76,8 +84,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     if argv and argv[0] == "replay":
         args = build_replay_parser().parse_args(argv[1:])
         _setup_logging(args.log_level, args.id)
-        from onboard.replay import replay_main
-
         try:
             return replay_main(args)
         except ConfigError as e:
@@ -96,13 +102,6 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 def run(args: argparse.Namespace) -> int:
-    from onboard.agent import OnboardAgent
-    from onboard.auth import SwarmKey
-    from onboard.mavlink_adapter import Autopilot
-    from onboard.scenario import load_scenario
-    from onboard.transport.bus import SwarmBus
-    from onboard.transport.linkfilter import LinkFilter
-
     scenario = load_scenario(args.scenario, count=args.count, overrides=args.overrides)
     n = scenario.vehicles.count
     if not 0 <= args.id < n:
@@ -128,8 +127,6 @@ def run(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGTERM, _on_signal)
     signal.signal(signal.SIGINT, _on_signal)
-    from onboard import wire
-
     wait_for = tuple(wire.GROUND_ID if w == "gs" else int(w) if w.isdigit() else w
                      for w in args.wait_for)
     agent = OnboardAgent(args.id, scenario, autopilot, bus, lockstep=args.lockstep,

@@ -48,6 +48,7 @@ from onboard.transport.base import (
     Token,
     Transport,
 )
+from onboard.transport.zenoh_transport import open_transport
 
 log = logging.getLogger(__name__)
 
@@ -600,7 +601,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     logging.basicConfig(
         level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s"
     )
-    from onboard.transport.zenoh_transport import open_transport
 
     stop = threading.Event()
 

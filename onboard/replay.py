@@ -30,9 +30,11 @@ from typing import TypeVar
 import numpy as np
 
 from onboard import wire
+from onboard.auth import SwarmKey
 from onboard.core import AgentCore, UpdateTimings
 from onboard.errors import ConfigError, DecodeError
-from onboard.scenario import Scenario
+from onboard.recording import read_recording
+from onboard.scenario import Scenario, load_scenario
 
 log = logging.getLogger(__name__)
 
@@ -90,9 +92,7 @@ class Recording:
         return sorted(mine | set(self.telemetry))
 
 
-def load_recording(path: str, me: int, key=None) -> Recording:
-    from onboard.recording import read_recording
-
+def load_recording(path: str, me: int, key: SwarmKey | None = None) -> Recording:
     rec = Recording(me)
     for sample in read_recording(path):
         if "/alive/" in sample.key:
@@ -345,9 +345,6 @@ def verify(scenario: Scenario, rec: Recording, *, tol: float, max_steps: int | N
 
 
 def replay_main(args: argparse.Namespace) -> int:
-    from onboard.auth import SwarmKey
-    from onboard.scenario import load_scenario
-
     scenario = load_scenario(args.scenario, count=args.count, overrides=args.overrides)
     if not 0 <= args.id < scenario.vehicles.count:
         raise ConfigError(f"--id {args.id}: expected a vehicle id in [0, "

@@ -3,9 +3,9 @@
 The launcher runs the simulator in its own process and starts, as child processes, the
 recorder, the ground-station controller and one onboard process per vehicle, each with its own
 log. It supervises them (a child that dies unexpectedly is reported with the tail of its log),
-shows a progress line, injects faults (``--kill I@T``), stops everything cleanly, and writes the
-run folder: ``summary.json``, ``traffic.mcap``, ``vehicle<i>.tlog``, ``ground_truth.csv``,
-``trajectories.png`` and ``logs/``.
+shows a progress line, injects faults (``--kill I@T``, ``--kill-gs T[:R]``), stops everything
+cleanly, and writes the run folder: ``summary.json``, ``traffic.mcap``, ``vehicle<i>.tlog``,
+``ground_truth.csv``, ``trajectories.png`` and ``logs/``.
 
 The library takes typed options: ``launch(LaunchOptions(scenario="tower", lockstep=True))``.
 The command line (``swarm-sim launch``, in :mod:`sim_bridge.cli`) parses argv into them;

@@ -22,7 +22,17 @@ import sys
 import time
 from collections.abc import Sequence
 
+import casadi
 import numpy as np
+import scipy
+
+from onboard.planner.admm import AdmmAgent
+from onboard.planner.central import joint_cost, solve_central
+from onboard.planner.harness import Harness
+from onboard.planner.hsignature import ObstacleCache, plan_class_key
+from onboard.planner.metrics import neighbour_set
+from onboard.scenario import ObstacleConfig, load_scenario
+from onboard.world import Obstacle
 
 log = logging.getLogger(__name__)
 
@@ -37,7 +47,6 @@ def _stats(values: Sequence[float]) -> dict[str, float]:
 
 def bench_scenario(count: int = 5):
     """The benchmark's world: N = 20, ``count`` agents, two walls and a block."""
-    from onboard.scenario import ObstacleConfig, load_scenario
 
     sc = load_scenario("empty", count=count)
     obstacles = (
@@ -53,7 +62,6 @@ def bench_scenario(count: int = 5):
 
 
 def _harness_timings(scenario, *, backend: str, iterations: int, steps: int):
-    from onboard.planner.harness import Harness
 
     h = Harness(scenario, backend=backend, iterations=iterations)
     res = h.run(steps, stop_on_arrival=False)
@@ -61,8 +69,6 @@ def _harness_timings(scenario, *, backend: str, iterations: int, steps: int):
 
 
 def _machine() -> dict[str, object]:
-    import casadi
-    import scipy
 
     cpu = platform.processor() or ""
     try:
@@ -81,8 +87,6 @@ def _machine() -> dict[str, object]:
 def hsignature_timings(counts=(10, 100, 1000), repeats: int = 50) -> dict[str, float]:
     """Median time [ms] of the class key of a 50-point plan among ``count`` obstacles (with a
     warm :class:`ObstacleCache`, as an agent keeps one)."""
-    from onboard.planner.hsignature import ObstacleCache, plan_class_key
-    from onboard.world import Obstacle
 
     rng = np.random.default_rng(0)
     out = {}
@@ -104,9 +108,6 @@ def hsignature_timings(counts=(10, 100, 1000), repeats: int = 50) -> dict[str, f
 def central_gap(scenario, iterations: int = 200, rho: float = 20.0) -> dict[str, float]:
     """Relative gap of the distributed solution to the centralised IPOPT optimum on the
     benchmark world's first (static) problem, after ``iterations`` ADMM iterations."""
-    from onboard.planner.admm import AdmmAgent
-    from onboard.planner.central import joint_cost, solve_central
-    from onboard.planner.metrics import neighbour_set
 
     n = scenario.vehicles.count
     cfg = dataclasses.replace(scenario.planner, rho=rho)

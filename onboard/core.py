@@ -181,6 +181,9 @@ class AgentCore:
         self.key_blocking_only = key_blocking_only
         self.planner = planner or AdmmAgent(agent_id, scenario.planner, scenario.vehicles)
         self.key_cache = hsignature.ObstacleCache()  # the class keys' arrays per obstacle set
+        # the scenario's obstacles, made once: planned with while no world message has come
+        # (one set of objects, so the key cache, which matches obstacles by identity, hits)
+        self._start_obstacles = scenario.obstacles_at_start()
         n = scenario.vehicles.count
         self.groups = GroupTracker(agent_id, self.cfg.split_hysteresis,
                                    self.cfg.merge_hysteresis, initial_members=range(n))
@@ -279,7 +282,7 @@ class AgentCore:
         for j in u.alive:
             self.lost_agents.pop(j, None)
         if world is None:
-            u.obstacles = self.scenario.obstacles_at_start()
+            u.obstacles = self._start_obstacles
             self.health |= wire.HEALTH_NO_WORLD
         else:
             u.obstacles, u.world_t_s = world.obstacles, world.t_s

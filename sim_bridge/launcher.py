@@ -40,7 +40,7 @@ from onboard.errors import ConfigError
 from onboard.planner.grouping import Partition, agreed_partition, group_changes
 from onboard.scenario import Scenario, load_scenario, scenario_to_dict
 from onboard.transport.bus import SwarmBus
-from onboard.transport.zenoh_transport import DEFAULT_BASE_PORT, open_transport
+from onboard.transport.zenoh_transport import DEFAULT_BASE_PORT, ROLE_OFFSETS, open_transport
 from sim_bridge.referee import Referee
 from sim_bridge.simulator import Simulator
 
@@ -96,6 +96,31 @@ def _invalid(name: str, value: object, expected: str) -> ConfigError:
 
 def _is_int(v: object) -> bool:
     return isinstance(v, int) and not isinstance(v, bool)
+
+
+def ephemeral_port_range(path: Path = Path("/proc/sys/net/ipv4/ip_local_port_range"),
+                         ) -> tuple[int, int] | None:
+    """The kernel's range of ports for outgoing connections (``ip_local_port_range``), or None
+    where it cannot be read."""
+    try:
+        lo, hi = (int(v) for v in path.read_text().split())
+    except (OSError, ValueError):
+        return None
+    return lo, hi
+
+
+def warn_if_ephemeral(what: str, first: int, last: int,
+                      rng: tuple[int, int] | None = None) -> bool:
+    """Warn (and return True) when ports ``first..last`` meet the ephemeral range ``rng``
+    (default: the kernel's): any outgoing connection on the machine may then hold one of them,
+    and a process of the run fails to listen on it."""
+    rng = rng or ephemeral_port_range()
+    hit = rng is not None and first <= rng[1] and last >= rng[0]
+    if hit:
+        log.warning("%s ports %d..%d overlap the kernel's ephemeral range %d..%d: a listener may "
+                    "find its port taken by an outgoing connection ('Address already in use'); "
+                    "choose base ports below %d", what, first, last, rng[0], rng[1], rng[0])
+    return hit
 
 
 def _is_seconds(v: object) -> bool:
@@ -440,6 +465,9 @@ class Launcher:
         return o
 
     def start_children(self) -> None:
+        warn_if_ephemeral("Zenoh", self.zenoh_base, self.zenoh_base + ROLE_OFFSETS["monitor"])
+        mav = self.scenario.sim.base_port
+        warn_if_ephemeral("MAVLink", mav, mav + self.n)
         env = dict(os.environ)
         env["PYTHONUNBUFFERED"] = "1"
         env.setdefault("OMP_NUM_THREADS", "1")

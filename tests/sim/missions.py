@@ -16,6 +16,12 @@ from pathlib import Path
 import pytest
 
 _PORTS = itertools.count()
+ZENOH_BASE = 26000  # below the kernel's ephemeral range (32768..): no outgoing connection holds it
+
+
+def mission_ports(k: int) -> tuple[int, int]:
+    """The MAVLink and Zenoh base ports of the ``k``-th mission of the session."""
+    return 21000 + 100 * k, ZENOH_BASE + 200 * k
 
 
 @dataclass(frozen=True)
@@ -41,10 +47,10 @@ class Mission:
 
 def fly(out: Path, scenario: str, *extra: str, timeout_s: float = 240.0) -> Mission:
     """Fly one lockstep mission; return its exit code and summary."""
-    k = next(_PORTS)
+    mav_base, zenoh_base = mission_ports(next(_PORTS))
     argv = [sys.executable, "-m", "sim_bridge.cli", "launch", "--scenario", scenario,
             "--lockstep", "--out", str(out), "--quiet", "--log-level", "WARNING",
-            "--base-port", str(21000 + 100 * k), "--zenoh-base-port", str(32000 + 200 * k),
+            "--base-port", str(mav_base), "--zenoh-base-port", str(zenoh_base),
             *extra]
     proc = subprocess.run(argv, capture_output=True, text=True, timeout=timeout_s,
                           stdin=subprocess.DEVNULL)

@@ -8,7 +8,7 @@ import pytest
 
 from onboard.transport.zenoh_transport import DEFAULT_BASE_PORT
 from sim_bridge.cli import build_launch_parser, launch_options
-from sim_bridge.launcher import KillSpec, LaunchOptions
+from sim_bridge.launcher import KillSpec, LaunchOptions, ephemeral_port_range, warn_if_ephemeral
 
 pytestmark = pytest.mark.unit
 
@@ -55,3 +55,24 @@ def test_a_bad_flag_value_names_the_field():
         _parse(["--speed", "-1"])
     with pytest.raises(ValueError, match="--kill"):
         _parse(["--kill", "three@12"])
+
+
+def test_port_plans_in_the_ephemeral_range_are_warned_about(tmp_path, caplog):
+    f = tmp_path / "range"
+    f.write_text("32768\t60999\n")
+    assert ephemeral_port_range(f) == (32768, 60999)
+    assert ephemeral_port_range(tmp_path / "absent") is None
+    assert warn_if_ephemeral("Zenoh", 32700, 32803, (32768, 60999))
+    assert "32700..32803" in caplog.text and "below 32768" in caplog.text
+    assert not warn_if_ephemeral("Zenoh", 26000, 26103, (32768, 60999))
+
+
+def test_the_sim_tier_port_plans_stay_below_the_ephemeral_range():
+    # a sim-tier mission's listener once found its port held by an outgoing connection
+    from onboard.transport.zenoh_transport import ROLE_OFFSETS
+    from tests.sim.missions import mission_ports
+    rng = ephemeral_port_range() or (32768, 60999)
+    for k in range(20):  # far more missions than the sim tier flies
+        mav, zen = mission_ports(k)
+        assert not warn_if_ephemeral("Zenoh", zen, zen + ROLE_OFFSETS["monitor"], rng)
+        assert not warn_if_ephemeral("MAVLink", mav, mav + 99, rng)

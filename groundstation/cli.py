@@ -8,6 +8,11 @@
     swarm-gs report   RUN_DIR                 trajectories.png and a printed summary
 
 Common options: --scenario, --swarm-id, --zenoh-config FILE, --zenoh-base-port, --key FILE.
+
+``run`` publishes to the swarm: it refuses to start without a swarm key (``--key FILE`` or
+``$SWARM_KEY``) unless ``--insecure`` is given (exit code 2 with a message naming the flags).
+The other commands only read the swarm's traffic or a recording (a replay republishes recorded
+payloads as they are) and need no key; the monitor warns when it runs without one.
 """
 
 from __future__ import annotations
@@ -25,7 +30,7 @@ from groundstation.controller import Controller, open_ground_bus
 from groundstation.monitor import MONITOR_ID, MonitorModel, run_live, snapshot_lines, wait_for_data
 from groundstation.replay import infer_scenario, verify_recording
 from groundstation.report import render_report
-from onboard.auth import SwarmKey
+from onboard.auth import INSECURE_FLAG, SwarmKey
 from onboard.errors import ConfigError
 from onboard.recording import Recorder, ReplayPublisher
 from onboard.scenario import Scenario, load_scenario
@@ -58,6 +63,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="re-send an unacknowledged assignment this often [s]")
     r.add_argument("--lossless", action="store_true",
                    help="block instead of dropping under congestion (lockstep simulation)")
+    r.add_argument(INSECURE_FLAG, action="store_true",
+                   help="run without a swarm key: send and accept messages unauthenticated")
 
     m = sub.add_parser("monitor", help="live terminal dashboard")
     _common(m)
@@ -116,9 +123,9 @@ def _stop_on_signals() -> threading.Event:
 
 
 def _open_bus(args: argparse.Namespace, scenario: Scenario, role: str, self_id: int = GROUND_ID,
-              *, lossless: bool = False):
+              *, key: SwarmKey | None, lossless: bool = False):
     return open_ground_bus(scenario, role=role, zenoh_config=args.zenoh_config,
-                           base_port=args.zenoh_base_port, key_file=args.key,
+                           base_port=args.zenoh_base_port, key=key,
                            swarm_id=args.swarm_id, self_id=self_id, lossless=lossless)
 
 
@@ -133,8 +140,9 @@ def _open_transport(args: argparse.Namespace, scenario: Scenario, role: str, *,
 
 def cmd_run(args: argparse.Namespace) -> int:
     scenario = _scenario(args)
+    key = SwarmKey.load_for_publisher(args.key, insecure=args.insecure)
     stop = _stop_on_signals()
-    bus, transport = _open_bus(args, scenario, "gs", lossless=args.lossless)
+    bus, transport = _open_bus(args, scenario, "gs", key=key, lossless=args.lossless)
     ctl = Controller(scenario, bus, resend_s=args.resend_s)
     ctl.start()
     bus.start()
@@ -153,7 +161,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 def cmd_monitor(args: argparse.Namespace) -> int:
     scenario = _scenario(args)
     stop = threading.Event()
-    bus, transport = _open_bus(args, scenario, "monitor", MONITOR_ID)
+    bus, transport = _open_bus(args, scenario, "monitor", MONITOR_ID, key=SwarmKey.load(args.key))
     model = MonitorModel(scenario)
     model.attach(bus)
     bus.start()

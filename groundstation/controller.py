@@ -24,8 +24,11 @@ Everything that decides an assignment is a deterministic function of the views o
 the scenario, so a recording replayed through :class:`ControllerCore` reproduces it.
 
 A restarted controller rebuilds its picture: the current epoch is the highest epoch the vehicles
-report. If they all fly that epoch and their views agree, it adopts their partition and publishes
-nothing; otherwise it issues the next epoch.
+report. If they all fly that epoch, it adopts the partition of their assignments (the members
+each telemetry says it flies with) and then answers their views like any controller: nothing
+to publish if the views match it, the next epoch if they have moved on (a merge during the
+restart). From vehicles that do not report their assignment's members it adopts agreeing
+views; otherwise it issues the next epoch.
 
 :class:`ControllerCore` holds the logic and knows nothing of Zenoh; :class:`Controller` ties it
 to a ``SwarmBus`` (signing, if a key is configured, is the bus's job).
@@ -53,6 +56,9 @@ from onboard.world import Obstacle
 log = logging.getLogger(__name__)
 
 
+REBUILD_DEFER_STEPS = 5  # complete steps a restarted controller waits for telemetry views
+
+
 @dataclass(frozen=True)
 class View:
     """One vehicle's report for one control step."""
@@ -62,6 +68,7 @@ class View:
     t_s: float
     members: tuple[int, ...]
     epoch: int
+    mission: tuple[int, ...] = ()  # the members of the assignment it flies (() if unknown)
 
 
 @dataclass(frozen=True)
@@ -123,6 +130,7 @@ class ControllerCore:
         self.epoch = 0
         self.partition: Partition = (tuple(range(self.n)),)
         self.rebuilt = False  # True once the picture of the current epoch is known
+        self._rebuild_deferred = 0  # complete steps seen without the vehicles' assignments
         self.views: dict[int, dict[int, View]] = {}  # step -> sender -> view
         self.step_pos: dict[tuple[int, int], np.ndarray] = {}  # (sender, step) -> pos [m]
         self.latest_pos: dict[int, np.ndarray] = {}
@@ -165,7 +173,8 @@ class ControllerCore:
             self.views_from = "telemetry"
             self.views.clear()
         if members and self.views_from == "telemetry":
-            self._add_view(View(msg.sender, msg.step, msg.t_s, members, msg.epoch))
+            self._add_view(View(msg.sender, msg.step, msg.t_s, members, msg.epoch,
+                                tuple(msg.mission_members)))
 
     def on_group_report(self, msg: wire.GroupReport) -> None:
         self._ack(msg.sender, msg.epoch)
@@ -305,18 +314,33 @@ class ControllerCore:
     def _decide(self, k: int, views: Mapping[int, View]) -> list[wire.Assignment]:
         member_views = {i: v.members for i, v in views.items()}
         if not self.rebuilt:
+            if (self.views_from == "auto" and not all(v.mission for v in views.values())
+                    and self._rebuild_deferred < REBUILD_DEFER_STEPS):
+                # group reports come before the telemetry that says which assignment each
+                # vehicle flies: rebuild from the telemetry, unless the vehicles never send it
+                self._rebuild_deferred += 1
+                return []
             self.rebuilt = True
             top = max(v.epoch for v in views.values())
             if top > self.epoch:
                 self.epoch = top
                 same = all(v.epoch == top for v in views.values())
-                if same and views_agree(member_views):
+                missions = {i: v.mission for i, v in views.items()}
+                if same and all(missions.values()) and views_agree(missions):
+                    # the partition the vehicles fly, from their assignments; a change of view
+                    # that has happened meanwhile is answered below as any other
+                    self.partition = mutual_components(missions)
+                    self.history.append((top, self.partition))
+                    log.info("rebuilt: epoch %d, groups %s", top, list(self.partition))
+                elif same and not any(missions.values()) and views_agree(member_views):
                     self.partition = mutual_components(member_views)
                     self.history.append((top, self.partition))
                     log.info("rebuilt: epoch %d, groups %s", top, list(self.partition))
                     return []
-                log.info("rebuilt: epoch %d with views in transition; issuing the next epoch", top)
-                return self._issue(k, views, mutual_components(member_views))
+                else:
+                    log.info("rebuilt: epoch %d with views in transition; issuing the next "
+                             "epoch", top)
+                    return self._issue(k, views, mutual_components(member_views))
         group_of = {i: g for g in self.partition for i in g}
         # a change confirmed by a vehicle that flies the current epoch (older views predate it)
         confirmed = [i for i, v in views.items()
@@ -553,16 +577,16 @@ def open_ground_bus(
     self_id: int = wire.GROUND_ID,
     zenoh_config: str | None = None,
     base_port: int = DEFAULT_BASE_PORT,
-    key_file: str | None = None,
+    key: SwarmKey | None = None,
     swarm_id: str | None = None,
     subscribe_telemetry: bool = True,
     lossless: bool = False,
 ) -> tuple[SwarmBus, ZenohTransport]:
-    """A ``SwarmBus`` (not started) for a ground tool on the one-machine mesh (or a Zenoh file).
+    """A ``SwarmBus`` (not started) for a ground tool on the one-machine mesh (or a Zenoh file),
+    signing and checking with ``key`` (None: unauthenticated; the caller loads the key).
 
     Returns ``(bus, transport)``; close both (bus first) when done.
     """
-    key = SwarmKey.load(key_file)
     transport = open_transport(config_file=zenoh_config, base_port=base_port,
                                count=scenario.vehicles.count, role=role, lossless=lossless)
     try:

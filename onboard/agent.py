@@ -204,6 +204,7 @@ class OnboardAgent:
         self.timings = TimingLog()
         self._step = -1  # the step of the latest control update
         self._last_state_pub = -1.0
+        self._last_state_wall = wall_time()
         self._state_period = 1.0 / 10.0
 
     # ------------------------------------------------------------ time
@@ -265,7 +266,9 @@ class OnboardAgent:
             pos = self.autopilot.next_position(timeout_s=0.5)
             if pos is None:
                 if self.autopilot.lost:
-                    self._publish_state(self.core.autopilot_lost())
+                    # no autopilot time: the last one, advanced by the wall time since
+                    t_now = self._last_state_pub + (self._wall() - self._last_state_wall)
+                    self._publish_state(self.core.autopilot_lost(t_now))
                 continue
             self.core.autopilot_back()
             t_s = self._time_s(pos)
@@ -324,6 +327,7 @@ class OnboardAgent:
 
     def _publish_state(self, msg: wire.AgentState) -> None:
         self._last_state_pub = msg.t_s
+        self._last_state_wall = self._wall()
         self.bus.publish(msg)
 
     def _send(self, out: Outgoing) -> frozenset[int]:
@@ -350,7 +354,7 @@ class OnboardAgent:
             tm.waiting_ms += ms
             out, ms = timed_ms(core.x_arrived, xs)
             tm.coordination_ms += ms
-            (ds, _), ms = timed_ms(bus.wait_admm_dual, k, it, self._send(out), budget.wait_s())
+            (ds, _), ms = timed_ms(bus.wait_admm_duals, k, it, self._send(out), budget.wait_s())
             tm.waiting_ms += ms
             core.duals_arrived(ds)
         out, tm.hsignature_ms = timed_ms(core.classify)

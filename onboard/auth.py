@@ -3,7 +3,10 @@
 Every payload can carry an HMAC-SHA256 tag under the swarm key (see :mod:`onboard.wire`). The
 key is read from a file (``--key FILE``) or from an environment variable; without one the swarm
 runs unauthenticated and :meth:`SwarmKey.load` says so as a warning (a process loads its key
-once, at start).
+once, at start). A process that publishes to the swarm (a vehicle, the ground-station
+controller) loads it with :meth:`SwarmKey.load_for_publisher`, which refuses to go on without a
+key unless the operator said ``--insecure``; read-only tools use :meth:`SwarmKey.load`.
+:func:`write_key_file` makes a new random key file (``swarm-sim launch`` does, once per run).
 
 A key file holds the secret either as text (hex, or any other text, used as UTF-8 after
 stripping surrounding whitespace) or as raw bytes. At least 16 bytes of secret are required.
@@ -15,6 +18,7 @@ import hashlib
 import hmac
 import logging
 import os
+import secrets
 import threading
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,6 +30,8 @@ log = logging.getLogger(__name__)
 TAG_BYTES = 32  # HMAC-SHA256
 MIN_KEY_BYTES = 16
 MAX_KEY_FILE_BYTES = 4096
+INSECURE_FLAG = "--insecure"  # the flag that lets a publishing process run without a key
+
 
 def _secret_from_bytes(raw: bytes, origin: str) -> bytes:
     text: str | None
@@ -103,6 +109,26 @@ class SwarmKey:
             log.warning("no swarm key configured: messages are sent and accepted unauthenticated")
         return key
 
+    @classmethod
+    def load_for_publisher(
+        cls,
+        path: str | os.PathLike[str] | None = None,
+        var: str = "SWARM_KEY",
+        *,
+        insecure: bool = False,
+    ) -> SwarmKey | None:
+        """The key of a process that publishes to the swarm, as :meth:`load` finds it.
+
+        Without one it raises ConfigError naming ``--key``, ``$var`` and :data:`INSECURE_FLAG`,
+        unless ``insecure`` is true: then it returns None with the warning of :meth:`load`."""
+        key = cls.load(path, var, warn_if_missing=insecure)
+        if key is None and not insecure:
+            raise ConfigError(
+                f"no swarm key: give --key FILE (or set ${var}), or {INSECURE_FLAG} to send and "
+                "accept messages unauthenticated"
+            )
+        return key
+
     def sign(self, data: bytes) -> bytes:
         """HMAC-SHA256 tag (32 bytes) of ``data``."""
         return hmac.new(self.secret, data, hashlib.sha256).digest()
@@ -114,6 +140,17 @@ class SwarmKey:
         return hmac.compare_digest(self.sign(data), bytes(tag))
 
 
+def write_key_file(path: str | os.PathLike[str]) -> Path:
+    """Write a new random swarm key (32 bytes, as hex text) to ``path``, readable by its owner
+    only (mode 0600, also when the file existed); returns the path. OSError if it cannot."""
+    p = Path(path)
+    fd = os.open(p, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as fh:
+        os.fchmod(fh.fileno(), 0o600)
+        fh.write(secrets.token_hex(32) + "\n")
+    return p
+
+
 class ReplayGuard:
     """Refuses a sequence number already seen, or too old, from the same sender.
 
@@ -121,6 +158,12 @@ class ReplayGuard:
     for a not yet seen seq at most ``window`` below it (messages on different keys may be
     reordered in transit, as in the anti-replay window of IPsec). A repeated seq, or one older
     than the window, is refused. Thread-safe.
+
+    An accepted seq moves the window for good, so the guard must be asked last, once a message
+    has passed every other check (integrity, authentication, sender): a message refused for any
+    other reason must never reach it, or a corrupted or forged huge seq would make every later
+    genuine message of that sender look like a replay. A refusal by the guard itself changes
+    nothing.
     """
 
     def __init__(self, window: int = 1024) -> None:

@@ -1,7 +1,12 @@
 """``swarm-onboard``: the per-vehicle companion process.
 
-    swarm-onboard --id I --scenario S [--mavlink URL] [--zenoh-config FILE] [--key FILE]
+    swarm-onboard --id I --scenario S [--mavlink URL] [--zenoh-config FILE] --key FILE
+    swarm-onboard --id I --scenario S --insecure      (no key: messages unauthenticated)
     swarm-onboard replay FILE.mcap --id I --verify
+
+A vehicle publishes to the swarm, so it refuses to start without a swarm key (``--key FILE`` or
+``$SWARM_KEY``) unless ``--insecure`` is given: exit code 2 with a message naming the flags.
+The replay only reads a recording: its ``--key`` is optional.
 """
 
 from __future__ import annotations
@@ -15,7 +20,7 @@ from collections.abc import Sequence
 
 from onboard import wire
 from onboard.agent import OnboardAgent
-from onboard.auth import SwarmKey
+from onboard.auth import INSECURE_FLAG, SwarmKey
 from onboard.errors import ConfigError
 from onboard.mavlink_adapter import Autopilot
 from onboard.replay import replay_main
@@ -46,6 +51,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--zenoh-base-port", type=int, default=DEFAULT_BASE_PORT,
                    help="port plan for one machine when no --zenoh-config is given")
     p.add_argument("--key", default=None, help="pre-shared swarm key file (else $SWARM_KEY)")
+    p.add_argument(INSECURE_FLAG, action="store_true",
+                   help="run without a swarm key: send and accept messages unauthenticated")
     p.add_argument("--lockstep", action="store_true",
                    help="the autopilot is a lockstep simulator: use long exchange waits")
     p.add_argument("--clock", choices=("autopilot", "system"), default="autopilot",
@@ -101,13 +108,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
 
 
+LOCKSTEP_HEARTBEAT_TIMEOUT_S = 60.0
+
+
 def run(args: argparse.Namespace) -> int:
     scenario = load_scenario(args.scenario, count=args.count, overrides=args.overrides)
     n = scenario.vehicles.count
     if not 0 <= args.id < n:
         raise ConfigError(f"--id {args.id}: expected a vehicle id in [0, {n - 1}] for "
                           f"scenario {scenario.name!r} with {n} vehicles")
-    key = SwarmKey.load(args.key)
+    key = SwarmKey.load_for_publisher(args.key, insecure=args.insecure)
     # lockstep: a busy machine may slow the run down, never drop a message (see zenoh_transport)
     transport = open_transport(config_file=args.zenoh_config, base_port=args.zenoh_base_port,
                                count=n, role=args.id, lossless=args.lockstep)
@@ -117,8 +127,10 @@ def run(args: argparse.Namespace) -> int:
                           iterations=scenario.planner.admm_iterations)
     bus = SwarmBus(transport, scenario.swarm_id, args.id, key=key, link=link)
     url = args.mavlink or f"udpin:0.0.0.0:{scenario.sim.base_port + args.id}"
+    # a lockstep simulator starved of CPU may fall silent for seconds: that is no lost autopilot
     autopilot = Autopilot(url, target_system=args.id + 1,
-                          max_speed_mps=scenario.vehicles.max_speed_mps)
+                          max_speed_mps=scenario.vehicles.max_speed_mps,
+                          heartbeat_timeout_s=LOCKSTEP_HEARTBEAT_TIMEOUT_S if args.lockstep else 3.0)
     stop = threading.Event()
 
     def _on_signal(signum, _frame) -> None:

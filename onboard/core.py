@@ -6,18 +6,30 @@ method each; every exchange phase returns an :class:`Outgoing` (the messages to 
 senders whose answer the next phase consumes), so the driver knows whom to wait for::
 
     state = core.begin_update(k, t_s, pos_m, vel_mps, assignment)   # publish state
-    core.states_arrived(states, alive, world)           # states of step k of `alive` vehicles
+    core.states_arrived(states, alive, world)           # newest states of `alive` vehicles
     for it in range(core.iterations):
         out = core.predict()                            # send out.messages (the AdmmX) ...
         out = core.x_arrived(xs)                        # ... x of out.expect; send the duals
-        core.duals_arrived(duals)                       # duals of out.expect
+        core.duals_arrived(duals)                       # AdmmDuals of out.expect
     out = core.classify()                               # send the GroupReport
     core.reports_arrived(reports)                       # reports of out.expect
     telemetry = core.finish(timings, counters)          # send; fly core.plan
 
-Calling a phase out of turn raises RuntimeError. What an update consumed (the senders of every
-message passed in, the world's t_s, the epoch flown) goes out in ``Telemetry.inputs``, so that
-``swarm-onboard replay --verify`` can feed exactly those inputs again.
+Calling a phase out of turn raises RuntimeError. What an update consumed (every message passed
+in, named by sender and step or time; the world's t_s; the epoch flown) goes out in
+``Telemetry.inputs``, so that ``swarm-onboard replay --verify`` can feed exactly those again.
+
+**Late and lost messages.** A phase is fed, per expected sender, the message of this round if
+it came and otherwise that sender's newest older one (the bus hands it over; see
+``SwarmBus.wait_admm_x``). The core takes any message up to ``planner.keep_neighbour_steps``
+control periods old: a neighbour heard that recently keeps its place in the formation and the
+group, flown on its newest plan time-shifted to now, and a vehicle that has not heard a
+neighbour's x of this round uses its older x (the ADMM iterates on stale copies, as an
+asynchronous ADMM does). Older than that, the vehicle counts as unheard. Collision avoidance
+never waits for a message: every vehicle heard within the window stays in the separation
+rows with its newest plan, time-shifted, and a clearance that grows with the plan's age
+(``AdmmAgent.stale_margin_m``); a plan that comes too close to another vehicle's known plan
+is not flown (brake along the previous plan instead, see :meth:`AgentCore.classify`).
 
 The drivers: :class:`onboard.agent.OnboardAgent` (bus waits, the real-time budget of the
 waits, wall-time measurement, the autopilot), :func:`onboard.replay.verify` (the recorded
@@ -44,6 +56,9 @@ from onboard.scenario import Scenario
 from onboard.world import Obstacle
 
 log = logging.getLogger(__name__)
+
+
+CONFLICT_ROWS = 5  # plan samples (1 s at the default period) checked against others' plans
 
 
 # ---------------------------------------------------------------- mission state
@@ -84,6 +99,22 @@ def mission_from_assignment(a: wire.Assignment) -> Mission:
         group_center_m=np.asarray(a.group_center_m, dtype=float),
         offsets_m={int(j): np.asarray(v, dtype=float) for j, v in a.offsets_m.items()},
     )
+
+
+def coast_then_brake_m(pos_m: np.ndarray, vel_mps: np.ndarray, times_s: np.ndarray, *,
+                       coast_s: float, decel_mps2: float) -> np.ndarray:
+    """Positions (len(times_s), 2) [m] of a vehicle that flies on at ``vel_mps`` from ``pos_m``
+    for ``coast_s`` and then brakes at ``decel_mps2`` to a stop, ``times_s`` after the start
+    (negative times: the start)."""
+    pos = np.asarray(pos_m, dtype=float).reshape(2)
+    vel = np.asarray(vel_mps, dtype=float).reshape(2)
+    t = np.maximum(np.asarray(times_s, dtype=float), 0.0)
+    speed = float(np.hypot(*vel))
+    if speed < 1e-9 or not np.isfinite(speed):
+        return np.repeat(pos[None, :], len(t), axis=0)
+    t_brake = np.clip(t - coast_s, 0.0, speed / decel_mps2)
+    dist = speed * np.minimum(t, coast_s) + speed * t_brake - 0.5 * decel_mps2 * t_brake**2
+    return pos[None, :] + dist[:, None] * (vel / speed)[None, :]
 
 
 def shift_plan(plan_m: np.ndarray, steps: int = 1) -> np.ndarray:
@@ -151,15 +182,16 @@ class _Update:
     pos_m: np.ndarray
     vel_mps: np.ndarray
     alive: set[int] = field(default_factory=set)
+    states_used: tuple[tuple[int, float], ...] = ()
     obstacles: tuple[Obstacle, ...] = ()
     world_t_s: float | None = None
     proposal: tuple[int, ...] = ()
     iteration: int = 0
     iterations: int = 0
     expect: frozenset[int] = frozenset()
-    xs_used: list[tuple[int, ...]] = field(default_factory=list)
-    duals_used: list[tuple[int, ...]] = field(default_factory=list)
-    reports_used: tuple[int, ...] = ()
+    xs_used: list[tuple[tuple[int, int, int], ...]] = field(default_factory=list)
+    duals_used: list[tuple[tuple[int, int, int], ...]] = field(default_factory=list)
+    reports_used: tuple[tuple[int, int], ...] = ()
     relation: hsignature.ClassRelation | None = None
 
 
@@ -202,12 +234,17 @@ class AgentCore:
         self.group_id = 0
         self.neighbours: tuple[int, ...] = ()
         self.heard: set[int] = set()
-        self.last_plans: dict[int, np.ndarray] = {}
+        self.last_plans: dict[int, np.ndarray] = {}  # j -> its newest plan (H, 2) ...
+        self.plan_times: dict[int, tuple[float, int]] = {}  # ... (t_s, iteration) it began at
         self.last_positions: dict[int, np.ndarray] = {}
-        self.lost_agents: dict[int, np.ndarray] = {}
+        self.heard_at: dict[int, float] = {}  # j -> t_s of its newest state used
+        self.last_velocities: dict[int, np.ndarray] = {}
+        # vehicles whose process died -> (position [m], velocity [m/s], t_s) when last heard
+        self.lost_agents: dict[int, tuple[np.ndarray, np.ndarray, float]] = {}
         self.hclass: tuple[tuple[int, int], ...] = ()
         self.fitness_deg = 0.0
         self.fallbacks = 0
+        self.conflict_brakes = 0  # plans not flown because they came too close to another's
         self.plan: FlightPlan | None = None
         self._phase = _Phase.IDLE
         self._u: _Update | None = None
@@ -227,14 +264,16 @@ class AgentCore:
     def stopping(self) -> None:
         self.mode = "stopping"
 
-    def autopilot_lost(self) -> wire.AgentState:
-        """No heartbeat of the autopilot: planning stops; returns the state to publish."""
+    def autopilot_lost(self, t_s: float) -> wire.AgentState:
+        """No heartbeat of the autopilot: planning stops; returns the state to publish, stamped
+        ``t_s`` (the driver's estimate of the time now: later than any state published
+        before, so that peers take it for the newest)."""
         if not self.health & wire.HEALTH_AUTOPILOT_LOST:
             log.error("agent %d: autopilot heartbeat lost; planning stopped", self.id)
             self.health |= wire.HEALTH_AUTOPILOT_LOST
             self.mode = "no_autopilot"
         p = self.last_positions.get(self.id, np.zeros(2))
-        return self.state_message(self.step, -1.0, p, np.zeros(2))
+        return self.state_message(self.step, t_s, p, np.zeros(2))
 
     def autopilot_back(self) -> None:
         """A position came: if the autopilot had been lost, the vehicle flies again."""
@@ -265,20 +304,30 @@ class AgentCore:
 
     def states_arrived(self, states: Mapping[int, wire.AgentState], alive: Iterable[int],
                        world: wire.WorldMsg | None) -> None:
-        """The states of this step that came (the vehicles heard), the vehicles whose process
-        is alive, and the newest world message (None: plan with the scenario's obstacles).
-        Starts the planner's step (time-shift warm start)."""
+        """The newest state of each vehicle (of this step, or older where this step's is late
+        or lost), the vehicles whose process is alive, and the newest world message (None:
+        plan with the scenario's obstacles). The vehicles heard: alive, with a state at most
+        ``keep_neighbour_steps`` periods old. Starts the planner's step (time-shift warm
+        start)."""
         self._advance(_Phase.STATES, _Phase.PREDICT)
         u = self._current()
         u.alive = set(alive) - {self.id}
-        heard = [j for j in sorted(states) if j in u.alive]
-        for j in heard:
-            self.last_positions[j] = np.asarray(states[j].pos_m, dtype=float)
-        self.heard = set(heard)
-        # vehicles whose process died: keep clear of where they were last heard (they hold)
+        used = [j for j in sorted(states) if j in u.alive]
+        u.states_used = tuple((j, float(states[j].t_s)) for j in used)
+        for j in used:
+            if states[j].t_s >= self.heard_at.get(j, -np.inf):
+                self.last_positions[j] = np.asarray(states[j].pos_m, dtype=float)
+                self.last_velocities[j] = np.asarray(states[j].vel_mps, dtype=float)
+                self.heard_at[j] = float(states[j].t_s)
+        self.heard = {j for j in u.alive if j in self.heard_at and self._recent(self.heard_at[j])}
+        # vehicles whose process died: keep clear of where their autopilot takes them from where
+        # they were last heard (on at their last velocity until its offboard failsafe, then
+        # braking to a hold)
         for j in list(self.last_positions):
-            if j != self.id and j not in u.alive:
-                self.lost_agents[j] = self.last_positions[j]
+            if j != self.id and j not in u.alive and j not in self.lost_agents:
+                self.lost_agents[j] = (self.last_positions[j],
+                                       self.last_velocities.get(j, np.zeros(2)),
+                                       self.heard_at.get(j, u.t_s))
         for j in u.alive:
             self.lost_agents.pop(j, None)
         if world is None:
@@ -288,13 +337,21 @@ class AgentCore:
             u.obstacles, u.world_t_s = world.obstacles, world.t_s
             self.health &= ~wire.HEALTH_NO_WORLD
         others: dict[int, np.ndarray] = {}
+        ages: dict[int, float] = {}
         for j in self.heard:
             plan = self.last_plans.get(j)
-            others[j] = shift_plan(plan) if plan is not None else self.last_positions[j]
-        for j, pj in self.lost_agents.items():
-            others[j] = pj
+            if plan is None:
+                others[j] = self.last_positions[j]
+                ages[j] = u.t_s - self.heard_at[j]
+                continue
+            # the previous step's plan is the first prediction's usual input; older is stale
+            steps = max(1, round((u.t_s - self.plan_times[j][0]) / self.cfg.ts_s))
+            others[j] = shift_plan(plan, steps)
+            ages[j] = (steps - 1) * self.cfg.ts_s
+        for j in self.lost_agents:
+            others[j] = self._lost_path(j, u.t_s)
         u.proposal = self._propose_neighbours(u.pos_m, set(self.group_members))
-        self.planner.begin_step(u.step, u.t_s, u.pos_m, u.vel_mps, u.obstacles, others)
+        self.planner.begin_step(u.step, u.t_s, u.pos_m, u.vel_mps, u.obstacles, others, ages)
         first = self.updates == 0
         u.iterations = self.cfg.admm_iterations + (self.cfg.init_iterations if first else 0)
 
@@ -312,29 +369,37 @@ class AgentCore:
         return Outgoing((msg,), u.expect)
 
     def x_arrived(self, xs: Mapping[int, wire.AdmmX]) -> Outgoing:
-        """ADMM steps 2-4: the x that came (a missing neighbour keeps its last x); at the first
-        iteration the neighbour relation. Send the duals; collect the duals of ``expect``."""
+        """ADMM steps 2-4: the x of this round, or each sender's newest older one (a neighbour
+        with neither keeps its last x); at the first iteration the neighbour relation. Send
+        this vehicle's AdmmDuals (one message, its duals for every neighbour); collect the
+        AdmmDuals of ``expect``."""
         self._advance(_Phase.X, _Phase.DUALS)
         u = self._current()
-        got = {j: xs[j] for j in sorted(xs) if j in u.expect}
-        u.xs_used.append(tuple(got))
+        got = {j: xs[j] for j in sorted(xs) if j in u.expect and self._recent(xs[j].t_s)}
+        u.xs_used.append(tuple((j, int(m.step), int(m.iteration)) for j, m in got.items()))
         for j, m in got.items():
-            self.last_plans[j] = np.asarray(m.positions_m, dtype=float)
+            if (m.t_s, m.iteration) >= self.plan_times.get(j, (-np.inf, 0)):
+                self.last_plans[j] = np.asarray(m.positions_m, dtype=float)
+                self.plan_times[j] = (float(m.t_s), int(m.iteration))
         if u.iteration == 0:
             self._set_neighbours(u.proposal, got)
         self.planner.receive_x({j: m for j, m in got.items() if j in self.neighbours})
         duals = self.planner.coordinate()
         u.expect = frozenset(self.neighbours)
-        return Outgoing(tuple(duals.values()), u.expect)
+        bundle = wire.AdmmDuals(sender=self.id, t_s=u.t_s, step=u.step, iteration=u.iteration,
+                                duals=tuple(duals[j] for j in sorted(duals)))
+        return Outgoing((bundle,), u.expect)
 
-    def duals_arrived(self, duals: Mapping[int, wire.AdmmDual]) -> None:
-        """ADMM step 5: the duals addressed to this vehicle that came."""
+    def duals_arrived(self, duals: Mapping[int, wire.AdmmDuals]) -> None:
+        """ADMM step 5: the AdmmDuals of this round (or each sender's newest older one); the
+        entries addressed to this vehicle are used."""
         u = self._current()
         last = u.iteration + 1 >= u.iterations
         self._advance(_Phase.DUALS, _Phase.CLASSIFY if last else _Phase.PREDICT)
-        got = {j: duals[j] for j in sorted(duals) if j in u.expect}
-        u.duals_used.append(tuple(got))
-        self.planner.receive_dual(got)
+        got = {j: duals[j] for j in sorted(duals) if j in u.expect and self._recent(duals[j].t_s)}
+        u.duals_used.append(tuple((j, int(b.step), int(b.iteration)) for j, b in got.items()))
+        mine = {j: b.for_receiver(self.id) for j, b in got.items()}
+        self.planner.receive_dual({j: d for j, d in mine.items() if d is not None})
         u.iteration += 1
 
     def classify(self) -> Outgoing:
@@ -360,8 +425,9 @@ class AgentCore:
         """The group reports that came: the group view (with hysteresis), then arrival."""
         self._advance(_Phase.REPORTS, _Phase.FINISH)
         u = self._current()
-        got = {j: reports[j] for j in sorted(reports) if j in u.expect}
-        u.reports_used = tuple(got)
+        got = {j: reports[j] for j in sorted(reports)
+               if j in u.expect and self._recent(reports[j].t_s)}
+        u.reports_used = tuple((j, int(r.step)) for j, r in got.items())
         where = {j: self.last_positions[j] for j in self.heard | {self.id}}
         assert u.relation is not None
         view = self.groups.update(
@@ -398,7 +464,7 @@ class AgentCore:
         plan = self.plan
         assert plan is not None
         inputs = wire.UpdateInputs(
-            alive=tuple(sorted(u.alive)), states=tuple(sorted(self.heard)),
+            alive=tuple(sorted(u.alive)), states=u.states_used,
             xs=tuple(u.xs_used), duals=tuple(u.duals_used), reports=u.reports_used,
             world_t_s=u.world_t_s, epoch=self.mission.epoch)
         self.updates += 1
@@ -417,6 +483,7 @@ class AgentCore:
             slack=float(plan.slack_max), arrived=self.arrived,
             counters={str(a): int(b) for a, b in counters.items()},
             members=tuple(self.group_members), inputs=inputs,
+            mission_members=tuple(self.mission.members),
         )
 
     # ------------------------------------------------------------ helpers
@@ -431,6 +498,40 @@ class AgentCore:
         if self._u is None:
             raise RuntimeError(f"AgentCore {self.id}: no control update in progress")
         return self._u
+
+    def _conflict(self, u: _Update, plan_m: np.ndarray) -> tuple[int, float] | None:
+        """(j, distance [m]) if ``plan_m`` comes closer than two vehicle radii to where the
+        newest knowledge puts another vehicle within the next CONFLICT_ROWS samples: a heard
+        vehicle on its newest plan, time-shifted to now, a vehicle whose process died where it
+        was last heard; None if it does not."""
+        rows = min(CONFLICT_ROWS, len(plan_m) - 1)
+        limit = 2.0 * self.scenario.vehicles.radius_m
+        worst: tuple[int, float] | None = None
+        for j in sorted(self.heard | set(self.lost_agents)):
+            if j in self.lost_agents:
+                theirs = self._lost_path(j, u.t_s)[1:rows + 1]
+            elif j in self.last_plans:
+                steps = round((u.t_s - self.plan_times[j][0]) / self.cfg.ts_s)
+                theirs = shift_plan(self.last_plans[j], steps)[1:rows + 1]
+            else:
+                theirs = self.last_positions[j][None, :]
+            d = float(np.min(np.hypot(*(plan_m[1:rows + 1] - theirs).T)))
+            if d < limit and (worst is None or d < worst[1]):
+                worst = (j, d)
+        return worst
+
+    def _lost_path(self, j: int, t_s: float) -> np.ndarray:
+        """Where vehicle ``j``, whose process died, is at ``t_s + k ts_s`` (H, 2) [m]."""
+        pos, vel, t0 = self.lost_agents[j]
+        times = t_s - t0 + self.cfg.ts_s * np.arange(self.cfg.horizon + 1)
+        return coast_then_brake_m(pos, vel, times, coast_s=self.cfg.lost_vehicle_coast_s,
+                                  decel_mps2=self.scenario.vehicles.max_accel_mps2)
+
+    def _recent(self, t_s: float) -> bool:
+        """True for information of time ``t_s`` at most ``keep_neighbour_steps`` periods
+        older than the update in progress."""
+        keep_s = (self.cfg.keep_neighbour_steps + 0.5) * self.cfg.ts_s
+        return self._current().t_s - t_s <= keep_s
 
     def _propose_neighbours(self, p: np.ndarray, members: set[int]) -> tuple[int, ...]:
         cands = [j for j in self.heard if j in members and j in self.last_positions]
@@ -474,10 +575,20 @@ class AgentCore:
         else brake and hold."""
         result = self.planner.plan
         if result.ok:
-            self.health &= ~wire.HEALTH_SOLVER_FALLBACK
-            return FlightPlan(u.t_s, np.asarray(result.positions_m, dtype=float),
-                              np.asarray(result.velocities_mps, dtype=float),
-                              result.inputs_mps2, result.status, result.slack_max, False)
+            blocker = self._conflict(u, np.asarray(result.positions_m, dtype=float))
+            if blocker is None:
+                self.health &= ~wire.HEALTH_SOLVER_FALLBACK
+                return FlightPlan(u.t_s, np.asarray(result.positions_m, dtype=float),
+                                  np.asarray(result.velocities_mps, dtype=float),
+                                  result.inputs_mps2, result.status, result.slack_max, False)
+            self.conflict_brakes += 1
+            log.warning("agent %d step %d: the plan comes within %.2f m of vehicle %d's known "
+                        "plan; braking instead", self.id, u.step, blocker[1], blocker[0])
+            self.health |= wire.HEALTH_SOLVER_FALLBACK
+            hold = self.planner.hold_plan()
+            return FlightPlan(u.t_s, np.asarray(hold.positions_m, dtype=float),
+                              np.asarray(hold.velocities_mps, dtype=float), hold.inputs_mps2,
+                              SolveStatus.ERROR, hold.slack_max, True)
         self.fallbacks += 1
         self.health |= wire.HEALTH_SOLVER_FALLBACK
         log.warning("agent %d step %d: planner status %s; flying fallback", self.id, u.step,

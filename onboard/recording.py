@@ -11,8 +11,10 @@ a transport at the recorded timing (``speed`` times faster); :class:`ReplayTrans
 :class:`~onboard.transport.base.Transport` that feeds recorded samples to in-process
 subscribers when :meth:`ReplayTransport.run` or :meth:`ReplayTransport.step` is called.
 
-CLI: ``python -m onboard.recording --swarm-id S --out F.mcap [endpoint options]`` records until
-SIGINT/SIGTERM (or ``--duration``).
+CLI: ``python -m onboard.recording --swarm-id S --out F.mcap [endpoint options] [--key FILE]``
+records until SIGINT/SIGTERM (or ``--duration``). The recorder stores every payload as it came,
+signed or not; the swarm key (``--key`` or ``$SWARM_KEY``, optional: the recorder only listens)
+is used by the JSON mirror alone, which then shows only the messages that verify under it.
 """
 
 from __future__ import annotations
@@ -39,6 +41,7 @@ from mcap.reader import make_reader
 from mcap.writer import Writer
 
 from onboard import wire
+from onboard.auth import SwarmKey
 from onboard.errors import ConfigError, DecodeError
 from onboard.transport.base import (
     Closer,
@@ -128,8 +131,10 @@ class Recorder:
         *,
         max_queue: int = 100_000,
         json_mirror: bool = False,
+        key: SwarmKey | None = None,
     ) -> None:
         self.swarm_id = wire.check_swarm_id(swarm_id)
+        self._key = key  # for the JSON mirror only: every payload is recorded as it came
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._file = open(self.path, "wb")  # noqa: SIM115 - closed in close()
@@ -225,7 +230,7 @@ class Recorder:
     def _mirror(self, key: str, payload: bytes, t_ns: int) -> None:
         """Write the decoded message as JSON on ``decoded/<key>`` (skipped if it does not decode)."""
         try:
-            dec = wire.decode(payload)  # no key: the mirror is for viewing, not for trust
+            dec = wire.decode(payload, key=self._key)
         except DecodeError:
             return
         name = type(dec.msg).__name__
@@ -592,6 +597,11 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="also write each decoded message as JSON on decoded/<key> (for viewers)",
     )
+    p.add_argument(
+        "--key", default=None,
+        help="swarm key file (else $SWARM_KEY; optional): the JSON mirror shows only messages "
+        "that verify under it",
+    )
     p.add_argument("--log-level", default="INFO")
     return p
 
@@ -611,11 +621,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
     try:
+        key = SwarmKey.load(args.key, warn_if_missing=False)
         transport = open_transport(
             config_file=args.zenoh_config, base_port=args.base_port, count=args.agents,
             role="recorder", listen=args.listen, connect=args.connect, lease_ms=args.lease_ms,
         )
-        recorder = Recorder(transport, args.swarm_id, args.out, json_mirror=args.json_mirror)
+        recorder = Recorder(transport, args.swarm_id, args.out, json_mirror=args.json_mirror,
+                            key=key)
     except (ConfigError, OSError, ValueError) as e:
         log.error("%s", e)
         return 2

@@ -2,12 +2,13 @@
 
 The recording (``traffic.mcap`` of a run) holds every Zenoh sample of the swarm. Every control
 update of vehicle I says in its telemetry (``Telemetry.inputs``) what it consumed: the live
-vehicles it counted, the senders of the states, the ADMM x (per iteration), the duals (per
-iteration) and the group reports it used, the ``t_s`` of the world message it planned with
-and the assignment epoch it flew. :func:`verify` drives a fresh :class:`onboard.core.AgentCore`
+vehicles it counted, and each state (by sender and t_s), ADMM x and AdmmDuals (per iteration,
+by sender, step and iteration) and group report (by sender and step) it used, which may be
+older messages standing in for late or lost ones; the ``t_s`` of the world message it planned
+with and the assignment epoch it flew. :func:`verify` drives a fresh :class:`onboard.core.AgentCore`
 through the same phases as the live process (:class:`onboard.agent.OnboardAgent`), feeding each
 phase exactly the recorded messages that list names, and compares what the re-run publishes
-(ADMM x and duals, group report, telemetry plan, neighbours and inputs) with what the vehicle
+(ADMM x and AdmmDuals, group report, telemetry plan, neighbours and inputs) with what the vehicle
 published in flight.
 
 Exact agreement is expected for lockstep recordings: the core is deterministic given its
@@ -23,7 +24,7 @@ import argparse
 import logging
 import sys
 from collections import defaultdict
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import TypeVar
 
@@ -50,11 +51,10 @@ class Recording:
     """Every decoded message of a recording, indexed for one vehicle's replay."""
 
     me: int
-    states: dict[int, dict[int, wire.AgentState]] = field(default_factory=lambda: defaultdict(dict))
+    states: dict[tuple[int, float], wire.AgentState] = field(default_factory=dict)
+    update_steps: set[int] = field(default_factory=set)  # steps of the vehicle's own states
     xs: dict[tuple[int, int], dict[int, wire.AdmmX]] = field(default_factory=lambda: defaultdict(dict))
-    duals_in: dict[tuple[int, int], dict[int, wire.AdmmDual]] = field(
-        default_factory=lambda: defaultdict(dict))
-    duals_out: dict[tuple[int, int], dict[int, wire.AdmmDual]] = field(
+    duals: dict[tuple[int, int], dict[int, wire.AdmmDuals]] = field(
         default_factory=lambda: defaultdict(dict))
     groups: dict[int, dict[int, wire.GroupReport]] = field(default_factory=lambda: defaultdict(dict))
     telemetry: dict[int, wire.Telemetry] = field(default_factory=dict)
@@ -64,16 +64,13 @@ class Recording:
 
     def add(self, msg: object) -> None:
         if isinstance(msg, wire.AgentState):
-            if msg.step >= 0:
-                # the first state of a step is the one published at its control update
-                self.states[msg.step].setdefault(msg.sender, msg)
+            self.states.setdefault((msg.sender, msg.t_s), msg)
+            if msg.sender == self.me and msg.step >= 0:
+                self.update_steps.add(msg.step)
         elif isinstance(msg, wire.AdmmX):
             self.xs[(msg.step, msg.iteration)][msg.sender] = msg
-        elif isinstance(msg, wire.AdmmDual):
-            if msg.receiver == self.me:
-                self.duals_in[(msg.step, msg.iteration)][msg.sender] = msg
-            if msg.sender == self.me:
-                self.duals_out[(msg.step, msg.iteration)][msg.receiver] = msg
+        elif isinstance(msg, wire.AdmmDuals):
+            self.duals[(msg.step, msg.iteration)][msg.sender] = msg
         elif isinstance(msg, wire.GroupReport):
             self.groups[msg.step][msg.sender] = msg
         elif isinstance(msg, wire.Telemetry):
@@ -88,8 +85,7 @@ class Recording:
     def my_steps(self) -> list[int]:
         """The steps at which the vehicle ran a control update (its telemetry, or the state it
         publishes at an update, was recorded)."""
-        mine = {k for k, by in self.states.items() if self.me in by}
-        return sorted(mine | set(self.telemetry))
+        return sorted(self.update_steps | set(self.telemetry))
 
 
 def load_recording(path: str, me: int, key: SwarmKey | None = None) -> Recording:
@@ -138,27 +134,19 @@ def _lacks(k: int, what: str, senders: Iterable[int]) -> _Stop:
                             incomplete=True))
 
 
-def _pick(k: int, what: str, have: Mapping[int, _M], senders: Sequence[int]) -> dict[int, _M]:
-    """The recorded messages of ``senders`` (the ones the vehicle used), or _Stop."""
-    lacking = [j for j in senders if j not in have]
+def _pick(k: int, what: str, refs: Sequence[tuple], lookup: Callable[[tuple], _M | None]
+          ) -> dict[int, _M]:
+    """The recorded messages that ``refs`` (sender first) name, by sender, or _Stop."""
+    out: dict[int, _M] = {}
+    lacking = []
+    for ref in refs:
+        msg = lookup(ref)
+        if msg is None:
+            lacking.append(ref[0])
+        else:
+            out[ref[0]] = msg
     if lacking:
         raise _lacks(k, what, lacking)
-    return {j: have[j] for j in senders}
-
-
-def _first_from(by_step: Mapping[int, Mapping[int, _M]], k: int, senders: Sequence[int]
-                ) -> dict[int, _M]:
-    """Per sender, its message of step ``k``, else of its next recorded step (a vehicle that
-    fell behind in real time skips steps; the bus then hands over a later one)."""
-    at_k = by_step.get(k, {})
-    out = {j: at_k[j] for j in senders if j in at_k}
-    missing = {j for j in senders if j not in out}
-    for s in sorted(s for s in by_step if s > k) if missing else ():
-        for j in missing & set(by_step[s]):
-            out[j] = by_step[s][j]
-        missing -= set(by_step[s])
-        if not missing:
-            break
     return out
 
 
@@ -200,20 +188,19 @@ class _Feed:
                                incomplete=True))
 
     def states(self) -> dict[int, wire.AgentState]:
-        have = _first_from(self.rec.states, self.k, self.used.states)
-        return _pick(self.k, "the state", have, self.used.states)
+        return _pick(self.k, "the state", self.used.states, self.rec.states.get)
 
     def xs(self, it: int) -> dict[int, wire.AdmmX]:
-        have = self.rec.xs.get((self.k, it), {})
-        return _pick(self.k, f"admm/x iteration {it}", have, self.used.xs[it])
+        return _pick(self.k, f"admm/x iteration {it}", self.used.xs[it],
+                     lambda r: self.rec.xs.get((r[1], r[2]), {}).get(r[0]))
 
-    def duals(self, it: int) -> dict[int, wire.AdmmDual]:
-        have = self.rec.duals_in.get((self.k, it), {})
-        return _pick(self.k, f"admm/dual iteration {it}", have, self.used.duals[it])
+    def duals(self, it: int) -> dict[int, wire.AdmmDuals]:
+        return _pick(self.k, f"admm/duals iteration {it}", self.used.duals[it],
+                     lambda r: self.rec.duals.get((r[1], r[2]), {}).get(r[0]))
 
     def reports(self) -> dict[int, wire.GroupReport]:
-        have = _first_from(self.rec.groups, self.k, self.used.reports)
-        return _pick(self.k, "the group report", have, self.used.reports)
+        return _pick(self.k, "the group report", self.used.reports,
+                     lambda r: self.rec.groups.get(r[1], {}).get(r[0]))
 
 
 def _close(a: np.ndarray, b: np.ndarray, tol: float) -> tuple[bool, float]:
@@ -258,8 +245,8 @@ class _Judge:
         rec = self.rec
         if isinstance(msg, wire.AdmmX):
             return rec.xs.get((k, msg.iteration), {}).get(rec.me)
-        if isinstance(msg, wire.AdmmDual):
-            return rec.duals_out.get((k, msg.iteration), {}).get(msg.receiver)
+        if isinstance(msg, wire.AdmmDuals):
+            return rec.duals.get((k, msg.iteration), {}).get(rec.me)
         if isinstance(msg, wire.GroupReport):
             return rec.groups.get(k, {}).get(rec.me)
         if isinstance(msg, wire.Telemetry):
@@ -273,12 +260,18 @@ def _difference(k: int, msg: object, ref: object, tol: float) -> Difference | No
         if not ok:
             return Difference(k, f"admm/x iteration {msg.iteration}",
                               f"plan differs by {err:.3g} m (tolerance {tol:g})")
-    elif isinstance(msg, wire.AdmmDual) and isinstance(ref, wire.AdmmDual):
-        for name, mine, theirs in (("z_m", msg.z_m, ref.z_m), ("lam", msg.lam, ref.lam)):
-            ok, err = _close(mine, theirs, tol)
-            if not ok:
-                return Difference(k, f"admm/dual/{msg.receiver} iteration {msg.iteration}",
-                                  f"{name} differs by {err:.3g} (tolerance {tol:g})")
+    elif isinstance(msg, wire.AdmmDuals) and isinstance(ref, wire.AdmmDuals):
+        what = f"admm/duals iteration {msg.iteration}"
+        mine_to = [d.receiver for d in msg.duals]
+        if mine_to != [d.receiver for d in ref.duals]:
+            return Difference(k, what, f"duals for {mine_to}, recorded for "
+                                       f"{[d.receiver for d in ref.duals]}")
+        for d, r in zip(msg.duals, ref.duals, strict=True):
+            for name, mine, theirs in (("z_m", d.z_m, r.z_m), ("lam", d.lam, r.lam)):
+                ok, err = _close(mine, theirs, tol)
+                if not ok:
+                    return Difference(k, f"{what} for {d.receiver}",
+                                      f"{name} differs by {err:.3g} (tolerance {tol:g})")
     elif isinstance(msg, wire.GroupReport) and isinstance(ref, wire.GroupReport):
         if tuple(msg.hclass) != tuple(ref.hclass):
             return Difference(k, "group", f"class {msg.hclass} != recorded {ref.hclass}")

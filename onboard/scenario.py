@@ -113,7 +113,9 @@ class PlannerConfig:
     safety_margin_m: float = 0.15  # extra clearance against corner clipping and tracking error
     slack_weight: float = 1e4
     exchange_timeout_s: float = 0.1  # bounded wait for neighbours' messages (real time)
-    lockstep_exchange_timeout_s: float = 3.0  # the same in lockstep simulation (wall clock)
+    # the same in lockstep simulation (wall clock): only the last resort against a frozen peer
+    # (a gone one is known from its liveliness), so long enough for a live one on a loaded machine
+    lockstep_exchange_timeout_s: float = 20.0
     update_budget_fraction: float = 0.6  # real time: all waits of one update within this x ts_s
     position_gain: float = 1.0  # setpoint = planned velocity + gain * position error
     velocity_lead_s: float = 0.2  # planned velocity taken this far ahead (autopilot lag)
@@ -124,6 +126,14 @@ class PlannerConfig:
     cruise_fraction: float = 0.8  # goal reference advances at this fraction of max speed
     guidance_margin_m: float = 0.5  # goal reference bends round blocking obstacles this far out
     escape_tilt_deg: float = 20.0  # qp: tilt of a face plane met head-on (0 = the plain rule)
+    # a vehicle unheard (its state, x, duals or report late or lost) for up to this many control
+    # periods keeps its place in the formation and the group, flown on its newest plan
+    keep_neighbour_steps: int = 5
+    # collision avoidance against a plan of age a [s]: clearance + min(a * max_speed, this)
+    stale_margin_max_m: float = 0.5
+    # a vehicle whose process died flies on at its last velocity this long (the autopilot's
+    # offboard-loss failsafe; PX4's COM_OF_LOSS_T is 1 s by default) before it brakes to a hold
+    lost_vehicle_coast_s: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -138,7 +148,9 @@ class SimConfig:
     base_port: int = 14540
     gcs_port: int = 0  # 0: no ground-control stream
     position_rate_hz: float = 50.0
-    lockstep_timeout_s: float = 5.0  # wall-clock wait for a late vehicle before counting it late
+    # wall-clock wait for a late vehicle before counting it late: longer than a live vehicle's
+    # slowest update on a loaded machine (a lockstep run must not change with the load)
+    lockstep_timeout_s: float = 60.0
     start_timeout_s: float = 60.0  # lockstep: wall seconds to wait for all vehicles in offboard
     home_lat_deg: float = 47.397742
     home_lon_deg: float = 8.545594
@@ -374,6 +386,12 @@ def validate(s: Scenario) -> None:
     need(p.exchange_timeout_s > 0, "planner.exchange_timeout_s", p.exchange_timeout_s, "a timeout > 0 s")
     need(0.0 < p.update_budget_fraction <= 1.0, "planner.update_budget_fraction", p.update_budget_fraction, "a fraction in (0, 1]")
     need(p.lockstep_exchange_timeout_s > 0, "planner.lockstep_exchange_timeout_s", p.lockstep_exchange_timeout_s, "a timeout > 0 s")
+    need(0 <= p.keep_neighbour_steps <= 50, "planner.keep_neighbour_steps", p.keep_neighbour_steps,
+         "an integer in [0, 50] control periods")
+    need(0.0 <= p.lost_vehicle_coast_s <= 30.0, "planner.lost_vehicle_coast_s",
+         p.lost_vehicle_coast_s, "a time in [0, 30] s")
+    need(0.0 <= p.stale_margin_max_m <= 10.0, "planner.stale_margin_max_m", p.stale_margin_max_m,
+         "a distance in [0, 10] m")
     need(0 <= p.assignment_delay_steps <= 50, "planner.assignment_delay_steps",
          p.assignment_delay_steps, "an integer in [0, 50]")
     need(20.0 <= p.setpoint_rate_hz <= 200.0, "planner.setpoint_rate_hz", p.setpoint_rate_hz, "a rate in [20, 200] Hz (offboard wants a steady stream)")

@@ -3,22 +3,34 @@
 This is the only module that defines message schemas. Everything else imports it.
 Positions are [m; local NED x north, y east]; times are seconds of simulated or flight time.
 
-Codec. A payload is a msgpack array ``[signed, tag]``: ``signed`` is the msgpack encoding of
-``[SCHEMA_VERSION, type_code, sender, seq, t_s, body]`` as bytes, ``tag`` is the HMAC-SHA256 of
-``signed`` under the swarm key, or nil when sent unauthenticated. Arrays travel as
-``[shape, little-endian float64 bytes]``. ``decode`` checks everything (type, shape, finiteness,
-ranges, sizes) and raises only :class:`~onboard.errors.DecodeError` whose ``reason`` names what
-was wrong, for drop counters.
+Codec. A payload is a msgpack array ``[signed, tag]`` (:func:`seal`): ``signed`` is the msgpack
+encoding of ``[SCHEMA_VERSION, type_code, sender, seq, t_s, body]`` as bytes. ``tag`` is binary:
+
+- sent with the swarm key: the HMAC-SHA256 of ``signed`` under it (32 bytes);
+- sent without a key: a keyless checksum of ``signed``, BLAKE2b with an 8-byte digest and the
+  personalisation ``swarm-wire-v1`` (:func:`checksum`, 8 bytes), so that a payload corrupted in
+  transit (a flipped bit in its seq, say) is dropped instead of being taken for a real message.
+  It protects integrity only: anyone can compute it.
+
+``decode`` with a key requires an HMAC tag that verifies (reasons ``unsigned``, ``bad_tag``).
+Without a key it checks a checksum (a mismatch has reason ``checksum``, counted as malformed),
+takes an HMAC tag unchecked (it cannot verify one; ``authenticated`` is False) and takes the
+nil tag of payloads made before the checksum existed (older recordings) unchecked too; a bit
+flip cannot turn a tag into nil (the payload would no longer be one msgpack array of two).
+Arrays travel as ``[shape, little-endian float64 bytes]``. ``decode`` checks everything (type,
+shape, finiteness, ranges, sizes) and raises only :class:`~onboard.errors.DecodeError` whose
+``reason`` names what was wrong, for drop counters.
 
 A body is a msgpack array of the message's fields in a fixed order (sender and t_s travel in
 the envelope). A field added later, with a default, is appended at the end and the decoder also
 accepts the shorter body of an older sender (AdmmX neighbour proposal and group, Telemetry
-members and the inputs of the update). ``encode`` refuses (EncodeError) anything ``decode`` would refuse: nothing non-finite
+members, the inputs of the update and the members of its assignment). ``encode`` refuses (EncodeError) anything ``decode`` would refuse: nothing non-finite
 or mis-shaped is ever sent.
 """
 
 from __future__ import annotations
 
+import hashlib
 import math
 import re
 from dataclasses import dataclass, field
@@ -75,7 +87,8 @@ class AdmmX:
 
 @dataclass(frozen=True)
 class AdmmDual:
-    """``agent/<i>/admm/dual/<j>``: i -> j; z_{i->j} and lambda_{i->j} over the horizon."""
+    """z_{i->j} and lambda_{i->j} over the horizon: what i computed for its neighbour j at one
+    ADMM iteration. Not a message of its own: it travels in i's :class:`AdmmDuals`."""
 
     sender: int
     receiver: int
@@ -84,6 +97,31 @@ class AdmmDual:
     iteration: int
     z_m: np.ndarray  # (H, 2)
     lam: np.ndarray  # (H, 2)
+
+
+@dataclass(frozen=True)
+class AdmmDuals:
+    """``agent/<i>/admm/duals``: i -> all; one per vehicle and ADMM iteration, carrying the
+    :class:`AdmmDual` for every vehicle i counts as its neighbour (possibly none).
+
+    Broadcast, so that a vehicle waiting for i's duals learns that i has none for it: the two
+    may disagree about being neighbours when one of them lost the other's x, and a wait must
+    end as soon as every message that can come has come. Every entry has i's ``sender``,
+    ``t_s``, ``step`` and ``iteration``.
+    """
+
+    sender: int
+    t_s: float
+    step: int
+    iteration: int
+    duals: tuple[AdmmDual, ...] = ()
+
+    def for_receiver(self, j: int) -> AdmmDual | None:
+        """The entry addressed to ``j``, if any."""
+        for d in self.duals:
+            if d.receiver == j:
+                return d
+        return None
 
 
 @dataclass(frozen=True)
@@ -105,18 +143,20 @@ class GroupReport:
 class UpdateInputs:
     """What one control update consumed, so that a replay can feed exactly those inputs.
 
-    The senders whose messages the update used: the live vehicles it counted (``alive``), the
-    AgentStates of its step it heard (``states``), per ADMM iteration the AdmmX (``xs[it]``) and
-    the AdmmDual addressed to it (``duals[it]``), and the GroupReports (``reports``); the
-    ``t_s`` of the world message it planned with (None: none, it used the scenario's
-    obstacles) and the assignment epoch it flew (0: the scenario's initial mission).
+    Each message is named by its sender and what identifies it among that sender's messages,
+    because a late or lost message is replaced by an older one of the same sender: the live
+    vehicles it counted (``alive``), the AgentStates it used (``states``: (sender, t_s)), per
+    ADMM iteration the AdmmX (``xs[it]``: (sender, step, iteration)) and the AdmmDuals
+    (``duals[it]``: the same), and the GroupReports (``reports``: (sender, step)); the ``t_s``
+    of the world message it planned with (None: none, it used the scenario's obstacles) and
+    the assignment epoch it flew (0: the scenario's initial mission).
     """
 
     alive: tuple[int, ...] = ()
-    states: tuple[int, ...] = ()
-    xs: tuple[tuple[int, ...], ...] = ()
-    duals: tuple[tuple[int, ...], ...] = ()
-    reports: tuple[int, ...] = ()
+    states: tuple[tuple[int, float], ...] = ()
+    xs: tuple[tuple[tuple[int, int, int], ...], ...] = ()
+    duals: tuple[tuple[tuple[int, int, int], ...], ...] = ()
+    reports: tuple[tuple[int, int], ...] = ()
     world_t_s: float | None = None
     epoch: int = 0
 
@@ -151,6 +191,9 @@ class Telemetry:
     members: tuple[int, ...] = ()
     # the inputs this step's update used (None: not reported, an older sender)
     inputs: UpdateInputs | None = None
+    # the members of the group of the assignment it flies (its epoch's); empty if not reported.
+    # A restarted ground station rebuilds the current epoch's partition from these.
+    mission_members: tuple[int, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -182,7 +225,7 @@ class WorldMsg:
     obstacles: tuple[Obstacle, ...]
 
 
-MESSAGE_TYPES = (AgentState, AdmmX, AdmmDual, GroupReport, Telemetry, Assignment, WorldMsg)
+MESSAGE_TYPES = (AgentState, AdmmX, AdmmDuals, GroupReport, Telemetry, Assignment, WorldMsg)
 
 
 # ---------------------------------------------------------------- key expressions
@@ -200,8 +243,8 @@ def key_admm_x(swarm_id: str, i: int) -> str:
     return f"swarm/{swarm_id}/agent/{i}/admm/x"
 
 
-def key_admm_dual(swarm_id: str, i: int, j: int) -> str:
-    return f"swarm/{swarm_id}/agent/{i}/admm/dual/{j}"
+def key_admm_duals(swarm_id: str, i: int) -> str:
+    return f"swarm/{swarm_id}/agent/{i}/admm/duals"
 
 
 def key_group(swarm_id: str, i: int) -> str:
@@ -234,17 +277,21 @@ MAX_LIST = 1024  # members, visible, neighbours, offsets, hclass entries
 MAX_COUNTERS = 256
 MAX_STR = 64
 MAX_SEQ = 2**63 - 1
+CHECKSUM_BYTES = 8  # the keyless tag of an unsigned payload
+_CHECKSUM_PERSON = b"swarm-wire-v1"
 _INT64 = (-(2**63), 2**63 - 1)
 
 SERVICE_IDS = (GROUND_ID, SIM_ID)
 
-TYPE_CODES: dict[type, int] = {t: k + 1 for k, t in enumerate(MESSAGE_TYPES)}
+# code 3 was the per-receiver AdmmDual of the first wire version; it is not reused
+TYPE_CODES: dict[type, int] = {AgentState: 1, AdmmX: 2, GroupReport: 4, Telemetry: 5,
+                               Assignment: 6, WorldMsg: 7, AdmmDuals: 8}
 TYPES_BY_CODE: dict[int, type] = {k: t for t, k in TYPE_CODES.items()}
 
 # kinds returned by parse_key
 KIND_STATE = "state"
 KIND_ADMM_X = "admm_x"
-KIND_ADMM_DUAL = "admm_dual"
+KIND_ADMM_DUALS = "admm_duals"
 KIND_GROUP = "group"
 KIND_TELEMETRY = "telemetry"
 KIND_ASSIGN = "assign"
@@ -254,7 +301,7 @@ KIND_ALIVE = "alive"
 KIND_OF_TYPE: dict[type, str] = {
     AgentState: KIND_STATE,
     AdmmX: KIND_ADMM_X,
-    AdmmDual: KIND_ADMM_DUAL,
+    AdmmDuals: KIND_ADMM_DUALS,
     GroupReport: KIND_GROUP,
     Telemetry: KIND_TELEMETRY,
     Assignment: KIND_ASSIGN,
@@ -290,8 +337,8 @@ _SWARM_ID_RE = re.compile(r"[A-Za-z0-9_.\-]{1,64}")
 @dataclass(frozen=True)
 class ParsedKey:
     """A key of the wire contract split into its parts. ``agent_id`` is the publishing agent
-    (for ``assign``: the receiving agent; for ``alive``: the token's id, None if not a number);
-    ``peer_id`` is the receiver of an ``admm_dual``."""
+    (for ``assign``: the receiving agent; for ``alive``: the token's id, None if not a number).
+    ``peer_id`` is unused (None) by the keys of this version."""
 
     swarm_id: str
     kind: str
@@ -321,8 +368,8 @@ def parse_key(key_expr: str) -> ParsedKey:
             return ParsedKey(sid, KIND_STATE, i)
         if tail == ["admm", "x"]:
             return ParsedKey(sid, KIND_ADMM_X, i)
-        if len(tail) == 3 and tail[:2] == ["admm", "dual"]:
-            return ParsedKey(sid, KIND_ADMM_DUAL, i, _parse_id(tail[2], key_expr))
+        if tail == ["admm", "duals"]:
+            return ParsedKey(sid, KIND_ADMM_DUALS, i)
         if tail == ["group"]:
             return ParsedKey(sid, KIND_GROUP, i)
         if tail == ["telemetry"]:
@@ -344,8 +391,8 @@ def key_for(swarm_id: str, msg: object) -> str:
         return key_state(swarm_id, msg.sender)
     if isinstance(msg, AdmmX):
         return key_admm_x(swarm_id, msg.sender)
-    if isinstance(msg, AdmmDual):
-        return key_admm_dual(swarm_id, msg.sender, msg.receiver)
+    if isinstance(msg, AdmmDuals):
+        return key_admm_duals(swarm_id, msg.sender)
     if isinstance(msg, GroupReport):
         return key_group(swarm_id, msg.sender)
     if isinstance(msg, Telemetry):
@@ -365,8 +412,6 @@ def key_matches_message(parsed: ParsedKey, msg: object) -> bool:
         return msg.receiver == parsed.agent_id
     if isinstance(msg, WorldMsg):
         return True
-    if isinstance(msg, AdmmDual):
-        return msg.sender == parsed.agent_id and msg.receiver == parsed.peer_id
     return getattr(msg, "sender", None) == parsed.agent_id
 
 
@@ -376,7 +421,7 @@ def sub_keys(swarm_id: str) -> dict[str, str]:
     return {
         KIND_STATE: f"{r}/agent/*/state",
         KIND_ADMM_X: f"{r}/agent/*/admm/x",
-        KIND_ADMM_DUAL: f"{r}/agent/*/admm/dual/*",
+        KIND_ADMM_DUALS: f"{r}/agent/*/admm/duals",
         KIND_GROUP: f"{r}/agent/*/group",
         KIND_TELEMETRY: f"{r}/agent/*/telemetry",
         KIND_ASSIGN: f"{r}/gs/assign/*",
@@ -474,17 +519,27 @@ def _body(msg: object) -> list:
             _enc_ids(msg.proposed_neighbours, "proposed_neighbours"),
             _enc_int(msg.group_id, "group_id"),
         ]
-    if isinstance(msg, AdmmDual):
-        z = _enc_arr(msg.z_m, "z_m", H)
-        lam = _enc_arr(msg.lam, "lam", H)
-        if z[0] != lam[0]:
-            raise EncodeError(f"z_m shape {z[0]} and lam shape {lam[0]} differ")
+    if isinstance(msg, AdmmDuals):
+        if len(msg.duals) > MAX_LIST:
+            raise EncodeError(f"duals: {len(msg.duals)} entries, at most {MAX_LIST}")
+        entries = []
+        for d in msg.duals:
+            if (d.sender, d.t_s, d.step, d.iteration) != (msg.sender, msg.t_s, msg.step,
+                                                          msg.iteration):
+                raise EncodeError(f"duals: the entry for {d.receiver} is of sender {d.sender} "
+                                  f"t_s {d.t_s} step {d.step} iteration {d.iteration}, not the "
+                                  "bundle's")
+            z = _enc_arr(d.z_m, "z_m", H)
+            lam = _enc_arr(d.lam, "lam", H)
+            if z[0] != lam[0]:
+                raise EncodeError(f"z_m shape {z[0]} and lam shape {lam[0]} differ")
+            entries.append([_enc_int(d.receiver, "receiver", 0, MAX_AGENTS - 1), z, lam])
+        if len({e[0] for e in entries}) != len(entries):
+            raise EncodeError("duals: two entries for one receiver")
         return [
-            _enc_int(msg.receiver, "receiver", 0, MAX_AGENTS - 1),
             _enc_int(msg.step, "step", 0),
             _enc_int(msg.iteration, "iteration", 0, 2**31 - 1),
-            z,
-            lam,
+            entries,
         ]
     if isinstance(msg, GroupReport):
         hclass = [
@@ -523,6 +578,7 @@ def _body(msg: object) -> list:
             counters,
             _enc_ids(msg.members, "members"),
             None if msg.inputs is None else _enc_inputs(msg.inputs),
+            _enc_ids(msg.mission_members, "mission_members"),
         ]
     if isinstance(msg, Assignment):
         ids = _enc_ids(list(msg.offsets_m.keys()), "offsets_m keys")
@@ -550,17 +606,38 @@ def _body(msg: object) -> list:
     raise EncodeError(f"not a wire message: {type(msg).__name__}")
 
 
+def _enc_refs(refs: object, name: str, width: int) -> list:
+    """Message references (tuples of ``width`` ints) as one flat list of ints."""
+    if not isinstance(refs, tuple) or len(refs) > MAX_LIST:
+        raise EncodeError(f"{name}: expected a tuple of at most {MAX_LIST} references")
+    out: list[int] = []
+    for r in refs:
+        if not isinstance(r, tuple) or len(r) != width:
+            raise EncodeError(f"{name}: {r!r} is not a tuple of {width} integers")
+        out += [_enc_int(r[0], f"{name} sender", 0, MAX_AGENTS - 1),
+                *(_enc_int(v, name, -1) for v in r[1:])]
+    return out
+
+
 def _enc_inputs(u: UpdateInputs) -> list:
     rounds = []
     for name, per_it in (("xs", u.xs), ("duals", u.duals)):
         if len(per_it) > MAX_LIST:
             raise EncodeError(f"inputs.{name}: {len(per_it)} iterations, at most {MAX_LIST}")
-        rounds.append([_enc_ids(ids, f"inputs.{name}") for ids in per_it])
+        rounds.append([_enc_refs(refs, f"inputs.{name}", 3) for refs in per_it])
+    if not isinstance(u.states, tuple) or len(u.states) > MAX_LIST:
+        raise EncodeError(f"inputs.states: expected a tuple of at most {MAX_LIST} references")
+    states = []
+    for r in u.states:
+        if not isinstance(r, tuple) or len(r) != 2:
+            raise EncodeError(f"inputs.states: {r!r} is not a (sender, t_s) pair")
+        states.append([_enc_int(r[0], "inputs.states sender", 0, MAX_AGENTS - 1),
+                       _enc_float(r[1], "inputs.states t_s")])
     return [
         _enc_ids(u.alive, "inputs.alive"),
-        _enc_ids(u.states, "inputs.states"),
+        states,
         *rounds,
-        _enc_ids(u.reports, "inputs.reports"),
+        _enc_refs(u.reports, "inputs.reports", 2),
         None if u.world_t_s is None else _enc_float(u.world_t_s, "inputs.world_t_s"),
         _enc_int(u.epoch, "inputs.epoch", 0),
     ]
@@ -597,12 +674,22 @@ def encode(msg: object, *, seq: int, key: SwarmKey | None = None) -> bytes:
         _enc_float(msg.t_s, "t_s"),  # type: ignore[attr-defined]
         _body(msg),
     ]
-    signed = msgpack.packb(header, use_bin_type=True)
-    tag = key.sign(signed) if key is not None else None
-    out = msgpack.packb([signed, tag], use_bin_type=True)
+    out = seal(msgpack.packb(header, use_bin_type=True), key)
     if len(out) > MAX_PAYLOAD_BYTES:
         raise EncodeError(f"{type(msg).__name__}: {len(out)} bytes, at most {MAX_PAYLOAD_BYTES}")
     return out
+
+
+def checksum(signed: bytes) -> bytes:
+    """The keyless tag of an unsigned payload: BLAKE2b (8-byte digest) of its signed bytes."""
+    return hashlib.blake2b(signed, digest_size=CHECKSUM_BYTES, person=_CHECKSUM_PERSON).digest()
+
+
+def seal(signed: bytes, key: SwarmKey | None = None) -> bytes:
+    """The payload ``[signed, tag]`` of the message bytes ``signed``: tagged with the HMAC under
+    ``key``, or with the :func:`checksum` without one."""
+    tag = key.sign(signed) if key is not None else checksum(signed)
+    return msgpack.packb([signed, tag], use_bin_type=True)
 
 
 def _check_sender_kind(cls: type, sender: int, err: type[Exception]) -> None:
@@ -727,18 +814,38 @@ def _d_obstacle(v: object, t_name: str) -> Obstacle:
         raise _bad(f"{t_name}: {e}", "range") from e
 
 
+def _d_refs(v: object, name: str, width: int) -> tuple[tuple[int, ...], ...]:
+    flat = _d_list(v, name, max_len=MAX_LIST * width)
+    if len(flat) % width:
+        raise _bad(f"{name}: {len(flat)} integers, not references of {width}", "schema")
+    vals = [_d_int(x, f"{name} sender", 0, MAX_AGENTS - 1) if k % width == 0
+            else _d_int(x, name, -1) for k, x in enumerate(flat)]
+    return tuple(tuple(vals[k:k + width]) for k in range(0, len(vals), width))
+
+
+def _old_inputs(v: object) -> bool:
+    """True for the inputs of the first wire version (senders only, no message references):
+    such telemetry decodes with ``inputs=None``, as from a sender that reports none."""
+    return isinstance(v, list) and len(v) == 7 and isinstance(v[1], list) and any(
+        isinstance(e, int) and not isinstance(e, bool) for e in v[1])
+
+
 def _d_inputs(v: object) -> UpdateInputs:
     b = _d_list(v, "inputs", 7)
     xs, duals = (
-        tuple(_d_ids(ids, f"inputs.{name}") for ids in _d_list(b[k], f"inputs.{name}"))
+        tuple(_d_refs(refs, f"inputs.{name}", 3) for refs in _d_list(b[k], f"inputs.{name}"))
         for k, name in ((2, "xs"), (3, "duals"))
     )
+    states = tuple(
+        (_d_int(p[0], "inputs.states sender", 0, MAX_AGENTS - 1),
+         _d_float(p[1], "inputs.states t_s"))
+        for p in (_d_list(e, "inputs.states entry", 2) for e in _d_list(b[1], "inputs.states")))
     return UpdateInputs(
         alive=_d_ids(b[0], "inputs.alive"),
-        states=_d_ids(b[1], "inputs.states"),
+        states=states,
         xs=xs,
         duals=duals,
-        reports=_d_ids(b[4], "inputs.reports"),
+        reports=_d_refs(b[4], "inputs.reports", 2),  # type: ignore[arg-type]
         world_t_s=None if b[5] is None else _d_float(b[5], "inputs.world_t_s"),
         epoch=_d_int(b[6], "inputs.epoch", 0),
     )
@@ -772,21 +879,24 @@ def _decode_body(cls: type, sender: int, t_s: float, body: object) -> object:
             proposed_neighbours=_d_ids(b[3], "proposed_neighbours"),
             group_id=_d_int(b[4], "group_id"),
         )
-    if cls is AdmmDual:
-        b = _d_list(body, name, 5)
-        z = _d_arr(b[3], "z_m", H)
-        lam = _d_arr(b[4], "lam", H)
-        if z.shape != lam.shape:
-            raise _bad(f"z_m shape {z.shape} and lam shape {lam.shape} differ", "shape")
-        return AdmmDual(
-            sender=sender,
-            receiver=_d_int(b[0], "receiver", 0, MAX_AGENTS - 1),
-            t_s=t_s,
-            step=_d_int(b[1], "step", 0),
-            iteration=_d_int(b[2], "iteration", 0, 2**31 - 1),
-            z_m=z,
-            lam=lam,
-        )
+    if cls is AdmmDuals:
+        b = _d_list(body, name, 3)
+        step = _d_int(b[0], "step", 0)
+        iteration = _d_int(b[1], "iteration", 0, 2**31 - 1)
+        duals = []
+        for e in _d_list(b[2], "duals"):
+            f = _d_list(e, "duals entry", 3)
+            z = _d_arr(f[1], "z_m", H)
+            lam = _d_arr(f[2], "lam", H)
+            if z.shape != lam.shape:
+                raise _bad(f"z_m shape {z.shape} and lam shape {lam.shape} differ", "shape")
+            duals.append(AdmmDual(sender=sender, receiver=_d_int(f[0], "receiver", 0,
+                                                                  MAX_AGENTS - 1),
+                                  t_s=t_s, step=step, iteration=iteration, z_m=z, lam=lam))
+        if len({d.receiver for d in duals}) != len(duals):
+            raise _bad("duals: two entries for one receiver", "schema")
+        return AdmmDuals(sender=sender, t_s=t_s, step=step, iteration=iteration,
+                         duals=tuple(duals))
     if cls is GroupReport:
         b = _d_list(body, name, 7)
         hclass = tuple(
@@ -810,7 +920,9 @@ def _decode_body(cls: type, sender: int, t_s: float, body: object) -> object:
             body = [*body, []]  # without the optional members view
         if isinstance(body, list) and len(body) == 13:
             body = [*body, None]  # without the optional inputs of the update
-        b = _d_list(body, name, 14)
+        if isinstance(body, list) and len(body) == 14:
+            body = [*body, []]  # without the optional members of its assignment
+        b = _d_list(body, name, 15)
         fl = _d_list(b[8], "telemetry floats", len(_TELEMETRY_FLOATS))
         counters_raw = b[11]
         if not isinstance(counters_raw, dict):
@@ -835,7 +947,8 @@ def _decode_body(cls: type, sender: int, t_s: float, body: object) -> object:
             arrived=_d_bool(b[10], "arrived"),
             counters=counters,
             members=_d_ids(b[12], "members"),
-            inputs=None if b[13] is None else _d_inputs(b[13]),
+            inputs=None if b[13] is None or _old_inputs(b[13]) else _d_inputs(b[13]),
+            mission_members=_d_ids(b[14], "mission_members"),
             **{f: _d_float(x, f, finite=False) for f, x in zip(_TELEMETRY_FLOATS, fl, strict=True)},
         )
     if cls is Assignment:
@@ -909,8 +1022,9 @@ def peek_header(payload: bytes) -> tuple[int, int, int, float] | None:
 def decode(payload: bytes, *, key: SwarmKey | None = None) -> Decoded:
     """Validate and decode one payload; raise only DecodeError (see ``reason``).
 
-    With ``key`` the tag must be present and correct (reasons ``"unsigned"``, ``"bad_tag"``);
-    without a key a tag is not checked and ``authenticated`` is False.
+    With ``key`` the HMAC tag must be present and correct (reasons ``"unsigned"``,
+    ``"bad_tag"``); without a key a checksum must match (reason ``"checksum"``), an HMAC tag is
+    not checked and ``authenticated`` is False (see the module docstring).
     """
     try:
         return _decode(payload, key)
@@ -918,6 +1032,9 @@ def decode(payload: bytes, *, key: SwarmKey | None = None) -> Decoded:
         raise
     except Exception as e:  # a validation path missed above; still only DecodeError escapes
         raise DecodeError(f"malformed message ({type(e).__name__}: {e})", reason="schema") from e
+
+
+_TAG_SIZES = (TAG_BYTES, CHECKSUM_BYTES)
 
 
 def _decode(payload: bytes, key: SwarmKey | None) -> Decoded:
@@ -930,15 +1047,17 @@ def _decode(payload: bytes, key: SwarmKey | None) -> Decoded:
     if not isinstance(outer, list) or len(outer) != 2 or not isinstance(outer[0], bytes):
         raise _bad("payload: expected [message bytes, tag]", "envelope")
     signed, tag = outer
-    if tag is not None and (not isinstance(tag, bytes) or len(tag) != TAG_BYTES):
-        raise _bad("payload: tag is not 32 bytes", "envelope")
+    if tag is not None and (not isinstance(tag, bytes) or len(tag) not in _TAG_SIZES):
+        raise _bad(f"payload: tag is not {TAG_BYTES} or {CHECKSUM_BYTES} bytes", "envelope")
     authenticated = False
     if key is not None:
-        if tag is None:
+        if tag is None or len(tag) != TAG_BYTES:
             raise _bad("message is not signed", "unsigned")
         if not key.verify(signed, tag):
             raise _bad("message tag does not verify under the swarm key", "bad_tag")
         authenticated = True
+    elif tag is not None and len(tag) == CHECKSUM_BYTES and tag != checksum(signed):
+        raise _bad("message checksum does not match: corrupted in transit", "checksum")
     header = _unpack(signed, "message")
     if not isinstance(header, list) or len(header) != 6:
         raise _bad("message: expected [version, type, sender, seq, t_s, body]", "envelope")

@@ -95,10 +95,12 @@ def _validate_args(args: argparse.Namespace) -> None:
         raise ConfigError(f"--base-port {args.base_port!r}: expected a UDP port in [1024, 65000]")
 
 
-def _world_publisher(args: argparse.Namespace, scenario: Scenario) -> tuple[Callable | None, Callable[[], None]]:
-    """The Zenoh world publisher and a closer (both no-ops with --no-zenoh)."""
+def _world_publisher(args: argparse.Namespace, scenario: Scenario
+                     ) -> tuple[Callable | None, Callable[[], None], Callable[[int], bool] | None]:
+    """The Zenoh world publisher, a closer and "is vehicle i's process gone" (no-ops with
+    --no-zenoh)."""
     if args.no_zenoh:
-        return None, lambda: None
+        return None, lambda: None, None
     key = SwarmKey.load(args.key)
     transport = open_transport(config_file=args.zenoh_config, base_port=args.zenoh_base_port,
                                count=scenario.vehicles.count, role="sim", lossless=args.lockstep)
@@ -110,7 +112,7 @@ def _world_publisher(args: argparse.Namespace, scenario: Scenario) -> tuple[Call
         bus.close()
         transport.close()
 
-    return bus.publish, close
+    return bus.publish, close, lambda i: i in bus.gone()
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
@@ -119,7 +121,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     try:
         _validate_args(args)
         scenario = load_scenario(args.scenario, count=args.count, overrides=args.overrides)
-        publisher, close_pub = _world_publisher(args, scenario)
+        publisher, close_pub, gone = _world_publisher(args, scenario)
     except ConfigError as e:
         print(f"swarm-sim: error: {e}", file=sys.stderr)
         return 2
@@ -135,7 +137,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
             previous[sig] = signal.signal(sig, on_signal)
     try:
         sim = Simulator(scenario, lockstep=args.lockstep, speed=args.speed, out_dir=args.out,
-                        world_publisher=publisher, base_port=args.base_port)
+                        world_publisher=publisher, base_port=args.base_port, vehicle_gone=gone)
     except OSError as e:
         close_pub()
         print(f"swarm-sim: error: cannot open the vehicles' UDP sockets: {e}", file=sys.stderr)
@@ -185,7 +187,11 @@ def add_launch_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--zenoh-base-port", type=int, default=DEFAULT_BASE_PORT,
                    help="base TCP port of the Zenoh mesh on this machine")
     p.add_argument("--base-port", type=int, default=None, help="MAVLink base port (sim.base_port)")
-    p.add_argument("--key", default=None, help="pre-shared swarm key file for every process")
+    p.add_argument("--key", default=None,
+                   help="swarm key file for every process (default: a new random key per run, "
+                        "OUT/swarm.key)")
+    p.add_argument("--no-auth", action="store_true",
+                   help="fly unauthenticated: no swarm key, the processes run --insecure")
     p.add_argument("--log-level", default="INFO")
     p.add_argument("--quiet", action="store_true", help="no progress line")
 
@@ -206,7 +212,8 @@ def launch_options(args: argparse.Namespace) -> LaunchOptions:
         gs_kill=parse_kill_gs(args.kill_gs) if args.kill_gs else None,
         wall_timeout_s=args.wall_timeout, ground_station=not args.no_gs,
         report=not args.no_report, zenoh_base_port=args.zenoh_base_port,
-        base_port=args.base_port, key=args.key, log_level=args.log_level, quiet=args.quiet)
+        base_port=args.base_port, key=args.key, no_auth=args.no_auth, log_level=args.log_level,
+        quiet=args.quiet)
 
 
 def _cmd_launch(argv: Sequence[str]) -> int:

@@ -10,10 +10,13 @@ killed and restarted; a hostile peer (:mod:`sim_bridge.hostile`) on the mesh of 
 an authenticated swarm. Each cell is flown with seeds 0 .. N-1, every run in a light wind
 (``sim.disturbance_std_mps2=0.3``) from start positions jittered by up to 0.2 m
 (``vehicles.start_jitter_m=0.2``), so that the seeds vary the flight and not only the radio's
-draws.
+draws. Every swarm is authenticated with a key of its own mission (the launcher's default),
+except the open swarm of ``tower-hostile-open`` (``--no-auth``) and ``tower-hostile-key``,
+whose missions share one key file made for the campaign.
 
 Every mission is a ``swarm-sim launch`` child process with its own MAVLink and Zenoh ports
-(taken from a pool, so missions flown at once never share one), ``--jobs`` of them at a time,
+(taken from a pool, so missions flown at once never share one), the lockstep ones ``--jobs``
+at a time, then the real-time ones one at a time (their result depends on the CPU they get),
 each capped at ``--wall-timeout`` wall seconds (a mission that hits the cap fails, with that as
 its reason). The run folders go to ``--runs`` (default ``OUT/faults-runs/<cell>/seed<k>``), and
 the campaign writes ``faults.md``, ``faults.json`` and ``faults.png`` into ``--out``;
@@ -32,7 +35,6 @@ import math
 import os
 import platform
 import queue
-import secrets
 import shutil
 import signal
 import statistics
@@ -45,6 +47,7 @@ from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+from onboard.auth import write_key_file
 from onboard.errors import ConfigError
 from onboard.scenario import load_scenario
 from sim_bridge.hostile import ATTACK_CLASSES
@@ -79,7 +82,8 @@ class Cell:
     kills: tuple[KillSpec, ...] = ()  # onboard processes SIGKILLed mid-mission
     gs_kill: GsKillSpec | None = None  # the ground station killed (and restarted)
     hostile: bool = False  # a hostile peer on the mesh beside the launch
-    keyed: bool = False  # every process authenticates with a swarm key
+    keyed: bool = False  # every process uses the campaign's key file (else the run's own key)
+    open_swarm: bool = False  # flown with --no-auth: no process has a key
 
 
 def cells() -> tuple[Cell, ...]:
@@ -109,7 +113,7 @@ def cells() -> tuple[Cell, ...]:
              "ground station SIGKILLed at 8 s, restarted 3 s later",
              gs_kill=GsKillSpec(8.0, restart_after_s=3.0)),
         Cell("tower-hostile-open", "hostile", "tower", "hostile peer on the mesh, no swarm key",
-             hostile=True),
+             hostile=True, open_swarm=True),
         Cell("tower-hostile-key", "hostile", "tower", "hostile peer on the mesh, swarm key",
              hostile=True, keyed=True),
     ]
@@ -184,7 +188,7 @@ def mission_options(cell: Cell, seed: int, out: Path, *, mavlink_base: int, zeno
         lockstep=cell.lockstep, out=out, seed=seed, kills=cell.kills, gs_kill=cell.gs_kill,
         wall_timeout_s=wall_timeout_s, report=False, zenoh_base_port=zenoh_base,
         base_port=mavlink_base, key=str(key_file) if cell.keyed else None,
-        log_level="WARNING", quiet=True)
+        no_auth=cell.open_swarm, log_level="WARNING", quiet=True)
 
 
 @dataclass(frozen=True)
@@ -328,6 +332,7 @@ def cell_row(cell: Cell, runs: Sequence[RunResult]) -> dict:
         "what": cell.what,
         "lockstep": cell.lockstep,
         "keyed": cell.keyed,
+        "open_swarm": cell.open_swarm,
         "seeds": sorted(r.seed for r in runs),
         "runs": len(runs),
         "successes": successes,
@@ -367,7 +372,8 @@ def render_markdown(result: Mapping) -> str:
         "# Fault campaign",
         "",
         f"Made by `{result['command']}` on {result['date']} ({result['machine']}): "
-        f"{sum(r['runs'] for r in rows)} missions in {len(rows)} cells, {result['jobs']} at a time, "
+        f"{sum(r['runs'] for r in rows)} missions in {len(rows)} cells (lockstep ones "
+        f"{result['jobs']} at a time, real-time ones alone), "
         f"{_f(result.get('wall_s'), 0, 1 / 60)} min of wall time.",
         "",
         "Every mission is one `swarm-sim launch` with its own ports; each cell is flown with seeds "
@@ -542,9 +548,7 @@ def run_campaign(todo: Sequence[Cell], opts: FaultsOptions) -> dict[str, list[Ru
     root.mkdir(parents=True, exist_ok=True)
     key_file = None
     if any(c.keyed for c in todo):
-        key_file = root / "swarm.key"
-        key_file.write_text(secrets.token_hex(32) + "\n")
-        key_file.chmod(0o600)
+        key_file = write_key_file(root / "swarm.key")
     missions = [(c, s) for c in todo for s in opts.seed_list]
     slots: queue.Queue[int] = queue.Queue()
     for k in range(PORT_SLOTS):
@@ -560,22 +564,30 @@ def run_campaign(todo: Sequence[Cell], opts: FaultsOptions) -> dict[str, list[Ru
         finally:
             slots.put(slot)
 
-    log.info("%d missions (%d cells x %d seeds), %d at a time, runs in %s", len(missions),
-             len(todo), len(opts.seed_list), opts.jobs, root)
+    # a real-time mission's result depends on the CPU it gets: those fly one at a time, after
+    # the lockstep ones (whose result does not depend on the load)
+    lockstep = [(c, s) for c, s in missions if c.lockstep]
+    realtime = [(c, s) for c, s in missions if not c.lockstep]
+    log.info("%d missions (%d cells x %d seeds): %d in lockstep, %d at a time, then %d in real "
+             "time, one at a time; runs in %s", len(missions), len(todo), len(opts.seed_list),
+             len(lockstep), opts.jobs, len(realtime), root)
     results: dict[str, list[RunResult]] = {c.name: [] for c in todo}
-    pool = ThreadPoolExecutor(max_workers=opts.jobs)
-    try:
-        futures = [pool.submit(one, c, s) for c, s in missions]
-        for done, fut in enumerate(as_completed(futures), 1):
-            r = fut.result()
-            results[r.cell].append(r)
-            _progress(done, len(missions), r)
-    except KeyboardInterrupt:
-        log.warning("interrupted: stopping the missions in flight")
-        stop.set()
-        raise
-    finally:
-        pool.shutdown(wait=True, cancel_futures=True)
+    done = 0
+    for batch, jobs in ((lockstep, opts.jobs), (realtime, 1)):
+        pool = ThreadPoolExecutor(max_workers=jobs)
+        try:
+            futures = [pool.submit(one, c, s) for c, s in batch]
+            for fut in as_completed(futures):
+                r = fut.result()
+                results[r.cell].append(r)
+                done += 1
+                _progress(done, len(missions), r)
+        except KeyboardInterrupt:
+            log.warning("interrupted: stopping the missions in flight")
+            stop.set()
+            raise
+        finally:
+            pool.shutdown(wait=True, cancel_futures=True)
     return results
 
 

@@ -18,7 +18,7 @@ classes of hostile payloads on the keys it heard:
   obstacles removed, ...) and encoded again under a sequence number a little ahead of the
   sender's newest, so that an open swarm takes it for the next real one. Without the swarm key
   it cannot sign: half the forgeries go unsigned, half carry the tag of the real message they
-  were made from.
+  were made from (in an open swarm every forgery goes unsigned, with its correct checksum).
 
 It keeps listening while it sends, so that replays and forgeries follow the live traffic. The
 number of messages is bounded by ``rate * duration``; the peer stops at the end of the duration
@@ -49,6 +49,7 @@ import msgpack
 import numpy as np
 
 from onboard import wire
+from onboard.auth import TAG_BYTES
 from onboard.errors import ConfigError, DecodeError
 from onboard.transport.zenoh_transport import MAX_MESH_AGENTS, ZenohTransport, mesh_endpoints
 
@@ -183,8 +184,9 @@ def altered(msg: object, rng: np.random.Generator) -> object:
         return replace(msg, pos_m=msg.pos_m + shift, vel_mps=-msg.vel_mps)
     if isinstance(msg, wire.AdmmX):
         return replace(msg, positions_m=msg.positions_m + shift)
-    if isinstance(msg, wire.AdmmDual):
-        return replace(msg, z_m=msg.z_m + shift, lam=-msg.lam)
+    if isinstance(msg, wire.AdmmDuals):
+        return replace(msg, duals=tuple(replace(d, z_m=d.z_m + shift, lam=-d.lam)
+                                        for d in msg.duals))
     if isinstance(msg, wire.GroupReport):
         return replace(msg, members=(msg.sender,), group_id=msg.group_id + 1,
                        hclass=tuple((o, -w) for o, w in msg.hclass))
@@ -200,8 +202,8 @@ def altered(msg: object, rng: np.random.Generator) -> object:
 
 def forged(payload: bytes, rng: np.random.Generator, seq: int) -> bytes | None:
     """A forgery made from a real ``payload`` (see the module docstring) with sequence number
-    ``seq``, unsigned or with the real payload's tag copied; None if ``payload`` does not decode
-    or the altered message cannot be encoded."""
+    ``seq``, unsigned (with its correct checksum) or with the real payload's HMAC tag copied;
+    None if ``payload`` does not decode or the altered message cannot be encoded."""
     try:
         dec = wire.decode(payload)  # without a key: the tag is not checked
         outer = msgpack.unpackb(payload, raw=False)
@@ -209,7 +211,8 @@ def forged(payload: bytes, rng: np.random.Generator, seq: int) -> bytes | None:
     except (DecodeError, wire.EncodeError, ValueError, TypeError):
         return None
     tag = outer[1] if isinstance(outer, list) and len(outer) == 2 else None
-    if tag is None or rng.random() < 0.5:
+    signed_real = isinstance(tag, bytes) and len(tag) == TAG_BYTES  # a checksum is no secret
+    if not signed_real or rng.random() < 0.5:
         return fake  # unsigned
     signed = msgpack.unpackb(fake, raw=False)[0]
     return msgpack.packb([signed, tag], use_bin_type=True)

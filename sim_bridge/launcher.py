@@ -5,7 +5,13 @@ recorder, the ground-station controller and one onboard process per vehicle, eac
 log. It supervises them (a child that dies unexpectedly is reported with the tail of its log),
 shows a progress line, injects faults (``--kill I@T``, ``--kill-gs T[:R]``), stops everything
 cleanly, and writes the run folder: ``summary.json``, ``traffic.mcap``, ``vehicle<i>.tlog``,
-``ground_truth.csv``, ``trajectories.png`` and ``logs/``.
+``ground_truth.csv``, ``trajectories.png``, ``logs/`` and ``swarm.key``.
+
+Secure by default: every run makes a new random swarm key, ``<out>/swarm.key`` (mode 0600), and
+every process of the run (the simulator's world publisher, the vehicles, the ground station,
+the recorder) signs and checks with it. ``--key FILE`` flies with that key instead; ``--no-auth``
+flies an open swarm: no key anywhere (``$SWARM_KEY`` is not passed on), and the vehicles and the
+ground station are started with ``--insecure``.
 
 The library takes typed options: ``launch(LaunchOptions(scenario="tower", lockstep=True))``.
 The command line (``swarm-sim launch``, in :mod:`sim_bridge.cli`) parses argv into them;
@@ -35,7 +41,7 @@ import numpy as np
 
 from groundstation.report import render_report
 from onboard import wire
-from onboard.auth import SwarmKey
+from onboard.auth import INSECURE_FLAG, SwarmKey, write_key_file
 from onboard.errors import ConfigError
 from onboard.planner.grouping import Partition, agreed_partition, group_changes
 from onboard.scenario import Scenario, load_scenario, scenario_to_dict
@@ -135,6 +141,7 @@ class LaunchOptions:
     and ``base_port`` override the scenario's ``vehicles.count``, ``sim.seed`` and
     ``sim.base_port`` (for the launcher and every child); ``overrides`` are ``--set`` strings.
     ``timeout_s`` None: from the scenario's size; ``out`` None: ``runs/<scenario>-<time>``.
+    ``key`` None and not ``no_auth``: a random key made for the run (``<out>/swarm.key``).
     """
 
     scenario: str = "paper"
@@ -152,7 +159,8 @@ class LaunchOptions:
     report: bool = True  # render trajectories.png
     zenoh_base_port: int = DEFAULT_BASE_PORT
     base_port: int | None = None  # MAVLink base port
-    key: str | None = None  # pre-shared swarm key file for every process
+    key: str | None = None  # swarm key file for every process; None: a new one per run
+    no_auth: bool = False  # fly unauthenticated: no key, the children run --insecure
     log_level: str = "INFO"
     quiet: bool = False  # no progress line
 
@@ -165,7 +173,8 @@ class LaunchOptions:
                                                               for o in self.overrides):
             raise _invalid("overrides", self.overrides, 'a tuple of "KEY=VALUE" strings')
         for name, flag in (("lockstep", self.lockstep), ("ground_station", self.ground_station),
-                           ("report", self.report), ("quiet", self.quiet)):
+                           ("report", self.report), ("quiet", self.quiet),
+                           ("no_auth", self.no_auth)):
             if not isinstance(flag, bool):
                 raise _invalid(name, flag, "True or False")
         if not _is_seconds(self.speed):
@@ -190,6 +199,8 @@ class LaunchOptions:
             raise _invalid("base_port", self.base_port, "a UDP port in [1024, 65000] or None")
         if self.key is not None and not isinstance(self.key, str):
             raise _invalid("key", self.key, "a key file name or None")
+        if self.no_auth and self.key is not None:
+            raise _invalid("no_auth", self.no_auth, "False when a key file is given")
         if not isinstance(self.log_level, str) or self.log_level.upper() not in _LOG_LEVELS:
             raise _invalid("log_level", self.log_level, f"one of {', '.join(_LOG_LEVELS)}")
 
@@ -239,6 +250,8 @@ class LaunchOptions:
             argv += ["--base-port", str(self.base_port)]
         if self.key is not None:
             argv += ["--key", self.key]
+        if self.no_auth:
+            argv.append("--no-auth")
         if self.log_level != d.log_level:
             argv += ["--log-level", self.log_level]
         if self.quiet:
@@ -419,6 +432,7 @@ class Launcher:
         self.zenoh_base = options.zenoh_base_port
         self.timeout_s = options.timeout_s or self._default_timeout()
         self.arrival_time: float | None = None
+        self.key_file: Path | None = None  # the run's swarm key file (None: --no-auth)
 
     def _default_timeout(self) -> float:
         start = np.asarray(self.scenario.vehicles.formation.center)
@@ -434,17 +448,19 @@ class Launcher:
         common = ["--scenario", opts.scenario, "--log-level", opts.log_level]
         for o in self.overrides:
             common += ["--set", o]
-        key = ["--key", opts.key] if opts.key else []
+        key = ["--key", str(self.key_file)] if self.key_file is not None else []
+        # a process that publishes to the swarm runs without a key only when told so
+        auth = key or [INSECURE_FLAG]
         out = [("recorder", [py, "-m", "onboard.recording", "--swarm-id", self.scenario.swarm_id,
-                             "--out", str(self.out / "traffic.mcap"),
+                             "--out", str(self.out / "traffic.mcap"), *key,
                              "--zenoh-base-port", str(self.zenoh_base), "--n-agents", str(self.n)])]
         if opts.ground_station:
             out.append(("gs", [py, "-m", "groundstation.cli", "run", *common,
-                               "--zenoh-base-port", str(self.zenoh_base), *key,
+                               "--zenoh-base-port", str(self.zenoh_base), *auth,
                                *(["--lossless"] if opts.lockstep else [])]))
         for i in range(self.n):
             argv = [py, "-m", "onboard.cli", "--id", str(i), *common,
-                    "--zenoh-base-port", str(self.zenoh_base), *key]
+                    "--zenoh-base-port", str(self.zenoh_base), *auth]
             if opts.lockstep:
                 argv.append("--lockstep")
             # a repeatable run records from the first message and is answered from the first step
@@ -469,6 +485,8 @@ class Launcher:
         mav = self.scenario.sim.base_port
         warn_if_ephemeral("MAVLink", mav, mav + self.n)
         env = dict(os.environ)
+        if self.options.no_auth:
+            env.pop("SWARM_KEY", None)  # an open swarm: no process finds a key
         env["PYTHONUNBUFFERED"] = "1"
         env.setdefault("OMP_NUM_THREADS", "1")
         env.setdefault("OPENBLAS_NUM_THREADS", "1")
@@ -547,18 +565,36 @@ class Launcher:
 
     # ------------------------------------------------------------ the run
 
+    def _swarm_key(self) -> SwarmKey | None:
+        """The run's key (``--key``'s, else a new random one in ``<out>/swarm.key``), its file in
+        ``key_file``; None with ``--no-auth``. ConfigError for an unusable key file."""
+        if self.options.no_auth:
+            log.warning("--no-auth: the swarm flies unauthenticated")
+            return None
+        if self.options.key is not None:
+            self.key_file = Path(self.options.key)
+        else:
+            try:
+                self.key_file = write_key_file(self.out / "swarm.key")
+            except OSError as e:
+                raise ConfigError(f"{self.out / 'swarm.key'}: cannot write the run's swarm key: "
+                                  f"{e.strerror or e}") from e
+        return SwarmKey.from_file(self.key_file)
+
     def run(self) -> dict:
         self.out.mkdir(parents=True, exist_ok=True)
+        key = self._swarm_key()
         transport = open_transport(config_file=None, base_port=self.zenoh_base, count=self.n,
                                    role="sim", lossless=self.options.lockstep)
         bus = SwarmBus(transport, self.scenario.swarm_id, wire.SIM_ID, subscribe_admm=False,
-                       key=SwarmKey.load(self.options.key))  # the world must be signed like the rest
+                       key=key)  # the world must be signed like the rest
         obs = Observer(self.n)
         bus.on(wire.Telemetry, obs.on_telemetry)
         bus.on(wire.GroupReport, obs.on_group)
         bus.start()
         self.sim = Simulator(self.scenario, lockstep=self.options.lockstep, speed=self.options.speed,
-                             out_dir=self.out, world_publisher=bus.publish)
+                             out_dir=self.out, world_publisher=bus.publish,
+                             vehicle_gone=lambda i: i in bus.gone())
         wall0 = time.monotonic()
         problems: list[str] = []
         interrupted = False

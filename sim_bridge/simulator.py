@@ -76,7 +76,11 @@ class Simulator:
         out_dir: Path | None = None,
         world_publisher: Callable[[WorldMsg], None] | None = None,
         base_port: int | None = None,
+        vehicle_gone: Callable[[int], bool] | None = None,
     ) -> None:
+        """``vehicle_gone(i)``: True once vehicle i's process is known to be gone (its Zenoh
+        liveliness withdrawn); lockstep stops waiting for it at once instead of after
+        ``sim.lockstep_timeout_s``, which is kept long for live vehicles on a busy machine."""
         if not (math.isfinite(speed) and speed > 0):
             raise ValueError(f"speed = {speed!r}: expected a finite factor > 0")
         self.scenario = scenario
@@ -84,6 +88,7 @@ class Simulator:
         self.speed = float(speed)
         self.out_dir = Path(out_dir) if out_dir is not None else None
         self._publisher = world_publisher
+        self._gone = vehicle_gone or (lambda _i: False)
         sim = scenario.sim
         self.base_port = sim.base_port if base_port is None else int(base_port)
         self.n = scenario.vehicles.count
@@ -483,7 +488,8 @@ class Simulator:
             while not self._stop.is_set():
                 with self._lock:
                     gating = [i for i, ep in enumerate(self.endpoints)
-                              if ep.autopilot.armed and ep.autopilot.external_control and not self._late[i]]
+                              if ep.autopilot.armed and ep.autopilot.external_control
+                              and not self._late[i] and not self._gone(i)]
                     missing = [i for i in gating if i not in answered]
                 now = time.monotonic()
                 if not gating:

@@ -126,6 +126,7 @@ class AdmmAgent:
         self._residuals = (float("nan"), float("nan"))
         self._obstacles: tuple[Obstacle, ...] = ()
         self._others: dict[int, np.ndarray] = {}
+        self._age_s: dict[int, float] = {}  # age of each of _others' plans at t_s [s]
         self._sep = (np.zeros((separation_slots, self.N, 2)), np.zeros((separation_slots, self.N)),
                      np.zeros(separation_slots, dtype=bool))
         self._goal_W = np.zeros(self.N)
@@ -195,12 +196,14 @@ class AdmmAgent:
         return _shift_rows(arr, s, extrapolate=True) if s > 0 else arr
 
     def begin_step(self, step: int, t_s: float, pos_m, vel_mps, obstacles: Sequence[Obstacle],
-                   others: Mapping[int, object]) -> None:
+                   others: Mapping[int, object], ages_s: Mapping[int, float] | None = None) -> None:
         """Start control step ``step`` at time ``t_s`` from the measured state.
 
         ``others``: every audible vehicle (any group) -> its latest plan (H, 2) aligned to
         t_s, its position (2,), or its latest :class:`AdmmX` (time-shifted here by its t_s).
-        Used for the linearised separation rows and to initialise new neighbours.
+        Used for the linearised separation rows and to initialise new neighbours. ``ages_s``:
+        how old each one's information is [s] (missing: 0); the separation from a vehicle
+        known from information of age a keeps ``stale_margin(a)`` more clearance.
         """
         pos = np.asarray(pos_m, dtype=float).reshape(2)
         vel = np.asarray(vel_mps, dtype=float).reshape(2)
@@ -214,6 +217,7 @@ class AdmmAgent:
         self.step, self.t_s, self.iteration = int(step), float(t_s), 0
         self.pos, self.vel = pos, vel
         self._others = {}
+        self._age_s = {int(j): max(0.0, float(a)) for j, a in (ages_s or {}).items()}
         for j, val in others.items():
             if int(j) == self.agent_id:
                 continue
@@ -304,7 +308,15 @@ class AdmmAgent:
                          fallback)
             normals[slot] = n
             rhs[slot] = n[:, 0] * q[:, 0] + n[:, 1] * q[:, 1] + self.vehicle_clearance_m
+            age = self._age_s.get(j, 0.0)
+            if age > 0.0:
+                rhs[slot] += self.stale_margin_m(age)
             active[slot] = True
+
+    def stale_margin_m(self, age_s: float) -> float:
+        """Extra clearance [m] from a vehicle whose plan is ``age_s`` old: how far it may have
+        strayed from it at the speed limit meanwhile, capped (``stale_margin_max_m``)."""
+        return min(max(0.0, age_s) * self.veh.max_speed_mps, self.cfg.stale_margin_max_m)
 
     def _reference(self) -> np.ndarray:
         """Goal reference r_k (N, 2): towards the destination at cruise speed, bent round the
@@ -424,12 +436,18 @@ class AdmmAgent:
         return msg
 
     def receive_x(self, msgs: Mapping[int, AdmmX]) -> None:
-        """Step 2: neighbours' plans x_j. Missing or malformed ones keep their last x_j."""
+        """Step 2: neighbours' plans x_j. Missing or malformed ones keep their last x_j; an
+        older x (of an earlier step, standing in for a late one) is time-shifted to t_s and
+        its age kept for the separation margin."""
         for j, msg in msgs.items():
             arr = np.asarray(msg.positions_m, dtype=float)
             if arr.shape != (self.H, 2) or not np.all(np.isfinite(arr)):
                 log.debug("agent %d: ignoring x from %d with shape %s", self.agent_id, j, arr.shape)
                 continue
+            age_s = self.t_s - float(msg.t_s)
+            if age_s > 0.5 * self.ts:
+                arr = _shift_rows(arr, round(age_s / self.ts), extrapolate=True)
+            self._age_s[int(j)] = max(0.0, age_s)
             self._known[int(j)] = arr
             peer = self._peers.get(int(j))
             if peer is not None:
@@ -466,7 +484,8 @@ class AdmmAgent:
         return out
 
     def receive_dual(self, msgs: Mapping[int, AdmmDual]) -> None:
-        """Step 5: z_{j->i} and lambda_{j->i}; missing or malformed ones keep their last value."""
+        """Step 5: z_{j->i} and lambda_{j->i}; missing or malformed ones keep their last value,
+        older ones (of an earlier step) are time-shifted to t_s."""
         for j, msg in msgs.items():
             peer = self._peers.get(int(j))
             if peer is None:
@@ -476,6 +495,10 @@ class AdmmAgent:
             if z.shape != (self.H, 2) or lam.shape != (self.H, 2) or not (
                     np.all(np.isfinite(z)) and np.all(np.isfinite(lam))):
                 continue
+            shift = round((self.t_s - float(msg.t_s)) / self.ts)
+            if shift > 0:  # of an earlier step (standing in for a late one): time-shifted
+                z = _shift_rows(z, shift, extrapolate=True)
+                lam = _shift_rows(lam, shift, extrapolate=False)
             peer.z_ji = z.copy()
             peer.lam_ji = lam.copy()
             peer.lam_ji[0] = 0.0

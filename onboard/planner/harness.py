@@ -199,10 +199,9 @@ class Harness:
                                 [_radio(heard[i], sent, xs[i].expect) for i in range(n)])
             for t, ms in zip(tm, took, strict=True):
                 t.coordination_ms += ms
-            to = [{j: d for j, out in enumerate(duals) for d in out.messages if d.receiver == i}
-                  for i in range(n)]
+            sent = {j: out.messages[0] for j, out in enumerate(duals)}
             _each(tm, [c.duals_arrived for c in cores],
-                  [_radio(heard[i], to[i], duals[i].expect) for i in range(n)])
+                  [_radio(heard[i], sent, duals[i].expect) for i in range(n)])
         reports, took = _each(tm, [c.classify for c in cores])
         for t, ms in zip(tm, took, strict=True):
             t.hsignature_ms += ms

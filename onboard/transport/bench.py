@@ -2,7 +2,7 @@
 
 ``python -m onboard.transport.bench [--json FILE] [--base-port P] [--count N]`` measures
 
-- encode + decode time of one ADMM message (AdmmX and AdmmDual, horizon 20), unsigned and
+- encode + decode time of one ADMM message (AdmmX, and AdmmDuals for 4 neighbours; horizon 20), unsigned and
   HMAC-signed, and the payload size;
 - one-way latency between two SwarmBus instances on separate Zenoh sessions over loopback TCP,
   in one process (the same clock at both ends): publish -> subscriber callback, paced so that
@@ -50,11 +50,12 @@ def bench_codec(count: int) -> dict[str, dict[str, float]]:
     """Encode+decode time per message, per message type and signing."""
     rng = np.random.default_rng(0)
     x = wire.AdmmX(1, 0.0, 10, 1, rng.normal(size=(HORIZON, 2)))
-    d = wire.AdmmDual(
-        1, 2, 0.0, 10, 1, rng.normal(size=(HORIZON, 2)), rng.normal(size=(HORIZON, 2))
-    )
+    # the duals of one vehicle for its four neighbours (the default planner.max_neighbours)
+    d = wire.AdmmDuals(1, 0.0, 10, 1, tuple(
+        wire.AdmmDual(1, j, 0.0, 10, 1, rng.normal(size=(HORIZON, 2)),
+                      rng.normal(size=(HORIZON, 2))) for j in (2, 3, 4, 5)))
     out: dict[str, dict[str, float]] = {}
-    for name, msg in (("AdmmX", x), ("AdmmDual", d)):
+    for name, msg in (("AdmmX", x), ("AdmmDuals", d)):
         for key in (None, BENCH_KEY):
             label = f"{name} {'signed' if key else 'unsigned'}"
             enc, dec, both = [], [], []

@@ -3,17 +3,26 @@
 Outbound, :meth:`SwarmBus.publish` encodes (and signs) a message with this process's sequence
 number and publishes it on its key. Inbound, every sample passes, in this order:
 
-1. key parse and decode (size, type, shape, finiteness) -> counter ``malformed.<reason>``;
+1. key parse and decode (size, type, shape, finiteness; without a key the checksum of an
+   unsigned payload) -> counter ``malformed.<reason>`` (``malformed.checksum``);
 2. authentication: tag (``rejected_auth.bad_tag`` / ``rejected_auth.unsigned``), the
-   sender/receiver in the payload must match the key (``rejected_auth.sender_mismatch``),
-   replay guard (``rejected_auth.replay``);
+   sender/receiver in the payload must match the key (``rejected_auth.sender_mismatch``), and
+   last the replay guard (``rejected_auth.replay``), so that no refused message moves its
+   window;
 3. link emulation when a :class:`LinkFilter` is given -> ``dropped_link.<reason>``, then the
    radio's delay (``radio.delayed``; in lockstep in simulated time: the message is held until
    this vehicle's own newest AgentState reaches its ``t_s`` plus the delay, and a wait counts
    it as not coming now) and duplicates (``radio.duplicated``; the copy meets the replay
    guard again);
-4. storage (latest per sender, ADMM buffers per (step, iteration)), waiters are woken,
-   optional callbacks run.
+4. storage (the newest per sender, ADMM x and AdmmDuals per (step, iteration) for KEEP_STEPS
+   steps), waiters are woken, optional callbacks run. A delayed or duplicated message never replaces a newer one of its
+   sender: the latest AgentState is the one of the highest (step, t_s), GroupReport and
+   Telemetry of the highest step, Assignment of the highest epoch, WorldMsg of the latest t_s.
+
+The waits end once each expected message has come or cannot come (dropped or held by the
+radio emulation, sender gone), or at their deadline, and return each sender's message of the
+round or, standing in for one that did not come, its newest older one (the caller sees how old
+from its step and t_s); see :meth:`SwarmBus.wait_states`.
 
 Nothing raised by a malformed or hostile message escapes a transport callback.
 
@@ -39,7 +48,7 @@ from onboard.errors import DecodeError
 from onboard.transport.base import Subscription, Token, Transport
 from onboard.transport.linkfilter import DelayLine, LinkFilter
 from onboard.wire import (
-    AdmmDual,
+    AdmmDuals,
     AdmmX,
     AgentState,
     Assignment,
@@ -50,7 +59,7 @@ from onboard.wire import (
 
 log = logging.getLogger(__name__)
 
-KEEP_STEPS = 4  # ADMM buffers keep this many steps behind the newest seen
+KEEP_STEPS = 8  # ADMM buffers keep this many steps behind the newest seen (stale stand-ins)
 PENDING_MAX_S = 1.0  # wall seconds a message may wait for the AgentStates of its step
 MAX_PENDING = 4096
 MAX_BUFFERED_ROUNDS = 64  # (step, iteration) entries at most, whatever the steps claim
@@ -96,7 +105,7 @@ class SwarmBus:
         self._world: WorldMsg | None = None
         self._assignment: Assignment | None = None
         self._x: dict[tuple[int, int], dict[int, AdmmX]] = {}
-        self._dual: dict[tuple[int, int], dict[int, AdmmDual]] = {}
+        self._dual: dict[tuple[int, int], dict[int, AdmmDuals]] = {}
         # newest (step, iteration) the link filter dropped, or held for later (lockstep delay),
         # per (message type, sender): a wait need not run into its deadline for a message the
         # emulated radio is known to have lost or to deliver only after this update
@@ -141,10 +150,7 @@ class SwarmBus:
             root = wire.key_root(self.swarm_id)
             self._subs.append(self.transport.subscribe(keys[wire.KIND_ADMM_X], self._on_sample))
             self._subs.append(
-                self.transport.subscribe(
-                    f"{root}/agent/*/admm/dual/{self.self_id}", self._on_sample
-                )
-            )
+                self.transport.subscribe(keys[wire.KIND_ADMM_DUALS], self._on_sample))
         root = wire.key_root(self.swarm_id)
         assign_expr = (
             keys[wire.KIND_ASSIGN]
@@ -251,8 +257,6 @@ class SwarmBus:
         if not wire.key_matches_message(parsed, msg):
             self._count("rejected_auth", "sender_mismatch")
             return
-        if isinstance(msg, AdmmDual) and msg.receiver != self.self_id:
-            return  # not addressed to us (only reachable with broad subscriptions)
         if not self._guard.accept(dec.sender, dec.seq):
             self._count("rejected_auth", "replay")
             return
@@ -369,15 +373,15 @@ class SwarmBus:
     def _store(self, msg: object) -> None:
         with self._cv:
             if isinstance(msg, AgentState):
-                self._states[msg.sender] = msg
+                _put_newest(self._states, msg)
             elif isinstance(msg, AdmmX):
                 self._put_round(self._x, msg)
-            elif isinstance(msg, AdmmDual):
+            elif isinstance(msg, AdmmDuals):
                 self._put_round(self._dual, msg)
             elif isinstance(msg, GroupReport):
-                self._groups[msg.sender] = msg
+                _put_newest(self._groups, msg)
             elif isinstance(msg, Telemetry):
-                self._telemetry[msg.sender] = msg
+                _put_newest(self._telemetry, msg)
             elif isinstance(msg, WorldMsg):
                 if self._world is None or msg.t_s >= self._world.t_s:
                     self._world = msg
@@ -394,7 +398,7 @@ class SwarmBus:
 
     def _note_link_drop(self, msg: object) -> None:
         step = getattr(msg, "step", -1)
-        if not isinstance(msg, (AgentState, GroupReport, AdmmX, AdmmDual)) or step < 0:
+        if not isinstance(msg, (AgentState, GroupReport, AdmmX, AdmmDuals)) or step < 0:
             return
         mark = (int(step), int(getattr(msg, "iteration", 0)))
         with self._cv:
@@ -415,7 +419,7 @@ class SwarmBus:
         if mine and newer:
             self._assignment = msg
 
-    def _put_round(self, buf: dict, msg: AdmmX | AdmmDual) -> None:
+    def _put_round(self, buf: dict, msg: AdmmX | AdmmDuals) -> None:
         if msg.step > self._newest_step:
             self._newest_step = msg.step
             self._prune()
@@ -481,6 +485,11 @@ class SwarmBus:
         with self._cv:
             return {i for i in self._alive if wire.is_agent_id(i)}
 
+    def gone(self) -> set[int | str]:
+        """Ids whose liveliness token was seen and then withdrawn (their process went)."""
+        with self._cv:
+            return set(self._gone)
+
     def alive_all(self) -> set[int | str]:
         """Every live token's id, the ground station's and the simulator's included."""
         with self._cv:
@@ -544,7 +553,9 @@ class SwarmBus:
 
     def _wait_latest(self, cls: type, table: dict, step: int, peers: Iterable[int],
                      timeout_s: float) -> tuple[dict, set[int]]:
-        """The newest message of ``cls`` per peer in ``table`` once it is of ``step`` or later."""
+        """Wait until each peer's message of ``cls`` of ``step`` (or later) has come or cannot
+        come; then the newest one of each peer that has any, fresh or older (see
+        :meth:`wait_states`)."""
         want = set(peers)
 
         def fresh(j: int) -> bool:
@@ -552,23 +563,29 @@ class SwarmBus:
 
         self._wait(lambda: all(fresh(j) or self._lost(cls, j, step) for j in want), timeout_s)
         with self._cv:
-            got = {j: table[j] for j in want if fresh(j)}
-        return got, want - set(got)
+            got = {j: table[j] for j in want if j in table}
+            missed = {j for j in want if not fresh(j)}
+        return got, missed
 
     def wait_states(
         self, step: int, peers: Iterable[int], timeout_s: float
     ) -> tuple[dict[int, AgentState], set[int]]:
-        """States with ``state.step >= step`` from ``peers``; returns (got, missed).
+        """The newest state of each of ``peers``; returns (got, missed).
 
-        Every wait returns at the deadline at the latest, and earlier once each peer has either
-        arrived, had that message dropped by the link emulation, or lost its liveliness token (then
-        it is "missed")."""
+        The wait ends at the deadline at the latest, and earlier once each peer's state of
+        ``step`` (or later) has arrived, or had that message dropped or held for later by the
+        link emulation, or the peer lost its liveliness token. ``got`` then holds every peer's
+        newest state, of this step or, standing in for a late or lost one, older (its
+        ``step`` and ``t_s`` say how old); ``missed`` the peers whose state of ``step`` did not
+        come. Because a sender's messages arrive in order, the older stand-in is the same
+        however loaded the machine is (lockstep: a repeatable choice)."""
         return self._wait_latest(AgentState, self._states, step, peers, timeout_s)
 
     def wait_group_reports(
         self, step: int, peers: Iterable[int], timeout_s: float
     ) -> tuple[dict[int, GroupReport], set[int]]:
-        """Group reports with ``report.step >= step`` from ``peers``; returns (got, missed)."""
+        """Group reports of ``step`` from ``peers`` or, late or lost, each peer's newest older
+        one; returns (got, missed) as :meth:`wait_states`."""
         return self._wait_latest(GroupReport, self._groups, step, peers, timeout_s)
 
     def _wait_round(
@@ -589,20 +606,31 @@ class SwarmBus:
         self._wait(ready, timeout_s)
         with self._cv:
             have = buf.get((step, iteration), {})
+            missed = {j for j in want if j not in have}
             got = {j: have[j] for j in want if j in have}
-        return got, want - set(got)
+            if missed:  # the newest older round of each, standing in
+                for key in sorted((r for r in buf if r < (step, iteration)), reverse=True):
+                    for j in missed - set(got):
+                        if j in buf[key]:
+                            got[j] = buf[key][j]
+        return got, missed
 
     def wait_admm_x(
         self, step: int, iteration: int, peers: Iterable[int], timeout_s: float
     ) -> tuple[dict[int, AdmmX], set[int]]:
-        """AdmmX of (step, iteration) from ``peers`` until they all came or the deadline."""
+        """AdmmX of (step, iteration) from ``peers``; returns (got, missed).
+
+        The wait ends as :meth:`wait_states` says; a peer whose x of this round did not come
+        is given its newest x of an earlier round, if the buffers (KEEP_STEPS) still hold one,
+        and is listed in ``missed``."""
         return self._wait_round(AdmmX, self._x, step, iteration, peers, timeout_s)
 
-    def wait_admm_dual(
+    def wait_admm_duals(
         self, step: int, iteration: int, peers: Iterable[int], timeout_s: float
-    ) -> tuple[dict[int, AdmmDual], set[int]]:
-        """AdmmDual addressed to self of (step, iteration) from ``peers``."""
-        return self._wait_round(AdmmDual, self._dual, step, iteration, peers, timeout_s)
+    ) -> tuple[dict[int, AdmmDuals], set[int]]:
+        """The AdmmDuals bundles of (step, iteration) from ``peers`` (older stand-ins as in
+        :meth:`wait_admm_x`)."""
+        return self._wait_round(AdmmDuals, self._dual, step, iteration, peers, timeout_s)
 
     def wait_assignment(self, min_epoch: int, timeout_s: float) -> Assignment | None:
         """The newest assignment if its epoch >= ``min_epoch`` (waiting up to timeout_s)."""
@@ -648,6 +676,19 @@ class Counters(dict):
             prefix = key + "."
             return {k[len(prefix) :]: v for k, v in self.items() if k.startswith(prefix)}
         raise KeyError(key)
+
+
+def _order(msg: AgentState | GroupReport | Telemetry) -> tuple[int, float]:
+    """How new a latest-per-sender message is: its step, then (AgentState) its time."""
+    return (msg.step, msg.t_s if isinstance(msg, AgentState) else 0.0)
+
+
+def _put_newest(table: dict, msg: AgentState | GroupReport | Telemetry) -> None:
+    """``table[msg.sender] = msg`` unless the stored message of that sender is newer: one
+    delayed, reordered or duplicated in transit must not bring back the past."""
+    old = table.get(msg.sender)
+    if old is None or _order(msg) >= _order(old):
+        table[msg.sender] = msg
 
 
 def _carried_position(msg: object) -> np.ndarray | None:

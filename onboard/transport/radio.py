@@ -21,7 +21,7 @@ share of time in the bad state is ``burst_loss_probability`` (pi) and a bad peri
 a = pi b / (1 - pi). The chain runs over the link's *ordinals*: a control step has
 ``K = 2 m + 3`` slots (m = ADMM iterations of a control update)::
 
-    slot 0: AgentState   1 + 2 it: AdmmX of iteration it   2 + 2 it: AdmmDual of iteration it
+    slot 0: AgentState   1 + 2 it: AdmmX of iteration it   2 + 2 it: AdmmDuals of iteration it
     2 m + 1: GroupReport   2 m + 2: Telemetry              ordinal = step * K + slot
 
 so the slots follow the order in which a control update sends. The chain steps once per slot
@@ -74,7 +74,7 @@ MAX_MEAN_BURST_LENGTH = 1000.0
 
 _CODE_STATE = wire.TYPE_CODES[wire.AgentState]
 _CODE_X = wire.TYPE_CODES[wire.AdmmX]
-_CODE_DUAL = wire.TYPE_CODES[wire.AdmmDual]
+_CODE_DUAL = wire.TYPE_CODES[wire.AdmmDuals]
 _CODE_GROUP = wire.TYPE_CODES[wire.GroupReport]
 _CODE_TELEMETRY = wire.TYPE_CODES[wire.Telemetry]
 

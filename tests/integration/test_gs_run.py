@@ -32,7 +32,7 @@ def test_run_answers_a_split_and_stops_on_signal(tmp_path, sig, signed) -> None:
         "connect": {"endpoints": [f"tcp/127.0.0.1:{PORT_SWARM}"]},
         "scouting": {"multicast": {"enabled": False}},
     }))
-    key_args: list[str] = []
+    key_args = ["--insecure"]
     key = None
     if signed:
         key_file = tmp_path / "swarm.key"

@@ -3,8 +3,9 @@
 One ``python -m onboard.cli`` process flies the one-vehicle ``empty`` scenario against the
 simulator in this process, whose world goes out through a SwarmBus here (the simulator's place
 in the port plan). The hostile peer joins the mesh, listens, and sends its mix of random,
-bit-flipped, truncated, oversized, replayed and forged messages. With the swarm key every forged
-message is refused: the bus here sees each payload it consumed, and none is a hostile one.
+bit-flipped, truncated, oversized, replayed and forged messages. Without a key (``--insecure``)
+the checksum of unsigned payloads still refuses every bit flip; with the swarm key every forged
+message is refused too: the bus here sees each payload it consumed, and none is a hostile one.
 
 Ports: MAVLink 18700-18719, Zenoh 18800-18920 and 19000-19120.
 """
@@ -123,8 +124,7 @@ def one_vehicle(tmp: Path, mav_base: int, zenoh_base: int, key_file: Path | None
     argv = [sys.executable, "-m", "onboard.cli", "--id", "0", "--scenario", "empty", "-n", "1",
             "--set", f"sim.base_port={mav_base}", "--zenoh-base-port", str(zenoh_base),
             "--log-level", "WARNING"]
-    if key_file is not None:
-        argv += ["--key", str(key_file)]
+    argv += ["--key", str(key_file)] if key_file is not None else ["--insecure"]
     with open(log_path, "wb") as fh:
         proc = subprocess.Popen(argv, stdout=fh, stderr=subprocess.STDOUT,
                                 stdin=subprocess.DEVNULL)
@@ -151,13 +151,14 @@ def _group_total(counters: dict[str, int], group: str) -> int:
 def test_open_vehicle_counts_the_garbage_and_flies_on(tmp_path: Path) -> None:
     """No key: the vehicle process counts the malformed and replayed messages, keeps running and
     keeps consuming (its control steps go on, through the attack and after it); the command line
-    prints what it sent per class. Only the classes an open swarm can refuse are sent first (a
-    bit flip or a forgery may pass without a key); then forgeries alone, which it takes."""
+    prints what it sent per class. Only the classes an open swarm can refuse are sent first (bit
+    flips among them: an unsigned payload's checksum no longer matches); then forgeries alone,
+    which it takes (a forger computes the checksum like any sender)."""
     zbase = 18800
     with one_vehicle(tmp_path, 18700, zbase, None) as fl:
         before = fl.telemetry()
         assert before is not None
-        refusable = ("random", "truncated", "oversized", "replay")
+        refusable = ("random", "bitflip", "truncated", "oversized", "replay")
         argv = [sys.executable, "-m", "sim_bridge.hostile", "--swarm-id", fl.swarm_id,
                 "--zenoh-base-port", str(zbase), "--agents", "1", "--rate", "150",
                 "--duration", str(ATTACK_S), "--seed", "7", "--listen", "0.5",
@@ -169,7 +170,7 @@ def test_open_vehicle_counts_the_garbage_and_flies_on(tmp_path: Path) -> None:
         printed = {line.split()[0]: int(line.split()[1]) for line in out.stdout.splitlines()
                    if line.split() and line.split()[0] in (*ATTACK_CLASSES, "total")}
         assert all(printed[c] > 0 for c in refusable), out.stdout
-        assert printed["bitflip"] == printed["forged"] == 0, out.stdout
+        assert printed["forged"] == 0, out.stdout
         assert printed["total"] >= 0.8 * 150 * ATTACK_S, out.stdout
         assert fl.proc.poll() is None, f"vehicle process died:\n{fl.log_tail()}"
         during = fl.telemetry()
@@ -178,6 +179,7 @@ def test_open_vehicle_counts_the_garbage_and_flies_on(tmp_path: Path) -> None:
         c_before, c_after = before.counters, after.counters
         assert _group_total(c_after, "malformed") > _group_total(c_before, "malformed") + 20, c_after
         assert c_after.get("malformed.size", 0) > 0, c_after  # the oversized ones
+        assert c_after.get("malformed.checksum", 0) > 0, c_after  # the bit flips
         assert c_after.get("rejected_auth.replay", 0) > 0, c_after
         assert c_after["consumed"] > c_before["consumed"] + 20, (c_before, c_after)
         assert fl.proc.poll() is None

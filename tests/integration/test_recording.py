@@ -38,14 +38,16 @@ class Collector:
     def __init__(self, bus: SwarmBus) -> None:
         self.items: list[tuple] = []
         self._lock = threading.Lock()
-        for t in (wire.AgentState, wire.AdmmX, wire.AdmmDual, wire.WorldMsg):
+        for t in (wire.AgentState, wire.AdmmX, wire.AdmmDuals, wire.WorldMsg):
             bus.on(t, self._add)
 
     def _add(self, msg: object) -> None:
+        parts = msg.duals if isinstance(msg, wire.AdmmDuals) else (msg,)
         arrays = tuple(
-            getattr(msg, f).tobytes()
+            getattr(part, f).tobytes()
+            for part in parts
             for f in ("pos_m", "positions_m", "z_m", "lam")
-            if isinstance(getattr(msg, f, None), np.ndarray)
+            if isinstance(getattr(part, f, None), np.ndarray)
         )
         item = (
             type(msg).__name__,
@@ -103,21 +105,16 @@ def live_exchange(base: int, path) -> tuple[Collector, object]:
                     )
                 assert not a.wait_admm_x(step, it, {1}, 2.0)[1]
                 assert not b.wait_admm_x(step, it, {0}, 2.0)[1]
-                a.publish(
-                    wire.AdmmDual(
-                        0, 1, 0.2 * step, step, it, np.ones((5, 2)) * step, np.zeros((5, 2))
-                    )
-                )
-                b.publish(
-                    wire.AdmmDual(
-                        1, 0, 0.2 * step, step, it, np.ones((5, 2)) * -step, np.zeros((5, 2))
-                    )
-                )
-                assert not a.wait_admm_dual(step, it, {1}, 2.0)[1]
-                assert not b.wait_admm_dual(step, it, {0}, 2.0)[1]
+                for i, bus, sign in ((0, a, 1), (1, b, -1)):
+                    dual = wire.AdmmDual(i, 1 - i, 0.2 * step, step, it,
+                                         np.ones((5, 2)) * sign * step, np.zeros((5, 2)))
+                    bus.publish(wire.AdmmDuals(i, 0.2 * step, step, it, (dual,)))
+                assert not a.wait_admm_duals(step, it, {1}, 2.0)[1]
+                assert not b.wait_admm_duals(step, it, {0}, 2.0)[1]
         # everything the agents sent reaches the ground station's and the recorder's sessions
+        # (the duals bundles are broadcast: the ground station hears them too)
         sent = a.counters["sent"] + b.counters["sent"]
-        assert g.wait_for(lambda: g.counters["received"] >= sent - 20, 5.0)  # duals are not for g
+        assert g.wait_for(lambda: g.counters["received"] >= sent, 5.0)
         deadline = time.monotonic() + 5.0
         while recorder.counts().samples < sent and time.monotonic() < deadline:
             time.sleep(0.01)
@@ -145,7 +142,7 @@ def test_recording_replays_into_in_process_consumer(tmp_path) -> None:
         summary = make_reader(f).get_summary()
     assert summary is not None
     topics = {c.topic: c for c in summary.channels.values()}
-    assert wire.key_admm_dual(SWARM, 0, 1) in topics and wire.key_state(SWARM, 1) in topics
+    assert wire.key_admm_duals(SWARM, 0) in topics and wire.key_state(SWARM, 1) in topics
     schemas = {s.id: s for s in summary.schemas.values()}
     for c in topics.values():
         name = schemas[c.schema_id].name

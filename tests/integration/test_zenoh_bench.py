@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 
 import pytest
@@ -16,10 +17,13 @@ def test_bench_reports_codec_and_latency(tmp_path, capsys) -> None:
     rc = bench.main(["--json", str(out), "--base-port", "17560", "--count", "30", "--codec-count", "200"])
     assert rc == 0
     result = json.loads(out.read_text())
-    for label in ("AdmmX unsigned", "AdmmX signed", "AdmmDual unsigned", "AdmmDual signed"):
-        s = result["codec"][label]
+    # float64 (H, 2) arrays: one in an AdmmX, z and lambda for each of 4 neighbours in AdmmDuals
+    arrays = {"AdmmX": 1, "AdmmDuals": 2 * 4}
+    for name, signing in itertools.product(arrays, ("unsigned", "signed")):
+        s = result["codec"][f"{name} {signing}"]
         assert 0 < s["median_us"] <= s["p95_us"] < 50_000
-        assert 0 < s["bytes"] < 2000
+        array_bytes = arrays[name] * bench.HORIZON * 2 * 8
+        assert array_bytes < s["bytes"] < array_bytes + 400  # little overhead besides
     for group in ("one_way_in_process", "one_way_rtt_half_cross_process"):
         for label in ("unsigned", "signed"):
             s = result[group][label]

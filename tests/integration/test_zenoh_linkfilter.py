@@ -61,15 +61,17 @@ def test_tower_exchange_is_symmetric_and_never_waits_out() -> None:
                 for k in range(STEPS):
                     p = start[i] + np.array([0.9 * k, 0.0])  # the formation flies past the tower
                     b.publish(wire.AgentState(i, 0.2 * k, p, np.zeros(2), "flying", step=k))
-                    got, _ = b.wait_states(k, b.alive() - {i}, TIMEOUT_S)
-                    heard[(i, k)] = set(got)
+                    got, missed = b.wait_states(k, b.alive() - {i}, TIMEOUT_S)
+                    # heard this step: got also holds older states standing in for the missed
+                    heard[(i, k)] = set(got) - missed
                     for it in range(2):
                         b.publish(wire.AdmmX(i, 0.2 * k, k, it, np.tile(p, (5, 1))))
                         _, mx = b.wait_admm_x(k, it, heard[(i, k)], TIMEOUT_S)
-                        for j in heard[(i, k)]:
-                            z = np.zeros((5, 2))
-                            b.publish(wire.AdmmDual(i, j, 0.2 * k, k, it, z, z))
-                        _, md = b.wait_admm_dual(k, it, heard[(i, k)], TIMEOUT_S)
+                        z = np.zeros((5, 2))
+                        entries = tuple(wire.AdmmDual(i, j, 0.2 * k, k, it, z, z)
+                                        for j in sorted(heard[(i, k)]))
+                        b.publish(wire.AdmmDuals(i, 0.2 * k, k, it, entries))
+                        _, md = b.wait_admm_duals(k, it, heard[(i, k)], TIMEOUT_S)
                         if mx or md:
                             slow.append((i, k, f"x missed {mx}, dual missed {md}"))
             except BaseException as e:  # surfaced in the main thread

@@ -141,7 +141,8 @@ def test_frozen_peer_is_noticed_after_one_lease() -> None:
         while not gone and time.monotonic() - t0 < 5.0:
             p0 = time.perf_counter()
             for _ in range(20):
-                bus.publish(wire.AdmmDual(7, 0, 0.0, step, 0, big, big))
+                entry = wire.AdmmDual(7, 0, 0.0, step, 0, big, big)
+                bus.publish(wire.AdmmDuals(7, 0.0, step, 0, (entry,)))
                 step += 1
             worst_s = max(worst_s, (time.perf_counter() - p0) / 20)
             gone = bus.wait_gone({0}, 0.002)
@@ -174,11 +175,16 @@ def test_in_process_buses_first_message_and_explicit_endpoints() -> None:
                 bus_b.publish(wire.AgentState(1, 0.0, np.ones(2), np.zeros(2), "init", step=0))
                 echoed = not bus_a.wait_states(0, {1}, 0.5)[1]
         assert echoed
-        # a dual addressed to someone else is not delivered to b
-        bus_a.publish(wire.AdmmDual(0, 5, 0.0, 1, 0, np.zeros((2, 2)), np.zeros((2, 2))))
-        bus_a.publish(wire.AdmmDual(0, 1, 0.0, 1, 0, np.ones((2, 2)), np.ones((2, 2))))
-        got, missed = bus_b.wait_admm_dual(1, 0, {0}, 2.0)
-        assert not missed and got[0].receiver == 1
+        # one duals bundle for all: b takes the entry addressed to it, and none is for 3
+        bus_a.publish(wire.AdmmDuals(0, 0.0, 1, 0, (
+            wire.AdmmDual(0, 5, 0.0, 1, 0, np.zeros((2, 2)), np.zeros((2, 2))),
+            wire.AdmmDual(0, 1, 0.0, 1, 0, np.ones((2, 2)), np.ones((2, 2))),
+        )))
+        got, missed = bus_b.wait_admm_duals(1, 0, {0}, 2.0)
+        assert not missed and set(got) == {0} and len(got[0].duals) == 2
+        mine = got[0].for_receiver(1)
+        assert mine is not None and mine.sender == 0 and np.array_equal(mine.z_m, np.ones((2, 2)))
+        assert got[0].for_receiver(3) is None
         assert bus_b.counters["consumed"] == bus_b.counters["received"]
     finally:
         for x in (bus_a, bus_b):

@@ -2,8 +2,9 @@
 
 Modes:
 - ``admm``: join the mesh, pass a two-phase start barrier, run ``--steps`` x ``--iterations``
-  ADMM exchanges (AdmmX to all, AdmmDual to each neighbour) with its ring neighbours, check
-  every received array against the sender's deterministic content, print one JSON summary.
+  ADMM exchanges (AdmmX to all, one AdmmDuals with an entry for each neighbour) with its ring
+  neighbours, check every received array against the sender's deterministic content (of the
+  round it is of: an older one stands in for a missed one), print one JSON summary.
 - ``idle``: join, declare liveliness, print ``ready`` and block (to be SIGKILLed).
 """
 
@@ -96,16 +97,22 @@ def main(argv: list[str]) -> int:
                 xs, miss = bus.wait_admm_x(step, it, nb, a.timeout)
                 missed_x += len(miss)
                 wrong += sum(
-                    not np.array_equal(m.positions_m, plan(j, step, it)) for j, m in xs.items()
+                    not np.array_equal(m.positions_m, plan(j, m.step, m.iteration))
+                    for j, m in xs.items()
                 )
-                for j in sorted(nb):
-                    z, lam = dual(a.id, j, step, it)
-                    bus.publish(wire.AdmmDual(a.id, j, 0.1 * step, step, it, z, lam))
-                ds, miss = bus.wait_admm_dual(step, it, nb, a.timeout)
+                entries = tuple(
+                    wire.AdmmDual(a.id, j, 0.1 * step, step, it, *dual(a.id, j, step, it))
+                    for j in sorted(nb)
+                )
+                bus.publish(wire.AdmmDuals(a.id, 0.1 * step, step, it, entries))
+                ds, miss = bus.wait_admm_duals(step, it, nb, a.timeout)
                 missed_d += len(miss)
-                for j, m in ds.items():
-                    z, lam = dual(j, a.id, step, it)
-                    wrong += not (np.array_equal(m.z_m, z) and np.array_equal(m.lam, lam))
+                for j, b in ds.items():
+                    mine = b.for_receiver(a.id)
+                    z, lam = dual(j, a.id, b.step, b.iteration)
+                    wrong += mine is None or not (
+                        np.array_equal(mine.z_m, z) and np.array_equal(mine.lam, lam)
+                    )
                 round_ms.append((time.perf_counter() - r0) * 1e3)
         out = {
             "id": a.id,

@@ -20,6 +20,7 @@ from onboard.recording import ReplayTransport
 from onboard.replay import Recording, VerifyCounts, verify
 from onboard.scenario import ObstacleConfig, load_scenario
 from onboard.transport.bus import SwarmBus
+from onboard.transport.linkfilter import LinkFilter
 
 pytestmark = pytest.mark.unit
 
@@ -40,9 +41,11 @@ def _world(sc=SC) -> wire.WorldMsg:
 
 
 class Swarm:
-    """Three cores updated in lockstep, phase by phase, over an in-memory bus: every message
-    of a phase reaches every core that expects it unless ``drop`` says it is lost. The
-    vehicles fly the first input of their plans (double integrator)."""
+    """Three cores updated in lockstep, phase by phase, over an in-memory bus that behaves as
+    ``SwarmBus`` does: every message reaches every other core unless ``drop`` says it is
+    lost, and a core is handed, per sender it expects, that sender's message of the round or,
+    lost, the newest older one it got. The vehicles fly the first input of their plans
+    (double integrator)."""
 
     def __init__(self, sc=SC, drop: Drop | None = None) -> None:
         self.sc = sc
@@ -55,14 +58,19 @@ class Swarm:
         self.flown: list[tuple[np.ndarray, np.ndarray]] = []  # (pos, vel) at each update
         self.states: dict[int, list[wire.AgentState]] = {}
         self.xs: dict[tuple[int, int], dict[int, wire.AdmmX]] = {}
-        self.duals: dict[tuple[int, int], dict[tuple[int, int], wire.AdmmDual]] = {}
+        self.duals: dict[tuple[int, int], dict[int, wire.AdmmDuals]] = {}
+        # (kind, receiver) -> sender -> the newest message of that kind it got from the sender
+        self.boxes: dict[tuple[str, int], dict[int, object]] = {}
         self.reports: dict[int, dict[int, wire.GroupReport]] = {}
         self.telemetry: dict[int, list[wire.Telemetry]] = {}
 
     def _deliver(self, kind: str, k: int, it: int, receiver: int, expect,
                  sent: Mapping[int, M]) -> dict[int, M]:
-        return {j: m for j, m in sent.items()
-                if j in expect and not self.drop(kind, j, receiver, k, it)}
+        box = self.boxes.setdefault((kind, receiver), {})
+        for j, m in sent.items():
+            if j != receiver and not self.drop(kind, j, receiver, k, it):
+                box[j] = m
+        return {j: box[j] for j in sorted(expect) if j in box}  # type: ignore[misc]
 
     def update(self, k: int) -> list[wire.Telemetry]:
         t_s = k * self.sc.planner.ts_s
@@ -82,10 +90,9 @@ class Swarm:
             self.xs[(k, it)] = sent = {i: o.messages[0] for i, o in enumerate(outs)}
             outs = [c.x_arrived(self._deliver("x", k, it, i, outs[i].expect, sent))
                     for i, c in enumerate(cores)]
-            self.duals[(k, it)] = {(d.sender, d.receiver): d for o in outs for d in o.messages}
+            self.duals[(k, it)] = sent = {i: o.messages[0] for i, o in enumerate(outs)}
             for i, c in enumerate(cores):
-                mine = {d.sender: d for o in outs for d in o.messages if d.receiver == i}
-                c.duals_arrived(self._deliver("dual", k, it, i, outs[i].expect, mine))
+                c.duals_arrived(self._deliver("dual", k, it, i, outs[i].expect, sent))
         outs = [c.classify() for c in cores]
         self.reports[k] = sent = {i: o.messages[0] for i, o in enumerate(outs)}
         for i, c in enumerate(cores):
@@ -105,6 +112,10 @@ class Swarm:
 def reference() -> Swarm:
     """Four updates with nothing lost."""
     return Swarm().run(4)
+
+
+def _refs(k: int, it: int, senders) -> tuple[tuple[int, int, int], ...]:
+    return tuple((j, k, it) for j in senders)
 
 
 def _assert_plan_ok(sc, tel: wire.Telemetry, core: AgentCore | None = None) -> None:
@@ -131,16 +142,19 @@ def test_three_cores_hear_each_other_and_agree(reference: Swarm) -> None:
             others = tuple(j for j in range(N) if j != i)
             _assert_plan_ok(SC, t, reference.cores[i] if k == max(reference.telemetry) else None)
             assert t.neighbours == others and t.members == (0, 1, 2) and t.epoch == 0
+            rounds = tuple(_refs(k, it, others) for it in range(its))
             assert t.inputs == wire.UpdateInputs(
-                alive=others, states=others, xs=(others,) * its, duals=(others,) * its,
-                reports=others, world_t_s=0.0, epoch=0)
+                alive=others, states=tuple((j, t.t_s) for j in others), xs=rounds,
+                duals=rounds, reports=tuple((j, k) for j in others), world_t_s=0.0, epoch=0)
             assert reference.states[k][i].step == k and reference.states[k][i].health == 0
             report = reference.reports[k][i]
             assert report.visible == others and report.members == (0, 1, 2)
-        # every core sent each neighbour a dual at every iteration, and its x to all
+        # every core sent one AdmmDuals with an entry for each neighbour at every iteration,
+        # and its x to all
         for it in range(its):
-            assert set(reference.duals[(k, it)]) == {(i, j) for i in range(N) for j in range(N)
-                                                     if i != j}
+            for i, b in reference.duals[(k, it)].items():
+                assert (b.step, b.iteration) == (k, it)
+                assert [d.receiver for d in b.duals] == [j for j in range(N) if j != i]
             assert all(x.iteration == it and x.step == k for x in reference.xs[(k, it)].values())
     # the formation moves towards the goal
     first, last = reference.flown[0][0], reference.pos
@@ -176,28 +190,44 @@ def _lose(kind: str, sender: int, receiver: int, step: int, iteration: int = 0) 
     return drop
 
 
-def test_a_lost_state_means_that_vehicle_is_not_heard(reference: Swarm) -> None:
+def test_a_lost_state_is_replaced_by_the_older_one(reference: Swarm) -> None:
     sw = Swarm(drop=_lose("state", 2, 0, step=2)).run(4)
-    t0, t2 = sw.telemetry[2][0], sw.telemetry[2][2]
-    assert t0.inputs.states == (1,) and t0.inputs.alive == (1, 2)  # alive, but not heard
-    assert sw.reports[2][0].visible == (1,)
-    # vehicle 0 neither waits for 2's x nor proposes it; 2 still proposes 0 and pairs with it
-    assert sw.xs[(2, 0)][0].proposed_neighbours == (1,)
-    assert t0.inputs.xs == ((1,), (1,)) and t0.neighbours == (1,)
-    assert t2.neighbours == (0, 1)
-    # 2 waits for duals from 0 that never come (0 does not pair with it this step)
-    assert t2.inputs.duals == ((1,), (1,)) and (0, 2) not in sw.duals[(2, 0)]
+    t0 = sw.telemetry[2][0]
+    ts = SC.planner.ts_s
+    # vehicle 0 still hears 2, from its state of the step before; nothing else changes
+    assert t0.inputs.states == ((1, 2 * ts), (2, 1 * ts)) and t0.inputs.alive == (1, 2)
+    assert sw.reports[2][0].visible == (1, 2) and t0.neighbours == (1, 2)
+    assert t0.inputs.xs[0] == _refs(2, 0, (1, 2))
     for i in range(N):
         _assert_plan_ok(SC, sw.telemetry[2][i])
-    # the step before is untouched, and the next step hears everyone again
-    np.testing.assert_array_equal(sw.telemetry[1][0].plan_m, reference.telemetry[1][0].plan_m)
-    assert sw.telemetry[3][0].inputs.states == (1, 2)
+    assert sw.telemetry[3][0].inputs.states == ((1, 3 * ts), (2, 3 * ts))
 
 
-def test_a_lost_x_leaves_that_neighbour_out_of_the_iteration(reference: Swarm) -> None:
+def test_a_neighbour_unheard_beyond_the_window_is_dropped_and_comes_back() -> None:
+    keep = 1
+    sc = dataclasses.replace(SC, planner=dataclasses.replace(SC.planner, keep_neighbour_steps=keep))
+
+    def drop(_kind: str, s: int, r: int, k: int, _it: int) -> bool:  # 2 -> 0 silent at 1..3
+        return (s, r) == (2, 0) and 1 <= k <= 3
+
+    sw = Swarm(sc, drop=drop).run(5)
+    heard = [sw.reports[k][0].visible for k in range(5)]
+    # within the window (step 1: 2's step-0 messages stand in) 2 keeps its place ...
+    assert heard[:2] == [(1, 2), (1, 2)] and sw.telemetry[1][0].neighbours == (1, 2)
+    assert sw.telemetry[1][0].inputs.xs[0] == ((1, 1, 0), (2, 0, FIRST_ITERATIONS - 1))
+    # ... beyond it, it is unheard, until its messages come again
+    assert heard[2:] == [(1,), (1,), (1, 2)]
+    assert sw.telemetry[2][0].neighbours == (1,) and sw.telemetry[4][0].neighbours == (1, 2)
+    for k in range(5):
+        for i in range(N):
+            _assert_plan_ok(sc, sw.telemetry[k][i])
+
+
+def test_a_lost_x_is_replaced_by_the_older_one(reference: Swarm) -> None:
     sw = Swarm(drop=_lose("x", 2, 0, step=2, iteration=1)).run(3)
     t0 = sw.telemetry[2][0]
-    assert t0.inputs.xs == ((1, 2), (1,))  # 2's x of iteration 1 was not used
+    # 2's x of iteration 0 stands in for its lost x of iteration 1
+    assert t0.inputs.xs == (_refs(2, 0, (1, 2)), ((1, 2, 1), (2, 2, 0)))
     assert all(t.neighbours == tuple(j for j in range(N) if j != i)
                for i, t in enumerate(sw.telemetry[2]))  # the pairs stand
     ref_duals, duals = reference.duals[(2, 1)], sw.duals[(2, 1)]
@@ -205,22 +235,23 @@ def test_a_lost_x_leaves_that_neighbour_out_of_the_iteration(reference: Swarm) -
     for i in range(N):
         np.testing.assert_array_equal(sw.xs[(2, 1)][i].positions_m,
                                       reference.xs[(2, 1)][i].positions_m)
-    for pair in [(1, 0), (1, 2), (2, 0), (2, 1)]:
-        np.testing.assert_array_equal(duals[pair].z_m, ref_duals[pair].z_m)
+    for i, j in [(1, 0), (1, 2), (2, 0), (2, 1)]:
+        np.testing.assert_array_equal(duals[i].for_receiver(j).z_m,
+                                      ref_duals[i].for_receiver(j).z_m)
     # vehicle 0 still answers 2 (with 2's plan of iteration 0), so its duals differ
-    assert (0, 2) in duals
-    assert not np.array_equal(duals[(0, 2)].z_m, ref_duals[(0, 2)].z_m)
+    assert not np.array_equal(duals[0].for_receiver(2).z_m, ref_duals[0].for_receiver(2).z_m)
     # the plan it flies is its prediction of that iteration, made before the loss
     np.testing.assert_array_equal(t0.plan_m, reference.telemetry[2][0].plan_m)
     for i in range(N):
         _assert_plan_ok(SC, sw.telemetry[2][i], sw.cores[i])
 
 
-def test_a_lost_dual_keeps_the_last_one(reference: Swarm) -> None:
+def test_a_lost_dual_is_replaced_by_the_older_one(reference: Swarm) -> None:
     sw = Swarm(drop=_lose("dual", 2, 0, step=2, iteration=0)).run(3)
     t0 = sw.telemetry[2][0]
-    assert t0.inputs.duals == ((1,), (1, 2))
-    # 0's next prediction uses 2's dual of the step before; the others' do not change
+    # 2's AdmmDuals of the step before stands in (time-shifted)
+    assert t0.inputs.duals == (((1, 2, 0), (2, 1, 1)), _refs(2, 1, (1, 2)))
+    # 0's next prediction uses that older dual; the others' do not change
     assert not np.array_equal(sw.xs[(2, 1)][0].positions_m, reference.xs[(2, 1)][0].positions_m)
     for i in (1, 2):
         np.testing.assert_array_equal(sw.xs[(2, 1)][i].positions_m,
@@ -229,18 +260,35 @@ def test_a_lost_dual_keeps_the_last_one(reference: Swarm) -> None:
         _assert_plan_ok(SC, sw.telemetry[2][i], sw.cores[i])
 
 
-def test_lost_group_reports_split_the_view_only_after_the_hysteresis() -> None:
-    h = SC.planner.split_hysteresis
+def test_neighbours_that_disagree_still_exchange_one_message_each() -> None:
+    """0 loses 2's x of the first iteration while 2 gets 0's: they may disagree about being
+    neighbours; 2's AdmmDuals still comes to 0 (with or without an entry for it), so no wait
+    hangs on a message that is never sent."""
+    sw = Swarm(drop=lambda kind, s, r, k, it: kind == "x" and (s, r) == (2, 0) and it == 0
+               and k == 0).run(1)
+    t0, t2 = sw.telemetry[0][0], sw.telemetry[0][2]
+    for it in range(FIRST_ITERATIONS):
+        assert {j for j, *_ in t0.inputs.duals[it]} == set(t0.neighbours)
+        assert {j for j, *_ in t2.inputs.duals[it]} == set(t2.neighbours)
+        # every vehicle expected at an iteration sent its bundle of that iteration
+        assert all(sw.duals[(0, it)][j].iteration == it for j in range(N))
+    assert 2 not in t0.neighbours or (2, 0, 0) not in t0.inputs.xs[0]
+
+
+def test_lost_group_reports_split_the_view_only_after_the_window_and_the_hysteresis() -> None:
+    h, keep = SC.planner.split_hysteresis, 1
+    sc = dataclasses.replace(SC, planner=dataclasses.replace(SC.planner, keep_neighbour_steps=keep))
 
     def drop(kind: str, s: int, r: int, k: int, _it: int) -> bool:
         return kind == "group" and (s, r) == (2, 0) and k >= 1
 
-    sw = Swarm(drop=drop).run(1 + h)
-    for k in range(1, 1 + h):
+    sw = Swarm(sc, drop=drop).run(1 + keep + h)
+    for k in range(1, 1 + keep + h):
         tel = sw.telemetry[k][0]
-        assert tel.inputs.reports == (1,)
+        # 2's report of step 0 stands in while it is recent enough
+        assert tel.inputs.reports == (((1, k), (2, 0)) if k <= keep else ((1, k),)), k
         # without 2's report vehicle 0 cannot tell that 2 shares its class
-        assert tel.members == ((0, 1) if k == h else (0, 1, 2)), k
+        assert tel.members == ((0, 1) if k == keep + h else (0, 1, 2)), k
         assert sw.telemetry[k][1].members == (0, 1, 2)
 
 
@@ -349,12 +397,13 @@ def test_replay_reports_a_mismatch_of_what_the_vehicle_sent(reference: Swarm) ->
 # ---------------------------------------------------------------- the onboard driver
 
 
-def test_the_onboard_driver_runs_the_same_updates_over_swarm_buses(reference: Swarm) -> None:
-    """Three OnboardAgents on SwarmBuses of one in-process transport, each update in its own
-    thread (the waits block until the peers' messages came): the telemetry is the lockstep
-    reference's, bit for bit."""
+def _fly_over_buses(flown, link=None, budget_s: float | None = None) -> list[wire.Telemetry]:
+    """Three OnboardAgents on SwarmBuses of one in-process transport (each with the link
+    filter ``link(i)`` makes, if any), each update in its own thread, at the positions
+    ``flown``; the telemetry the ground heard."""
     transport = ReplayTransport(samples=[])
-    buses = [SwarmBus(transport, SC.swarm_id, i) for i in range(N)]
+    buses = [SwarmBus(transport, SC.swarm_id, i, link=link(i) if link else None)
+             for i in range(N)]
     ground = SwarmBus(transport, SC.swarm_id, wire.GROUND_ID, subscribe_admm=False)
     sim = SwarmBus(transport, SC.swarm_id, wire.SIM_ID, subscribe_admm=False)
     got: list[wire.Telemetry] = []
@@ -366,15 +415,48 @@ def test_the_onboard_driver_runs_the_same_updates_over_swarm_buses(reference: Sw
     agents = [OnboardAgent(i, SC, autopilot=None, bus=buses[i], lockstep=True)  # type: ignore[arg-type]
               for i in range(N)]
     assert agents[0].budget == WaitBudget.for_planner(SC.planner, lockstep=True)
-    for k, (pos, vel) in enumerate(reference.flown):
+    for a in agents:
+        a.budget.timeout_s = budget_s or a.budget.timeout_s
+    for k, (pos, vel) in enumerate(flown):
         threads = [threading.Thread(target=a.control_update,
                                     args=(k, k * SC.planner.ts_s, pos[i].copy(), vel[i].copy()))
                    for i, a in enumerate(agents)]
         for t in threads:
             t.start()
         for t in threads:
-            t.join(timeout=30.0)
+            t.join(timeout=60.0)
         assert not any(t.is_alive() for t in threads)
+    for b in (*buses, ground, sim):
+        b.close()
+    return got
+
+
+def test_over_a_lossy_radio_no_wait_runs_into_the_timeout(reference: Swarm) -> None:
+    """30 % loss at every receiver (the link filter knows what it dropped): every wait ends
+    once what can come has come, far below the (here 20 s) last-resort timeout, stand-ins
+    are used, and the same losses give the same flight."""
+    radio = dataclasses.replace(SC.radio, loss_probability=0.3)
+
+    def link(i: int) -> LinkFilter:
+        return LinkFilter(i, radio, seed=7, lockstep=True, iterations=SC.planner.admm_iterations)
+
+    runs = [_fly_over_buses(reference.flown, link, budget_s=20.0) for _ in range(2)]
+    for got in runs:
+        assert len(got) == N * len(reference.flown)
+        assert max(t.waiting_ms for t in got) < 5000.0
+    stale = [r for t in runs[0] for rounds in t.inputs.xs for r in rounds if r[1] < t.step]
+    assert stale  # older x stood in for lost ones
+    a, b = (sorted(r, key=lambda t: (t.step, t.sender)) for r in runs)
+    for ta, tb in zip(a, b, strict=True):
+        assert ta.inputs == tb.inputs
+        np.testing.assert_array_equal(ta.plan_m, tb.plan_m)
+
+
+def test_the_onboard_driver_runs_the_same_updates_over_swarm_buses(reference: Swarm) -> None:
+    """Three OnboardAgents on SwarmBuses of one in-process transport, each update in its own
+    thread (the waits block until the peers' messages came): the telemetry is the lockstep
+    reference's, bit for bit."""
+    got = _fly_over_buses(reference.flown)
     assert len(got) == N * len(reference.flown)
     for tel in got:
         ref = reference.telemetry[tel.step][tel.sender]
@@ -382,5 +464,3 @@ def test_the_onboard_driver_runs_the_same_updates_over_swarm_buses(reference: Sw
         assert tel.inputs == ref.inputs and tel.neighbours == ref.neighbours
         assert tel.update_ms >= tel.prediction_ms + tel.coordination_ms > 0.0
         assert tel.counters["sent"] > 0
-    for b in (*buses, ground, sim):
-        b.close()

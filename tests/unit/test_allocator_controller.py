@@ -169,6 +169,40 @@ def test_restart_in_transition_issues_next_epoch(tower) -> None:
     assert core.epoch == 4 and len(out) == 6
 
 
+def _telemetry(i: int, step: int, pos, members, mission, epoch: int) -> wire.Telemetry:
+    return wire.Telemetry(
+        sender=i, t_s=step * 0.2, step=step, mode="flying", pos_m=np.asarray(pos, float),
+        vel_mps=np.zeros(2), plan_m=np.tile(np.asarray(pos, float), (3, 1)), neighbours=(),
+        group_id=min(members), epoch=epoch, prediction_ms=1.0, coordination_ms=0.1,
+        waiting_ms=0.5, update_ms=2.0, primal_residual=0.0, dual_residual=0.0, fitness_deg=0.0,
+        solver_status="converged", slack=0.0, arrived=False, members=tuple(sorted(members)),
+        mission_members=tuple(sorted(mission)))
+
+
+def test_restart_during_a_merge_answers_it_from_the_assignments_flown(tower) -> None:
+    """Restarted after the vehicles' views merged but before a controller answered: they still
+    fly the split epoch's assignments (the members their telemetry says they fly with), so the
+    rebuilt partition is the split, and the merged views are answered with the next epoch."""
+    core = ControllerCore(tower, views_from="telemetry")
+    pos = _positions(tower, 20.0)
+    split = [(0, 1, 2, 3), (4, 5)]
+    for i in range(6):
+        core.on_state(state(i, 60, pos[i]))
+        core.on_telemetry(_telemetry(i, 60, pos[i], range(6), next(g for g in split if i in g),
+                                     epoch=1))
+    out = core.process()
+    assert core.epoch == 2 and len(out) == 6
+    assert {a.members for a in out} == {tuple(range(6))}
+    # had the views matched the assignments, the restarted controller would stay quiet
+    quiet = ControllerCore(tower, views_from="telemetry")
+    for i in range(6):
+        g = next(g for g in split if i in g)
+        quiet.on_state(state(i, 60, pos[i]))
+        quiet.on_telemetry(_telemetry(i, 60, pos[i], g, g, epoch=1))
+    assert quiet.process() == [] and quiet.epoch == 1
+    assert quiet.partition == tuple(split)
+
+
 def test_startup_waits_for_every_vehicle_even_before_liveliness_arrives(tower) -> None:
     """Tokens may arrive after the first reports: one vehicle's view is not a partition."""
     core = ControllerCore(tower, views_from="group")

@@ -8,7 +8,9 @@ import msgpack
 import numpy as np
 import pytest
 
+from groundstation import cli as gs_cli
 from onboard import auth, wire
+from onboard import cli as onboard_cli
 from onboard.auth import ReplayGuard, SwarmKey
 from onboard.errors import ConfigError, DecodeError
 from onboard.recording import ReplayTransport
@@ -67,6 +69,44 @@ def test_key_from_env_and_load_fallback(monkeypatch, tmp_path, caplog) -> None:
     assert len(warnings) == 1  # the process's own load says so; a quiet look-up does not
 
 
+def test_a_publisher_refuses_to_run_without_a_key_unless_insecure(monkeypatch, tmp_path,
+                                                                  caplog) -> None:
+    monkeypatch.delenv("SWARM_KEY", raising=False)
+    with pytest.raises(ConfigError, match=r"--key FILE.*\$SWARM_KEY.*--insecure"):
+        SwarmKey.load_for_publisher(None)
+    with caplog.at_level(logging.WARNING, logger="onboard.auth"):
+        assert SwarmKey.load_for_publisher(None, insecure=True) is None
+    assert "unauthenticated" in caplog.text
+    f = auth.write_key_file(tmp_path / "swarm.key")
+    assert SwarmKey.load_for_publisher(f).secret == SwarmKey.from_file(f).secret
+    assert SwarmKey.load_for_publisher(f, insecure=True) is not None  # a key is still used
+    monkeypatch.setenv("SWARM_KEY", SECRET.hex())
+    assert SwarmKey.load_for_publisher(None).secret == SECRET
+
+
+@pytest.mark.parametrize("argv", [["onboard", "--id", "0", "--scenario", "empty"],
+                                  ["gs", "run", "--scenario", "empty"]], ids=["onboard", "gs run"])
+def test_publishing_commands_refuse_to_start_without_a_key(monkeypatch, capsys, argv) -> None:
+    """Exit code 2 (a configuration error) and a message naming the flags, before any socket
+    is opened."""
+    monkeypatch.delenv("SWARM_KEY", raising=False)
+    main = onboard_cli.main if argv[0] == "onboard" else gs_cli.main
+    assert main(argv[1:]) == 2
+    err = capsys.readouterr().err
+    assert "no swarm key" in err and "--key FILE" in err and "--insecure" in err
+
+
+def test_write_key_file_is_random_and_owner_only(tmp_path) -> None:
+    a = auth.write_key_file(tmp_path / "a.key")
+    b = tmp_path / "b.key"
+    b.write_text("old")
+    b.chmod(0o644)
+    auth.write_key_file(b)
+    assert a.stat().st_mode & 0o777 == 0o600 and b.stat().st_mode & 0o777 == 0o600
+    ka, kb = SwarmKey.from_file(a), SwarmKey.from_file(b)
+    assert len(ka.secret) == 32 and ka.secret != kb.secret
+
+
 def test_sign_verify() -> None:
     tag = KEY.sign(b"hello")
     assert len(tag) == auth.TAG_BYTES
@@ -92,6 +132,15 @@ def test_replay_guard_window() -> None:
     assert g.accept(1, 100)
     assert not g.accept(1, 12)
     assert g.newest(1) == 100
+
+
+def test_a_refusal_of_the_replay_guard_changes_nothing() -> None:
+    g = ReplayGuard(window=8)
+    assert g.accept(1, 20) and g.accept(1, 18)
+    for seq in (20, 18, 3):  # repeats and one older than the window
+        assert not g.accept(1, seq)
+    assert g.newest(1) == 20
+    assert g.accept(1, 19) and g.accept(1, 21)  # the unseen ones are still taken
 
 
 # ---------------------------------------------------------------- through the bus
@@ -145,6 +194,54 @@ def test_unauthenticated_bus_accepts_signed_and_unsigned_but_still_checks_replay
     t.publish(k, p)
     assert bus.latest_states()[1].step == 2
     assert bus.drops("rejected_auth") == {"replay": 1}
+
+
+def _with_seq(payload: bytes, seq: int) -> bytes:
+    """``payload`` whose seq was changed in transit, its tag kept."""
+    signed, tag = msgpack.unpackb(payload, raw=False)
+    header = msgpack.unpackb(signed, raw=False)
+    header[3] = seq
+    return msgpack.packb([msgpack.packb(header, use_bin_type=True), tag], use_bin_type=True)
+
+
+def test_without_a_key_a_bit_flipped_seq_does_not_lock_out_the_sender() -> None:
+    """Without a key a payload carries a checksum: a seq corrupted in transit is dropped as
+    malformed before the replay guard, so the sender's later real messages are still taken."""
+    t, bus = make_bus(key=None)
+    k = wire.key_state("s", 1)
+    t.publish(k, wire.encode(state(1, 1, x=1.0), seq=10))
+    t.publish(k, _with_seq(wire.encode(state(1, 2, x=2.0), seq=11), 11 ^ (1 << 62)))
+    assert bus.drops("malformed") == {"checksum": 1}
+    assert bus.latest_states()[1].pos_m[0] == 1.0
+    for seq, step in ((11, 2), (12, 3)):
+        t.publish(k, wire.encode(state(1, step, x=float(step)), seq=seq))
+    assert bus.latest_states()[1].step == 3
+    assert bus.drops("rejected_auth") == {}
+    assert bus.counters["consumed"] == 3
+
+
+@pytest.mark.parametrize("key", [KEY, None], ids=["key", "no key"])
+def test_a_message_refused_for_any_reason_never_moves_the_replay_window(key) -> None:
+    """A huge seq on a message refused by the integrity check, the tag, the key check or the
+    body's validation: none reaches the replay guard, the sender's next real message is taken."""
+    t, bus = make_bus(key=key)
+    k = wire.key_state("s", 1)
+    huge = wire.MAX_SEQ
+    t.publish(k, wire.encode(state(1, 1), seq=10, key=key))
+    refused = [
+        (k, _with_seq(wire.encode(state(1, 2), seq=11, key=key), huge)),  # corrupted in transit
+        (wire.key_state("s", 2), wire.encode(state(1, 2), seq=huge, key=key)),  # another's key
+        (k, wire.seal(msgpack.packb([wire.SCHEMA_VERSION, wire.TYPE_CODES[wire.AgentState], 1,
+                                     huge, 0.2, [[[2], b"short"]]], use_bin_type=True), key)),
+    ]
+    if key is not None:  # without the key an HMAC tag cannot be checked
+        refused.append((k, wire.encode(state(1, 2), seq=huge, key=OTHER)))
+    for key_expr, payload in refused:
+        t.publish(key_expr, payload)
+    assert bus.counters["consumed"] == 1
+    t.publish(k, wire.encode(state(1, 3, x=3.0), seq=11, key=key))
+    assert bus.latest_states()[1].step == 3, bus.counters
+    assert bus.drops("rejected_auth").get("replay", 0) == 0
 
 
 def test_decode_auth_reasons() -> None:

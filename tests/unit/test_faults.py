@@ -46,6 +46,9 @@ def test_cells_cover_the_campaign():
     assert _cell("tower-gs-restart").gs_kill == GsKillSpec(8.0, 3.0)
     assert _cell("tower-hostile-open").hostile and not _cell("tower-hostile-open").keyed
     assert _cell("tower-hostile-key").hostile and _cell("tower-hostile-key").keyed
+    # only the open swarm flies unauthenticated; the others with the run's own key or the
+    # campaign's
+    assert [c.name for c in cs if c.open_swarm] == ["tower-hostile-open"]
     assert all(c.lockstep for c in cs if c.group != "latency")
 
 
@@ -57,6 +60,7 @@ def test_every_mission_flies_in_wind_with_jittered_starts_on_its_own_ports():
         assert m.seed == 2 and m.base_port == 23000 and m.zenoh_base_port == 24000
         assert m.lockstep == c.lockstep and m.kills == c.kills and m.gs_kill == c.gs_kill
         assert (m.key is not None) == c.keyed
+        assert m.no_auth == c.open_swarm and ("--no-auth" in m.to_argv()) == c.open_swarm
         assert m.wall_timeout_s == 300.0 and m.quiet and not m.report
     argv = _mission(_cell("tower-gs-restart")).to_argv()
     assert argv[argv.index("--kill-gs") + 1] == "8.0:3.0"

@@ -6,9 +6,18 @@ from pathlib import Path
 
 import pytest
 
+from onboard.auth import SwarmKey
+from onboard.errors import ConfigError
+from onboard.scenario import load_scenario
 from onboard.transport.zenoh_transport import DEFAULT_BASE_PORT
 from sim_bridge.cli import build_launch_parser, launch_options
-from sim_bridge.launcher import KillSpec, LaunchOptions, ephemeral_port_range, warn_if_ephemeral
+from sim_bridge.launcher import (
+    KillSpec,
+    Launcher,
+    LaunchOptions,
+    ephemeral_port_range,
+    warn_if_ephemeral,
+)
 
 pytestmark = pytest.mark.unit
 
@@ -44,10 +53,57 @@ def test_flags_become_typed_options():
     ("speed", 0.0), ("speed", float("nan")), ("out", "runs/x"), ("seed", True),
     ("kills", ((1, 2.0),)), ("timeout_s", -1.0), ("wall_timeout_s", float("inf")),
     ("zenoh_base_port", 0), ("base_port", 80), ("key", 3), ("log_level", "LOUD"),
+    ("no_auth", "yes"),
 ])
 def test_a_bad_value_is_a_value_error_naming_the_field(field, value):
     with pytest.raises(ValueError, match=rf"\b{field}="):
         LaunchOptions(**{field: value})
+
+
+def test_no_auth_round_trips_and_excludes_a_key_file():
+    o = _parse(["--scenario", "tower", "--no-auth"])
+    assert o.no_auth and o.key is None
+    assert o.to_argv() == ["--scenario", "tower", "--no-auth"] and _parse(o.to_argv()) == o
+    assert not LaunchOptions().no_auth  # secure by default: a key per run
+    with pytest.raises(ValueError, match=r"no_auth=True"):
+        _parse(["--no-auth", "--key", "k.key"])
+
+
+def _children(tmp_path: Path, **opts) -> tuple[Launcher, dict[str, list[str]]]:
+    options = LaunchOptions(scenario="empty", count=2, out=tmp_path, **opts)
+    launcher = Launcher(load_scenario("empty", count=2), options, tmp_path)
+    launcher._swarm_key()
+    return launcher, dict(launcher._child_argv())
+
+
+def test_every_child_gets_the_runs_new_key(tmp_path, monkeypatch):
+    monkeypatch.setenv("SWARM_KEY", "not-the-runs-key-0123456789")
+    launcher, argv = _children(tmp_path)
+    key_file = tmp_path / "swarm.key"
+    assert launcher.key_file == key_file and key_file.stat().st_mode & 0o777 == 0o600
+    assert len(SwarmKey.from_file(key_file).secret) == 32
+    assert set(argv) == {"recorder", "gs", "onboard0", "onboard1"}
+    for name, a in argv.items():
+        assert a[a.index("--key") + 1] == str(key_file), name
+        assert "--insecure" not in a
+    first = key_file.read_text()
+    _children(tmp_path)
+    assert key_file.read_text() != first  # a new key for every run
+
+
+def test_a_given_key_file_or_no_auth(tmp_path):
+    given = tmp_path / "given.key"
+    given.write_text("00112233445566778899aabbccddeeff")
+    _, argv = _children(tmp_path / "a", key=str(given))
+    assert all(a[a.index("--key") + 1] == str(given) for a in argv.values())
+    assert not (tmp_path / "a" / "swarm.key").exists()
+    launcher, argv = _children(tmp_path / "b", no_auth=True)
+    assert launcher.key_file is None and not (tmp_path / "b" / "swarm.key").exists()
+    assert all("--key" not in a for a in argv.values())
+    assert "--insecure" not in argv["recorder"]  # a read-only tool needs no permission
+    assert all("--insecure" in a for name, a in argv.items() if name != "recorder")
+    with pytest.raises(ConfigError, match=r"missing\.key"):
+        _children(tmp_path / "c", key=str(tmp_path / "missing.key"))
 
 
 def test_a_bad_flag_value_names_the_field():

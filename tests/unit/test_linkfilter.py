@@ -179,18 +179,19 @@ def test_positions_come_from_admm_x_and_unknown_is_dropped(monkeypatch) -> None:
     bus = SwarmBus(t, "tower", 0, link=link)
     bus.start()
     t.publish(wire.key_world("tower"), wire.encode(world, seq=1))
-    dual = wire.AdmmDual(2, 0, 0.0, 1, 0, np.zeros((3, 2)), np.zeros((3, 2)))
-    t.publish(wire.key_admm_dual("tower", 2, 0), wire.encode(dual, seq=1))
+    entry = wire.AdmmDual(2, 0, 0.0, 1, 0, np.zeros((3, 2)), np.zeros((3, 2)))
+    duals = wire.AdmmDuals(2, 0.0, 1, 0, (entry,))
+    t.publish(wire.key_admm_duals("tower", 2), wire.encode(duals, seq=1))
     assert bus.drops("dropped_link") == {}  # held back: positions may still come
     t0 = time.monotonic()
-    assert bus.wait_admm_dual(1, 0, {2}, 2.0) == ({}, {2})
+    assert bus.wait_admm_duals(1, 0, {2}, 2.0) == ({}, {2})
     assert 0.1 <= time.monotonic() - t0 < 1.0
     assert bus.drops("dropped_link") == {"unknown_position": 1}
     bus.publish(wire.AgentState(0, 0.0, np.array([10.0, 0.0]), np.zeros(2), "flying"))
     plan = np.array([[18.0, 0.0], [19.0, 0.0], [20.0, 0.0]])  # first point behind the tower
     t.publish(wire.key_admm_x("tower", 2), wire.encode(wire.AdmmX(2, 0.0, 1, 0, plan), seq=2))
-    t.publish(wire.key_admm_dual("tower", 2, 0), wire.encode(dual, seq=3))
-    assert bus.drops("dropped_link")["blocked"] == 2  # x and the dual that followed it
+    t.publish(wire.key_admm_duals("tower", 2), wire.encode(duals, seq=3))
+    assert bus.drops("dropped_link")["blocked"] == 2  # x and the duals that followed it
     plan2 = plan + np.array([0.0, 5.0])  # beside the tower: visible
     t.publish(wire.key_admm_x("tower", 2), wire.encode(wire.AdmmX(2, 0.0, 1, 1, plan2), seq=4))
     got, missed = bus.wait_admm_x(1, 1, {2}, 0.0)

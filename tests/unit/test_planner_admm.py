@@ -125,6 +125,40 @@ def test_neighbour_changes_and_message_handling():
     assert np.isfinite(p) and np.isfinite(d)
 
 
+def test_an_older_x_or_dual_standing_in_is_time_shifted_onto_the_step():
+    """The bus gives a late neighbour's x or duals of an earlier round in place of this one's:
+    one step old, it is shifted by one period (x and z extrapolated, lambda held) and the x's
+    age is kept for the separation margin; one of this step is taken as it is."""
+    sc = load_scenario("empty", count=2)
+    a = AdmmAgent(0, sc.planner, sc.vehicles)
+    a.set_goal([20.0, 0.0])
+    plan = np.c_[np.linspace(0, 4, a.H), np.full(a.H, 2.0)]
+    a.begin_step(3, 3 * a.ts, [0.0, 0.0], [0.0, 0.0], (), {1: plan})
+    a.set_neighbours({1: np.array([0.0, -2.0])})
+    a.predict()
+
+    def shifted(arr: np.ndarray, extrapolate: bool) -> np.ndarray:
+        tail = 2 * arr[-1] - arr[-2] if extrapolate else arr[-1]
+        return np.vstack([arr[1:], tail])
+
+    a.receive_x({1: AdmmX(1, 2 * a.ts, step=2, iteration=1, positions_m=plan)})
+    np.testing.assert_allclose(a._peers[1].x_j, shifted(plan, True))
+    assert a._age_s[1] == pytest.approx(a.ts)
+    assert a.stale_margin_m(a.ts) > 0.0
+    a.receive_x({1: AdmmX(1, 3 * a.ts, step=3, iteration=0, positions_m=plan)})
+    np.testing.assert_allclose(a._peers[1].x_j, plan)
+    assert a._age_s[1] == pytest.approx(0.0)
+    z = np.c_[np.arange(a.H, dtype=float), np.ones(a.H)]
+    lam = np.c_[np.ones(a.H), np.arange(a.H, dtype=float)]
+    a.receive_dual({1: AdmmDual(1, 0, 2 * a.ts, 2, 1, z_m=z, lam=lam)})
+    np.testing.assert_allclose(a._peers[1].z_ji, shifted(z, True))
+    want_lam = shifted(lam, False)
+    want_lam[0] = 0.0
+    np.testing.assert_allclose(a._peers[1].lam_ji, want_lam)
+    a.receive_dual({1: AdmmDual(1, 0, 3 * a.ts, 3, 0, z_m=z, lam=lam)})
+    np.testing.assert_allclose(a._peers[1].z_ji, z)
+
+
 def test_rejects_non_finite_state():
     sc = load_scenario("empty", count=2)
     a = AdmmAgent(0, sc.planner, sc.vehicles)

@@ -32,7 +32,7 @@ pytestmark = pytest.mark.unit
 
 STATE, X, DUAL, GROUP, TELEMETRY = (
     wire.TYPE_CODES[t]
-    for t in (wire.AgentState, wire.AdmmX, wire.AdmmDual, wire.GroupReport, wire.Telemetry)
+    for t in (wire.AgentState, wire.AdmmX, wire.AdmmDuals, wire.GroupReport, wire.Telemetry)
 )
 N = 20_000
 
@@ -66,6 +66,9 @@ def test_link_ordinals_are_dense_in_the_order_a_control_update_sends() -> None:
     assert link_ordinal((STATE, -1, 0), 2) is None  # no step
     assert link_ordinal((123456,), 2) is None  # identified by its seq
     assert link_ordinal((wire.TYPE_CODES[wire.WorldMsg], 3, 0), 2) is None
+    # the dual slot is the AdmmDuals bundle of the iteration; the retired code 3 has none
+    assert DUAL == 8 and link_ordinal((DUAL, 3, 1), 2) == 3 * slots_per_step(2) + 4
+    assert link_ordinal((3, 3, 1), 2) is None
 
 
 def test_independent_loss_rate_and_the_same_draw_as_before() -> None:

@@ -18,8 +18,17 @@ pytestmark = pytest.mark.unit
 KEY = SwarmKey(b"unit-test-swarm-key-0123456789")
 
 
-INPUTS = wire.UpdateInputs(alive=(1, 2, 3, 5), states=(1, 2, 3), xs=((1, 2, 3), (1, 3), ()),
-                           duals=((1, 3), (1,), ()), reports=(2, 3), world_t_s=2.5, epoch=4)
+# messages named by reference; vehicle 3's x and duals of iteration 0 and its group report
+# are older ones standing in for late or lost ones
+INPUTS = wire.UpdateInputs(
+    alive=(1, 2, 3, 5),
+    states=((1, 1.4), (2, 1.4), (3, 1.2)),
+    xs=(((1, 7, 0), (2, 7, 0), (3, 6, 1)), ((1, 7, 1), (3, 7, 1)), ()),
+    duals=(((1, 7, 0), (3, 6, 1)), ((1, 7, 1),), ()),
+    reports=((2, 7), (3, 6)),
+    world_t_s=2.5,
+    epoch=4,
+)
 
 
 def _rng() -> np.random.Generator:
@@ -42,9 +51,19 @@ def sample_messages() -> list[object]:
             proposed_neighbours=(0, 3),
             group_id=4,
         ),
-        wire.AdmmDual(
-            1, 4, 0.4, step=2, iteration=0, z_m=rng.normal(size=(h, 2)), lam=rng.normal(size=(h, 2))
+        wire.AdmmDuals(
+            1,
+            0.4,
+            step=2,
+            iteration=1,
+            duals=tuple(
+                wire.AdmmDual(
+                    1, j, 0.4, 2, 1, z_m=rng.normal(size=(h, 2)), lam=rng.normal(size=(h, 2))
+                )
+                for j in (4, 0)  # in the sender's order, not sorted
+            ),
         ),
+        wire.AdmmDuals(5, 0.6, step=3, iteration=0),  # no neighbour: an empty bundle
         wire.GroupReport(
             0,
             2.0,
@@ -81,6 +100,7 @@ def sample_messages() -> list[object]:
             counters={"dropped_link.range": 3, "malformed.msgpack": 1},
             members=(1, 2, 6),
             inputs=INPUTS,
+            mission_members=(2, 6),
         ),
         wire.Assignment(
             sender=wire.GROUND_ID,
@@ -130,8 +150,8 @@ def assert_same(a: object, b: object) -> None:
             assert va.keys() == vb.keys()
             for k in va:
                 assert np.array_equal(va[k], vb[k]), f"{f.name}[{k}]"
-        elif isinstance(va, tuple) and va and isinstance(va[0], Obstacle):
-            assert len(va) == len(vb)
+        elif isinstance(va, tuple) and va and dataclasses.is_dataclass(va[0]):
+            assert len(va) == len(vb), f.name  # obstacles, the entries of AdmmDuals
             for oa, ob in zip(va, vb, strict=True):
                 assert_same(oa, ob)
         elif isinstance(va, float) and np.isnan(va):
@@ -181,17 +201,19 @@ def test_round_trip_every_message(msg: object, signed: bool) -> None:
     assert dec.authenticated is signed
     assert_same(msg, dec.msg)
     # decoded arrays are read-only so that a consumer cannot alter shared buffers
-    for f in dataclasses.fields(dec.msg):
-        v = getattr(dec.msg, f.name)
-        if isinstance(v, np.ndarray):
-            assert not v.flags.writeable
+    parts = [dec.msg, *(dec.msg.duals if isinstance(dec.msg, wire.AdmmDuals) else ())]
+    for part in parts:
+        for f in dataclasses.fields(part):
+            v = getattr(part, f.name)
+            if isinstance(v, np.ndarray):
+                assert not v.flags.writeable, f.name
 
 
 def test_arrays_are_little_endian_float64_with_shape() -> None:
     pos = np.arange(6, dtype=float).reshape(3, 2)
     payload = wire.encode(wire.AdmmX(1, 0.0, 0, 0, pos), seq=1)
     signed, tag = msgpack.unpackb(payload, raw=False)
-    assert tag is None
+    assert tag == wire.checksum(signed) and len(tag) == wire.CHECKSUM_BYTES
     version, code, sender, seq, _t_s, body = msgpack.unpackb(signed, raw=False)
     assert (version, code, sender, seq) == (wire.SCHEMA_VERSION, wire.TYPE_CODES[wire.AdmmX], 1, 1)
     shape, data = body[2]
@@ -209,7 +231,8 @@ def test_key_for_and_parse_key_agree(msg: object) -> None:
 
 
 def test_parse_key_parts() -> None:
-    assert wire.parse_key("swarm/s/agent/12/admm/dual/3") == wire.ParsedKey("s", "admm_dual", 12, 3)
+    assert wire.parse_key("swarm/s/agent/12/admm/duals") == wire.ParsedKey("s", "admm_duals", 12)
+    assert wire.parse_key("swarm/s/agent/12/admm/duals").peer_id is None  # unused by this version
     assert wire.parse_key("swarm/s/gs/assign/4") == wire.ParsedKey("s", "assign", 4)
     assert wire.parse_key("swarm/s/world/obstacles") == wire.ParsedKey("s", "world")
     assert wire.parse_key("swarm/s/alive/65535").agent_id == wire.GROUND_ID
@@ -227,6 +250,8 @@ def test_parse_key_parts() -> None:
         "swarm/s/agent/01/state",
         "swarm/s/agent/1/status",
         "swarm/s/agent/1/admm/dual/",
+        "swarm/s/agent/1/admm/dual/3",  # the per-receiver dual key of the first wire version
+        "swarm/s/agent/1/admm/duals/3",
         "swarm/s/agent/*/state",
         "swarm/s*/agent/1/state",
         "swarm/s/gs/assign",
@@ -243,8 +268,10 @@ def test_key_mismatch_is_detected() -> None:
     msg = wire.AgentState(3, 0.0, np.zeros(2), np.zeros(2), "init")
     assert not wire.key_matches_message(wire.parse_key("swarm/s/agent/4/state"), msg)
     assert not wire.key_matches_message(wire.parse_key("swarm/s/agent/3/group"), msg)
-    dual = sample_messages()[2]
-    assert not wire.key_matches_message(wire.parse_key("swarm/s/agent/1/admm/dual/5"), dual)
+    duals = next(m for m in sample_messages() if isinstance(m, wire.AdmmDuals))
+    assert wire.key_matches_message(wire.parse_key("swarm/s/agent/1/admm/duals"), duals)
+    assert not wire.key_matches_message(wire.parse_key("swarm/s/agent/4/admm/duals"), duals)
+    assert not wire.key_matches_message(wire.parse_key("swarm/s/agent/1/admm/x"), duals)
 
 
 def test_swarm_id_is_checked() -> None:
@@ -260,7 +287,7 @@ def test_swarm_id_is_checked() -> None:
         (wire.AgentState(1, 0.0, np.zeros(3), np.zeros(2), "x"), "shape"),
         (wire.AdmmX(1, 0.0, 0, 0, np.zeros((wire.MAX_HORIZON + 1, 2))), "positions_m"),
         (wire.AdmmX(1, 0.0, 0, 0, np.zeros((0, 2))), "positions_m"),
-        (wire.AdmmDual(1, 2, 0.0, 0, 0, np.zeros((3, 2)), np.zeros((4, 2))), "differ"),
+        (wire.AdmmDual(1, 2, 0.0, 0, 0, np.zeros((3, 2)), np.zeros((3, 2))), "not a wire message"),
         (wire.AgentState(wire.GROUND_ID, 0.0, np.zeros(2), np.zeros(2), "x"), "sender"),
         (wire.AgentState(1, 0.0, np.zeros(2), np.zeros(2), "m" * 65), "mode"),
         ("not a message", "not a wire message"),
@@ -277,10 +304,11 @@ def test_encode_refuses_negative_seq() -> None:
 
 
 def _repack(payload: bytes, mutate) -> bytes:
-    signed, tag = msgpack.unpackb(payload, raw=False)
+    """``payload`` with its header mutated, sealed again (a valid checksum) as a sender would."""
+    signed, _tag = msgpack.unpackb(payload, raw=False)
     header = msgpack.unpackb(signed, raw=False)
     mutate(header)
-    return msgpack.packb([msgpack.packb(header, use_bin_type=True), tag], use_bin_type=True)
+    return wire.seal(msgpack.packb(header, use_bin_type=True))
 
 
 def _state_payload() -> bytes:
@@ -357,21 +385,130 @@ def test_world_obstacle_validation() -> None:
     assert e.value.reason == "range"
 
 
+# ---------------------------------------------------------------- AdmmDuals
+
+
+def _entry(receiver: int, *, sender: int = 1, step: int = 2, iteration: int = 1, rows: int = 3,
+           lam_rows: int | None = None) -> wire.AdmmDual:
+    z = np.arange(2.0 * rows).reshape(rows, 2) + receiver
+    lam = np.full((rows if lam_rows is None else lam_rows, 2), -0.5 * receiver)
+    return wire.AdmmDual(sender, receiver, 0.4, step, iteration, z, lam)
+
+
+def _bundle(*duals: wire.AdmmDual) -> wire.AdmmDuals:
+    """Vehicle 1's duals of step 2, iteration 1."""
+    return wire.AdmmDuals(1, 0.4, 2, 1, duals)
+
+
+def test_admm_duals_round_trip_and_for_receiver() -> None:
+    msg = _bundle(_entry(4), _entry(0), _entry(7))
+    dec = wire.decode(wire.encode(msg, seq=3, key=KEY), key=KEY)
+    assert dec.authenticated and dec.seq == 3 and dec.sender == 1
+    assert_same(msg, dec.msg)
+    assert [d.receiver for d in dec.msg.duals] == [4, 0, 7]  # in the sender's order
+    for d in dec.msg.duals:  # each entry carries the bundle's sender, t_s, step and iteration
+        assert (d.sender, d.t_s, d.step, d.iteration) == (1, 0.4, 2, 1)
+    mine = dec.msg.for_receiver(0)
+    assert mine is not None and mine.receiver == 0
+    assert np.array_equal(mine.z_m, _entry(0).z_m) and np.array_equal(mine.lam, _entry(0).lam)
+    assert dec.msg.for_receiver(3) is None  # 3 is not among 1's neighbours
+    assert wire.key_for("s", msg) == wire.key_admm_duals("s", 1) == "swarm/s/agent/1/admm/duals"
+    # no neighbour: the bundle still goes out (a waiting peer learns that none is for it)
+    empty = wire.decode(wire.encode(_bundle(), seq=4)).msg
+    assert empty == wire.AdmmDuals(1, 0.4, 2, 1, ()) and empty.for_receiver(0) is None
+
+
+@pytest.mark.parametrize(
+    ("duals", "match"),
+    [
+        ((_entry(4), _entry(0, step=3)), "entry for 0 is of sender 1 t_s 0.4 step 3 iteration 1"),
+        ((_entry(4, iteration=0),), "entry for 4 is of sender 1 t_s 0.4 step 2 iteration 0"),
+        ((_entry(4, sender=2),), "entry for 4 is of sender 2 t_s 0.4 step 2 iteration 1"),
+        ((dataclasses.replace(_entry(4), t_s=0.6),), "t_s 0.6"),
+        ((_entry(4), _entry(0), _entry(4)), "two entries for one receiver"),
+        ((_entry(4, lam_rows=4),), "differ"),
+        ((_entry(wire.MAX_AGENTS),), "receiver"),
+        ((_entry(4, rows=wire.MAX_HORIZON + 1, lam_rows=wire.MAX_HORIZON + 1),), "z_m"),
+        (tuple(_entry(j % wire.MAX_AGENTS) for j in range(wire.MAX_LIST + 1)), "at most"),
+    ],
+    ids=["other step", "other iteration", "other sender", "other t_s", "duplicate receiver",
+         "z/lam shapes", "receiver range", "horizon", "too many"],
+)
+def test_encode_refuses_bad_admm_duals(duals: tuple[wire.AdmmDual, ...], match: str) -> None:
+    with pytest.raises(wire.EncodeError, match=match):
+        wire.encode(_bundle(*duals), seq=1)
+
+
+def _lam_of_4_rows(h: list) -> None:
+    h[5][2][0][2] = [[4, 2], np.zeros((4, 2)).astype("<f8").tobytes()]
+
+
+@pytest.mark.parametrize(
+    ("mutate", "reason"),
+    [
+        (lambda h: h[5][2].append(h[5][2][0]), "schema"),  # two entries for one receiver
+        (_lam_of_4_rows, "shape"),  # z_m (3, 2), lam (4, 2)
+        (lambda h: h[5][2][1].pop(), "schema"),  # an entry without lam
+        (_set((5, 2, 0, 0), wire.MAX_AGENTS), "range"),
+        (_set((5, 2), "x"), "schema"),
+        (_set((5,), [2, 1]), "schema"),  # no entries field
+        (_set((1,), 3), "type"),  # the code of the retired per-receiver AdmmDual
+    ],
+    ids=["duplicate receiver", "z/lam shapes", "short entry", "receiver range", "entries",
+         "body", "retired code"],
+)
+def test_decode_refuses_bad_admm_duals(mutate, reason: str) -> None:
+    payload = wire.encode(_bundle(_entry(4), _entry(0)), seq=1)
+    with pytest.raises(DecodeError) as e:
+        wire.decode(_repack(payload, mutate))
+    assert e.value.reason == reason
+
+
+def test_the_retired_per_receiver_dual_is_not_decoded() -> None:
+    """A payload of the first wire version's AdmmDual (type 3, body [receiver, step,
+    iteration, z_m, lam]) is refused by its type code; 3 is never given to another type."""
+    arr = [[3, 2], np.zeros((3, 2)).astype("<f8").tobytes()]
+    signed = msgpack.packb([wire.SCHEMA_VERSION, 3, 1, 7, 0.4, [4, 2, 1, arr, arr]],
+                           use_bin_type=True)
+    for key in (None, KEY):
+        with pytest.raises(DecodeError) as e:
+            wire.decode(wire.seal(signed, key), key=key)
+        assert e.value.reason == "type"
+    assert 3 not in wire.TYPES_BY_CODE
+    codes = {wire.AgentState: 1, wire.AdmmX: 2, wire.GroupReport: 4, wire.Telemetry: 5,
+             wire.Assignment: 6, wire.WorldMsg: 7, wire.AdmmDuals: 8}  # explicit, never reused
+    assert codes == wire.TYPE_CODES
+    assert set(wire.TYPE_CODES) == set(wire.MESSAGE_TYPES)
+
+
 def _telemetry() -> wire.Telemetry:
     return next(m for m in sample_messages() if isinstance(m, wire.Telemetry))
 
 
-@pytest.mark.parametrize("dropped", [1, 2], ids=["without inputs", "without members"])
+@pytest.mark.parametrize("dropped", [1, 2, 3],
+                         ids=["without mission members", "without inputs", "without members"])
 def test_old_telemetry_without_optional_fields_still_decodes(dropped: int) -> None:
     payload = wire.encode(_telemetry(), seq=1)
 
     def drop(h: list) -> None:
-        assert len(h[5]) == 14
-        del h[5][14 - dropped:]
+        assert len(h[5]) == 15
+        del h[5][15 - dropped:]
 
     dec = wire.decode(_repack(payload, drop))
-    assert dec.msg.inputs is None
-    assert dec.msg.members == (() if dropped == 2 else (1, 2, 6))
+    assert dec.msg.mission_members == ()
+    assert (dec.msg.inputs is None) == (dropped >= 2)
+    assert dec.msg.members == (() if dropped == 3 else (1, 2, 6))
+
+
+def test_inputs_of_the_first_wire_version_decode_as_not_reported() -> None:
+    # senders only, before the message references: the telemetry is kept, its inputs dropped
+    payload = wire.encode(_telemetry(), seq=1)
+
+    def old(h: list) -> None:
+        h[5][13] = [[1, 2], [1, 2], [[1, 2], [1]], [[1, 2], [1]], [1, 2], 0.0, 1]
+
+    dec = wire.decode(_repack(payload, old))
+    assert dec.msg.inputs is None and dec.msg.members == (1, 2, 6)
 
 
 @pytest.mark.parametrize(
@@ -379,21 +516,56 @@ def test_old_telemetry_without_optional_fields_still_decodes(dropped: int) -> No
     [
         wire.UpdateInputs(),  # nothing used: no peer heard, no world, the initial mission
         dataclasses.replace(INPUTS, world_t_s=0.0, epoch=0),
+        INPUTS,
     ],
 )
 def test_telemetry_inputs_round_trip(inputs: wire.UpdateInputs) -> None:
     tel = dataclasses.replace(_telemetry(), inputs=inputs)
-    assert wire.decode(wire.encode(tel, seq=3)).msg.inputs == inputs
+    got = wire.decode(wire.encode(tel, seq=3)).msg.inputs
+    assert got == inputs  # tuples of tuples again: a list would not compare equal
+
+
+def test_inputs_name_messages_by_reference() -> None:
+    """The references travel flat: a state as [sender, t_s], an x or duals bundle as sender,
+    step, iteration and a report as sender, step, each kind one list of integers."""
+    tel = dataclasses.replace(_telemetry(), inputs=INPUTS)
+    signed, _tag = msgpack.unpackb(wire.encode(tel, seq=1), raw=False)
+    body = msgpack.unpackb(signed, raw=False)[5]
+    alive, states, xs, duals, reports, world_t_s, epoch = body[13]
+    assert alive == [1, 2, 3, 5]
+    assert states == [[1, 1.4], [2, 1.4], [3, 1.2]]
+    assert xs == [[1, 7, 0, 2, 7, 0, 3, 6, 1], [1, 7, 1, 3, 7, 1], []]
+    assert duals == [[1, 7, 0, 3, 6, 1], [1, 7, 1], []]
+    assert reports == [2, 7, 3, 6]
+    assert (world_t_s, epoch) == (2.5, 4)
+    got = wire.decode(wire.seal(signed)).msg.inputs
+    assert got.states[2] == (3, 1.2) and isinstance(got.states[2][1], float)
+    assert got.xs[0][2] == (3, 6, 1) and got.duals[0][1] == (3, 6, 1)  # older stand-ins
+    assert got.reports == ((2, 7), (3, 6))
+
+
+# a reference's sender is a vehicle: 0 .. MAX_AGENTS - 1, as the ids were before the references
 
 
 @pytest.mark.parametrize(
     ("inputs", "match"),
     [
-        (dataclasses.replace(INPUTS, states=(-1,)), "inputs.states"),
-        (dataclasses.replace(INPUTS, xs=((wire.MAX_AGENTS,),)), "inputs.xs"),
+        (dataclasses.replace(INPUTS, states=((-1, 0.0),)), "inputs.states"),
+        (dataclasses.replace(INPUTS, states=(1, 2)), "inputs.states"),  # bare ids: not refs
+        (dataclasses.replace(INPUTS, states=((1, float("nan")),)), "inputs.states t_s"),
+        (dataclasses.replace(INPUTS, states=((1, 0.0, 2),)), "inputs.states"),
+        (dataclasses.replace(INPUTS, states=((wire.MAX_AGENTS, 0.0),)),
+                     "inputs.states"),
+        (dataclasses.replace(INPUTS, xs=(((65536, 0, 0),),)), "inputs.xs"),
+        (dataclasses.replace(INPUTS, xs=(((wire.MAX_AGENTS, 0, 0),),)), "inputs.xs"),
+        (dataclasses.replace(INPUTS, xs=(((1, 7),),)), "inputs.xs"),  # a ref without iteration
+        (dataclasses.replace(INPUTS, xs=((1, 2, 3),)), "inputs.xs"),  # bare ids: not refs
+        (dataclasses.replace(INPUTS, duals=(((1, -2, 0),),)), "inputs.duals"),
+        (dataclasses.replace(INPUTS, duals=((),) * (wire.MAX_LIST + 1)), "inputs.duals"),
+        (dataclasses.replace(INPUTS, reports=((2, 7, 0),)), "inputs.reports"),
+        (dataclasses.replace(INPUTS, reports=((-1, 7),)), "inputs.reports"),
         (dataclasses.replace(INPUTS, world_t_s=float("nan")), "inputs.world_t_s"),
         (dataclasses.replace(INPUTS, epoch=-1), "inputs.epoch"),
-        (dataclasses.replace(INPUTS, duals=((),) * (wire.MAX_LIST + 1)), "inputs.duals"),
     ],
 )
 def test_encode_refuses_bad_inputs(inputs: wire.UpdateInputs, match: str) -> None:
@@ -405,8 +577,16 @@ def test_encode_refuses_bad_inputs(inputs: wire.UpdateInputs, match: str) -> Non
     ("mutate", "reason"),
     [
         (_set((5, 13), [[], [], [], []]), "schema"),  # too few fields
-        (_set((5, 13, 2), [[1], "x"]), "schema"),  # an iteration that is not a list of ids
-        (_set((5, 13, 1), [2, wire.MAX_AGENTS]), "range"),
+        (_set((5, 13, 2), [[1, 7, 0], "x"]), "schema"),  # an iteration that is not a list of ints
+        (_set((5, 13, 2), [[1, 7, 0, 2, 7]]), "schema"),  # not a whole number of references
+        (_set((5, 13, 4), [2, 7, 3]), "schema"),
+        (_set((5, 13, 1), [[2, 1.4], [3]]), "schema"),  # a state without its t_s
+        (_set((5, 13, 1), [[2, float("inf")]]), "nonfinite"),
+        (_set((5, 13, 1), [[65536, 1.4]]), "range"),
+        (_set((5, 13, 1), [[wire.MAX_AGENTS, 1.4]]), "range"),
+        (_set((5, 13, 2), [[-1, 7, 0]]), "range"),
+        (_set((5, 13, 4), [65536, 7]), "range"),
+        (_set((5, 13, 3), [[1, 7, -2]]), "range"),
         (_set((5, 13, 5), float("inf")), "nonfinite"),
         (_set((5, 13, 6), -2), "range"),
     ],
@@ -415,6 +595,48 @@ def test_decode_refuses_bad_inputs(mutate, reason: str) -> None:
     with pytest.raises(DecodeError) as e:
         wire.decode(_repack(wire.encode(_telemetry(), seq=1), mutate))
     assert e.value.reason == reason
+
+
+def _flip_seq_bit(payload: bytes, bit: int) -> bytes:
+    """``payload`` with one bit of its seq flipped in transit (the tag kept)."""
+    signed, tag = msgpack.unpackb(payload, raw=False)
+    header = msgpack.unpackb(signed, raw=False)
+    header[3] ^= 1 << bit
+    return msgpack.packb([msgpack.packb(header, use_bin_type=True), tag], use_bin_type=True)
+
+
+@pytest.mark.parametrize("bit", [0, 40, 62])
+def test_a_corrupted_unsigned_payload_fails_its_checksum(bit: int) -> None:
+    with pytest.raises(DecodeError) as e:
+        wire.decode(_flip_seq_bit(_state_payload(), bit))
+    assert e.value.reason == "checksum"
+    assert e.value.reason not in wire.AUTH_REASONS  # counted as malformed
+    # with the key it is refused as unsigned, as before
+    with pytest.raises(DecodeError) as e:
+        wire.decode(_flip_seq_bit(_state_payload(), bit), key=KEY)
+    assert e.value.reason == "unsigned"
+
+
+def test_tags_without_a_key_checksum_hmac_or_the_old_nil() -> None:
+    payload = _state_payload()
+    signed, tag = msgpack.unpackb(payload, raw=False)
+    assert len(tag) == wire.CHECKSUM_BYTES and wire.checksum(signed) == tag
+    assert wire.checksum(signed + b"x") != tag
+    # a signed payload: without the key its HMAC cannot be checked, the message is taken
+    dec = wire.decode(wire.seal(signed, KEY))
+    assert dec.seq == 5 and not dec.authenticated
+    assert wire.decode(wire.seal(signed, KEY), key=KEY).authenticated
+    # a payload of a sender from before the checksum (a nil tag) still decodes without a key
+    old = msgpack.packb([signed, None], use_bin_type=True)
+    assert wire.decode(old).seq == 5
+    with pytest.raises(DecodeError) as e:
+        wire.decode(old, key=KEY)
+    assert e.value.reason == "unsigned"
+    # any other tag is not of the envelope
+    for bad in (b"\x00" * 7, b"\x00" * 16, "text"):
+        with pytest.raises(DecodeError) as e:
+            wire.decode(msgpack.packb([signed, bad], use_bin_type=True))
+        assert e.value.reason == "envelope"
 
 
 def test_peek_header() -> None:

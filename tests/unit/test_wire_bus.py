@@ -20,6 +20,20 @@ def x(i: int, step: int, it: int) -> wire.AdmmX:
     return wire.AdmmX(i, 0.0, step, it, np.full((3, 2), float(i)))
 
 
+def duals(i: int, step: int, it: int, receivers: tuple[int, ...] = (0, 9)) -> wire.AdmmDuals:
+    """i's duals bundle of (step, it) with an entry for each of ``receivers``."""
+    entries = tuple(
+        wire.AdmmDual(i, j, 0.2 * step, step, it, np.full((2, 2), float(j)), np.zeros((2, 2)))
+        for j in receivers
+    )
+    return wire.AdmmDuals(i, 0.2 * step, step, it, entries)
+
+
+def state(i: int, step: int, t_s: float | None = None) -> wire.AgentState:
+    t = 0.2 * step if t_s is None else t_s
+    return wire.AgentState(i, t, np.array([float(step), 0.0]), np.zeros(2), "flying", step=step)
+
+
 def setup(self_id: int = 0) -> tuple[ReplayTransport, SwarmBus, dict[int, SwarmBus]]:
     t = ReplayTransport(samples=[])
     me = SwarmBus(t, "s", self_id)
@@ -78,19 +92,23 @@ def test_a_wait_ends_when_a_peer_process_goes() -> None:
     assert missed == {2} and time.monotonic() - t0 >= 0.2
 
 
-def test_duals_only_for_self_and_buffers_stay_bounded() -> None:
+def test_duals_bundles_of_every_vehicle_and_buffers_stay_bounded() -> None:
     _t, me, peers = setup()
     for step in range(50):
         for j, b in peers.items():
-            b.publish(wire.AdmmDual(j, 0, 0.0, step, 0, np.ones((2, 2)), np.zeros((2, 2))))
-            b.publish(wire.AdmmDual(j, 9, 0.0, step, 0, np.ones((2, 2)), np.zeros((2, 2))))
+            b.publish(duals(j, step, 0, (0, 9) if j != 3 else (9,)))  # 3 has no dual for 0
             b.publish(x(j, step, 0))
     assert len(me._dual) <= bus_mod.KEEP_STEPS + 1
     assert len(me._x) <= bus_mod.KEEP_STEPS + 1
-    got, missed = me.wait_admm_dual(49, 0, {1, 2, 3}, 0.0)
-    assert set(got) == {1, 2, 3} and not missed
-    assert all(m.receiver == 0 for m in got.values())
-    assert me.wait_admm_dual(10, 0, {1}, 0.0) == ({}, {1})  # pruned long ago
+    got, missed = me.wait_admm_duals(49, 0, {1, 2, 3}, 0.0)
+    assert set(got) == {1, 2, 3} and not missed  # 3's bundle came, even without an entry for 0
+    assert all(isinstance(m, wire.AdmmDuals) and (m.step, m.iteration) == (49, 0)
+               for m in got.values())
+    mine = {j: m.for_receiver(0) for j, m in got.items()}
+    assert mine[3] is None
+    assert all(mine[j] is not None and mine[j].receiver == 0 and mine[j].sender == j
+               for j in (1, 2))
+    assert me.wait_admm_duals(10, 0, {1}, 0.0) == ({}, {1})  # pruned long ago: no stand-in
     # a hostile peer claiming far-future steps cannot grow the buffers without bound
     for k in range(200):
         peers[1].publish(x(1, 10_000 + 7 * k, k % 3))
@@ -102,10 +120,85 @@ def test_wait_states_and_group_reports_by_step() -> None:
     peers[1].publish(wire.AgentState(1, 0.0, np.zeros(2), np.zeros(2), "flying", step=3))
     peers[2].publish(wire.AgentState(2, 0.0, np.zeros(2), np.zeros(2), "flying", step=2))
     got, missed = me.wait_states(3, {1, 2}, 0.05)
-    assert set(got) == {1} and missed == {2}
+    assert set(got) == {1, 2} and missed == {2}  # 2's state of step 2 stands in for step 3's
+    assert got[1].step == 3 and got[2].step == 2
     peers[2].publish(wire.GroupReport(2, 0.0, 4, (), (0,), (0, 2), 0, 0))
     got, missed = me.wait_group_reports(4, {2, 3}, 0.05)
     assert set(got) == {2} and missed == {3}
+
+
+def _rounds(got: dict) -> dict[int, tuple[int, int]]:
+    return {j: (m.step, m.iteration) for j, m in got.items()}
+
+
+@pytest.mark.parametrize("kind", ["x", "duals"])
+def test_a_missed_peer_is_given_its_newest_older_round_and_listed_in_missed(kind: str) -> None:
+    """A peer whose message of the asked round did not come by the deadline is given, in
+    ``got``, its newest message of an earlier round that the buffers still hold (standing in
+    for a late or lost one), and is listed in ``missed`` all the same."""
+    make, wait, cls = ((x, SwarmBus.wait_admm_x, wire.AdmmX) if kind == "x"
+                       else (duals, SwarmBus.wait_admm_duals, wire.AdmmDuals))
+    _, me, peers = setup()
+    peers[1].publish(make(1, 5, 1))
+    for step, it in ((4, 0), (4, 1), (5, 0)):  # 2's (5, 1) is late
+        peers[2].publish(make(2, step, it))
+    peers[3].publish(make(3, 6, 0))  # only a newer round: nothing stands in for (5, 1)
+    t0 = time.monotonic()
+    got, missed = wait(me, 5, 1, {1, 2, 3}, 0.1)
+    assert time.monotonic() - t0 >= 0.1  # a stand-in does not end the wait early
+    assert missed == {2, 3}
+    assert _rounds(got) == {1: (5, 1), 2: (5, 0)}
+    assert all(isinstance(m, cls) and m.sender == j for j, m in got.items())
+    peers[2].publish(make(2, 5, 1))  # the late one comes: fresh, not missed
+    got, missed = wait(me, 5, 1, {2}, 0.0)
+    assert not missed and _rounds(got) == {2: (5, 1)}
+    got, missed = wait(me, 7, 0, {1, 3}, 0.0)  # a round nobody sent yet
+    assert missed == {1, 3} and _rounds(got) == {1: (5, 1), 3: (6, 0)}
+    # only rounds still buffered (KEEP_STEPS behind the newest step seen) stand in
+    peers[3].publish(make(3, 6 + bus_mod.KEEP_STEPS, 0))
+    got, missed = wait(me, 7, 0, {1, 2, 3}, 0.0)
+    assert missed == {1, 2, 3} and _rounds(got) == {3: (6, 0)}
+
+
+def test_a_missed_peer_is_given_its_newest_older_state_and_report() -> None:
+    _, me, peers = setup()
+    peers[1].publish(state(1, 5))
+    peers[2].publish(state(2, 3))
+    peers[2].publish(state(2, 4))  # 2's state of step 5 is late
+    t0 = time.monotonic()
+    got, missed = me.wait_states(5, {1, 2, 3}, 0.1)
+    assert time.monotonic() - t0 >= 0.1  # a stand-in does not end the wait early
+    assert missed == {2, 3}  # 3 has sent nothing: not in got
+    assert {j: m.step for j, m in got.items()} == {1: 5, 2: 4}
+    got, missed = me.wait_states(4, {1, 2}, 0.0)  # a newer state is fresh for an older step
+    assert not missed and {j: m.step for j, m in got.items()} == {1: 5, 2: 4}
+    peers[2].publish(wire.GroupReport(2, 0.6, 3, (), (0,), (0, 2), 0, 0))
+    got, missed = me.wait_group_reports(4, {2}, 0.0)
+    assert missed == {2} and got[2].step == 3
+
+
+def _telemetry(i: int, step: int) -> wire.Telemetry:
+    return wire.Telemetry(i, 0.2 * step, step, "flying", np.zeros(2), np.zeros(2), np.zeros((3, 2)),
+                          (), 0, 0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, "solved", 0.0, False)
+
+
+def test_an_older_message_delivered_late_never_replaces_a_newer_one() -> None:
+    """Delayed, reordered or duplicated in transit (a new seq: past the replay guard), an
+    older message must not bring back the past, or a stand-in would depend on timing."""
+    _, me, peers = setup()
+    peers[2].publish(state(2, 4, t_s=0.8))
+    peers[2].publish(state(2, 3))  # an older step
+    peers[2].publish(state(2, 4, t_s=0.7))  # the same step, earlier
+    assert me.latest_states()[2].step == 4 and me.latest_states()[2].t_s == 0.8
+    peers[2].publish(state(2, 4, t_s=0.9))  # the same step, later: newer
+    assert me.latest_states()[2].t_s == 0.9
+    got, missed = me.wait_states(5, {2}, 0.0)
+    assert missed == {2} and got[2].t_s == 0.9
+    for step in (6, 5):
+        peers[2].publish(wire.GroupReport(2, 0.2 * step, step, (), (0,), (0, 2), 0, 0))
+        peers[2].publish(_telemetry(2, step))
+    assert me.latest_group_reports()[2].step == 6
+    assert me.latest_telemetry()[2].step == 6
 
 
 def test_assignments_newest_epoch_only_and_wait() -> None:

@@ -118,8 +118,9 @@ msgpack_values = st.recursive(
 )
 def test_structured_garbage_in_a_valid_envelope(code, sender, seq, t_s, body) -> None:
     signed = msgpack.packb([wire.SCHEMA_VERSION, code, sender, seq, t_s, body], use_bin_type=True)
-    decode_or_error(msgpack.packb([signed, None], use_bin_type=True))
-    decode_or_error(msgpack.packb([signed, KEY.sign(signed)], use_bin_type=True), KEY)
+    decode_or_error(wire.seal(signed))  # with its checksum, as a sender without a key sends
+    decode_or_error(msgpack.packb([signed, None], use_bin_type=True))  # an older sender's nil
+    decode_or_error(wire.seal(signed, KEY), KEY)
 
 
 @FUZZ
@@ -129,7 +130,7 @@ def test_structured_garbage_in_a_valid_envelope(code, sender, seq, t_s, body) ->
     msgpack_values,
 )
 def test_one_field_replaced_by_garbage(payload: bytes, which: int, value: object) -> None:
-    signed, tag = msgpack.unpackb(payload, raw=False)
+    signed, _tag = msgpack.unpackb(payload, raw=False)
     header = msgpack.unpackb(signed, raw=False)
     body = header[5]
     leaves = [(body, i) for i in range(len(body))]
@@ -137,7 +138,18 @@ def test_one_field_replaced_by_garbage(payload: bytes, which: int, value: object
     target, idx = leaves[which % len(leaves)]
     target[idx] = value
     inner = msgpack.packb(header, use_bin_type=True)
-    decode_or_error(msgpack.packb([inner, tag], use_bin_type=True))
+    decode_or_error(wire.seal(inner))  # a valid checksum: the body's validation is what is fuzzed
+
+
+@FUZZ
+@given(st.sampled_from(VALID), st.data())
+def test_no_single_bit_flip_of_an_unsigned_payload_is_taken(payload: bytes, data) -> None:
+    """Without a key a bit flipped in transit anywhere (a seq, a body, the tag, the framing) is
+    refused: the checksum, or the envelope, no longer fits."""
+    bit = data.draw(st.integers(0, 8 * len(payload) - 1))
+    flipped = bytearray(payload)
+    flipped[bit // 8] ^= 1 << (bit % 8)
+    assert decode_or_error(bytes(flipped)) is None
 
 
 def test_deep_nesting_is_refused_quickly() -> None:

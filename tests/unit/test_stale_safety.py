@@ -1,0 +1,110 @@
+"""Safety that does not wait for messages: the separation margin grows with the age of what a
+vehicle knows of another, older plans are time-shifted, and a plan that comes too close to
+another vehicle's known plan is not flown."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from onboard import wire
+from onboard.core import CONFLICT_ROWS, AgentCore, coast_then_brake_m
+from onboard.planner.admm import AdmmAgent
+from onboard.scenario import load_scenario
+
+pytestmark = pytest.mark.unit
+
+SC = load_scenario("empty", count=2)
+
+
+def _agent() -> AdmmAgent:
+    return AdmmAgent(0, SC.planner, SC.vehicles)
+
+
+def test_the_margin_grows_with_age_at_the_speed_limit_and_is_capped() -> None:
+    a = _agent()
+    vmax, cap = SC.vehicles.max_speed_mps, SC.planner.stale_margin_max_m
+    assert a.stale_margin_m(0.0) == 0.0 and a.stale_margin_m(-1.0) == 0.0
+    assert a.stale_margin_m(0.1) == pytest.approx(0.1 * vmax)
+    assert a.stale_margin_m(100.0) == cap
+
+
+def _separation_rhs(ages: dict[int, float] | None) -> np.ndarray:
+    a = _agent()
+    a.set_goal(np.array([10.0, 0.0]))
+    other = np.column_stack([np.linspace(1.0, 3.0, a.H), np.zeros(a.H)])
+    a.begin_step(0, 0.0, np.zeros(2), np.zeros(2), (), {1: other}, ages)
+    _normals, rhs, active = a._sep
+    assert active[0] and not active[1:].any()
+    return rhs[0].copy()
+
+
+def test_an_older_plan_is_kept_further_away() -> None:
+    fresh = _separation_rhs(None)
+    np.testing.assert_array_equal(fresh, _separation_rhs({1: 0.0}))
+    # the row's right-hand side is n . q + clearance: the margin adds to the clearance
+    np.testing.assert_allclose(_separation_rhs({1: 0.4}) - fresh, _agent().stale_margin_m(0.4))
+
+
+def test_an_older_x_is_time_shifted_to_now() -> None:
+    a = _agent()
+    a.set_goal(np.array([10.0, 0.0]))
+    ts = SC.planner.ts_s
+    a.begin_step(3, 3 * ts, np.zeros(2), np.zeros(2), (), {})
+    a.set_neighbours({1: np.array([0.0, 1.0])})
+    plan = np.column_stack([np.arange(a.H, dtype=float), np.ones(a.H)])
+    a.receive_x({1: wire.AdmmX(1, 1 * ts, 1, 1, plan)})  # two steps old
+    np.testing.assert_array_equal(a._peers[1].x_j[: a.H - 2], plan[2:])
+    assert a._age_s[1] == pytest.approx(2 * ts)
+    a.receive_x({1: wire.AdmmX(1, 3 * ts, 3, 0, plan)})  # of this step: as it is
+    np.testing.assert_array_equal(a._peers[1].x_j, plan)
+    assert a._age_s[1] == 0.0
+
+
+def _one_iteration_core() -> tuple[AgentCore, np.ndarray, np.ndarray]:
+    """Vehicle 0 of two, one ADMM iteration per update, at its first prediction: the core,
+    the start positions and the x it sent."""
+    planner = dataclasses.replace(SC.planner, admm_iterations=1, init_iterations=0)
+    sc = dataclasses.replace(SC, planner=planner)
+    start = sc.start_positions()
+    core = AgentCore(0, sc)
+    core.begin_update(0, 0.0, start[0], np.zeros(2), None)
+    state1 = wire.AgentState(1, 0.0, start[1], np.zeros(2), "flying", step=0)
+    core.states_arrived({1: state1}, {1}, None)
+    return core, start, core.predict().messages[0].positions_m
+
+
+def test_a_plan_through_another_vehicles_known_plan_is_not_flown() -> None:
+    core, start, mine = _one_iteration_core()
+    # vehicle 1 says it will fly through where this vehicle plans to be in half a second
+    theirs = np.repeat(mine[3][None, :], len(mine), axis=0)
+    core.x_arrived({1: wire.AdmmX(1, 0.0, 0, 0, theirs, proposed_neighbours=(0,))})
+    core.duals_arrived({})
+    core.classify()
+    assert core.conflict_brakes == 1 and core.plan is not None and core.plan.fallback
+    assert core.health & wire.HEALTH_SOLVER_FALLBACK
+    # the braking plan slows down from where the vehicle is
+    np.testing.assert_array_equal(core.plan.positions_m[0], start[0])
+    assert np.all(np.isfinite(core.plan.positions_m)) and CONFLICT_ROWS >= 1
+
+
+def test_a_plan_clear_of_the_others_is_flown() -> None:
+    core, start, _ = _one_iteration_core()
+    far = np.repeat((start[1] + np.array([0.0, 5.0]))[None, :], SC.planner.horizon + 1, axis=0)
+    core.x_arrived({1: wire.AdmmX(1, 0.0, 0, 0, far, proposed_neighbours=(0,))})
+    core.duals_arrived({})
+    core.classify()
+    assert core.conflict_brakes == 0 and core.plan is not None and not core.plan.fallback
+
+
+def test_a_vehicle_whose_process_died_is_avoided_along_its_stopping_path() -> None:
+    times = np.array([-1.0, 0.0, 0.5, 1.0, 1.5, 2.0, 5.0])
+    path = coast_then_brake_m(np.array([1.0, 2.0]), np.array([2.0, 0.0]), times, coast_s=1.0,
+                              decel_mps2=2.0)
+    # on at 2 m/s for 1 s, then 1 s of braking at 2 m/s^2 (1 m), then held
+    np.testing.assert_allclose(path[:, 0], [1.0, 1.0, 2.0, 3.0, 3.75, 4.0, 4.0])
+    np.testing.assert_allclose(path[:, 1], 2.0)
+    still = coast_then_brake_m(np.zeros(2), np.zeros(2), times, coast_s=1.0, decel_mps2=2.0)
+    np.testing.assert_array_equal(still, np.zeros((len(times), 2)))

@@ -51,7 +51,7 @@ from onboard.transport.base import (
     Token,
     Transport,
 )
-from onboard.transport.zenoh_transport import open_transport
+from onboard.transport.zenoh_transport import LOSSLESS_LEASE_MS, open_transport
 
 log = logging.getLogger(__name__)
 
@@ -584,7 +584,8 @@ def build_parser() -> argparse.ArgumentParser:
         default=0,
         help="number of agents in the mesh port plan",
     )
-    p.add_argument("--lease-ms", type=int, default=1000)
+    # long: a recorder starved of CPU must not be taken for gone (its links closed, samples lost)
+    p.add_argument("--lease-ms", type=int, default=LOSSLESS_LEASE_MS)
     p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     p.add_argument(
         "--linger",

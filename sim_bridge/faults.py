@@ -84,6 +84,7 @@ class Cell:
     hostile: bool = False  # a hostile peer on the mesh beside the launch
     keyed: bool = False  # every process uses the campaign's key file (else the run's own key)
     open_swarm: bool = False  # flown with --no-auth: no process has a key
+    hostile_classes: tuple[str, ...] = ATTACK_CLASSES  # what the hostile peer sends
 
 
 def cells() -> tuple[Cell, ...]:
@@ -114,6 +115,10 @@ def cells() -> tuple[Cell, ...]:
              gs_kill=GsKillSpec(8.0, restart_after_s=3.0)),
         Cell("tower-hostile-open", "hostile", "tower", "hostile peer on the mesh, no swarm key",
              hostile=True, open_swarm=True),
+        Cell("tower-hostile-open-nf", "hostile", "tower",
+             "hostile peer on the mesh, no swarm key, corrupted and replayed copies only (no "
+             "forgeries)", hostile=True, open_swarm=True,
+             hostile_classes=tuple(c for c in ATTACK_CLASSES if c != "forged")),
         Cell("tower-hostile-key", "hostile", "tower", "hostile peer on the mesh, swarm key",
              hostile=True, keyed=True),
     ]
@@ -204,7 +209,8 @@ def hostile_argv(cell: Cell, seed: int, out: Path, *, zenoh_base: int,
     return [sys.executable, "-m", "sim_bridge.hostile", "--swarm-id", sc.swarm_id,
             "--zenoh-base-port", str(zenoh_base), "--agents", str(sc.vehicles.count),
             "--rate", f"{settings.rate_hz:g}", "--duration", f"{settings.duration_s:g}",
-            "--seed", str(seed), "--role", "extra0", "--json", str(out / "hostile.json")]
+            "--seed", str(seed), "--role", "extra0", "--json", str(out / "hostile.json"),
+            "--classes", ",".join(cell.hostile_classes)]
 
 
 def _spawn(argv: list[str], log_path: Path) -> subprocess.Popen:
@@ -364,10 +370,16 @@ def _f(v: float | None, digits: int = 1, scale: float = 1.0) -> str:
     return "-" if v is None else f"{scale * v:.{digits}f}"
 
 
+def _base_cell(base: Mapping, name: str) -> str:
+    b = base["cells"].get(name)
+    return "-" if b is None else f"{b['successes']}/{b['runs']} ({b['collisions']})"
+
+
 def render_markdown(result: Mapping) -> str:
     """faults.md from the campaign result (what faults.json holds)."""
     rows = result["cells"]
     seeds = result["seeds"]
+    base = result.get("baseline")
     head = [
         "# Fault campaign",
         "",
@@ -389,8 +401,8 @@ def render_markdown(result: Mapping) -> str:
         "",
         "| cell | fault | success | collisions | min. separation [m] | min. clearance [m] | "
         "time to destination [s] | fitness [deg] | splits / merges | worst update [ms] | "
-        "waits timed out [%] |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "waits timed out [%] |" + (" baseline: success (collisions) |" if base else ""),
+        "|---|---|---|---|---|---|---|---|---|---|---|" + ("---|" if base else ""),
     ]
     for r in rows:
         t = r["time_to_destination_s"]
@@ -401,7 +413,8 @@ def render_markdown(result: Mapping) -> str:
             f"| `{r['cell']}` | {r['what']} | {r['successes']}/{r['runs']} | {r['collisions']} | "
             f"{_f(r['min_separation_m'], 2)} | {_f(r['min_obstacle_clearance_m'], 2)} | {arr} | "
             f"{_f(r['fitness_deg'], 0)} | {_f(r['splits'])} / {_f(r['merges'])} | "
-            f"{_f(r['worst_update_ms'], 0)} | {_f(r['timeout_share'], 1, 100.0)} |")
+            f"{_f(r['worst_update_ms'], 0)} | {_f(r['timeout_share'], 1, 100.0)} |"
+            + (f" {_base_cell(base, r['cell'])} |" if base else ""))
     notes = [
         "",
         "Columns: *min. separation* is the smallest distance between two vehicle centres over all "
@@ -418,6 +431,9 @@ def render_markdown(result: Mapping) -> str:
         "`planner.update_budget_fraction` x `planner.ts_s`), i.e. at least one wait ran out.",
         "",
     ]
+    if base:
+        notes += [f"*baseline*: the same cell in `{base['file']}` (`{base['command']}`): "
+                  "successes of its runs and their collisions.", ""]
     failures = [f"- `{r['cell']}` seed {f['seed']}: {f['reason']}" for r in rows
                 for f in r["failures"]]
     fail = ["## Failed missions", "", *(failures or ["None."]), ""]
@@ -510,6 +526,7 @@ class FaultsOptions:
     mavlink_base: int = 23000
     zenoh_base: int = 24000
     hostile: HostileSettings = field(default_factory=HostileSettings)
+    baseline: Path | None = None  # faults.json of an earlier campaign, shown beside this one
 
     def __post_init__(self) -> None:
         if self.seeds < 1:
@@ -621,7 +638,18 @@ def campaign_result(todo: Sequence[Cell], results: Mapping[str, Sequence[RunResu
         "common_overrides": list(COMMON_OVERRIDES),
         "hostile": asdict(opts.hostile),
         "cells": [cell_row(c, results[c.name]) for c in todo if c.name in results],
+        "baseline": None if opts.baseline is None else baseline_summary(opts.baseline),
     }
+
+
+def baseline_summary(path: Path) -> dict:
+    """Per cell of an earlier campaign's faults.json: successes, runs, collisions."""
+    data = _read_json(path)
+    if not isinstance(data, dict) or not isinstance(data.get("cells"), list):
+        raise ConfigError(f"--baseline {path}: not the faults.json of a campaign")
+    return {"file": path.name, "command": data.get("command", ""),
+            "cells": {r["cell"]: {k: r[k] for k in ("successes", "runs", "collisions")}
+                      for r in data["cells"]}}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -642,6 +670,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--hostile-duration", type=float, default=40.0, help="hostile seconds of sending")
     p.add_argument("--mavlink-base", type=int, default=23000)
     p.add_argument("--zenoh-base", type=int, default=24000)
+    p.add_argument("--baseline", default=None,
+                   help="faults.json of an earlier campaign: its successes beside these")
     return p
 
 
@@ -652,7 +682,7 @@ def parse_options(argv: Sequence[str]) -> tuple[FaultsOptions, bool]:
         out=Path(a.out), runs=Path(a.runs) if a.runs else None, seeds=a.seeds, jobs=a.jobs,
         cells=tuple(c.strip() for c in a.cells.split(",") if c.strip()), quick=a.quick,
         render_only=a.render_only, wall_timeout_s=a.wall_timeout, mavlink_base=a.mavlink_base,
-        zenoh_base=a.zenoh_base,
+        zenoh_base=a.zenoh_base, baseline=Path(a.baseline) if a.baseline else None,
         hostile=HostileSettings(rate_hz=a.hostile_rate, duration_s=a.hostile_duration))
     return opts, bool(a.list)
 

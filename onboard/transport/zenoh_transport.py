@@ -2,7 +2,8 @@
 
 Peer mode. Without a configuration file the defaults work on one machine without multicast:
 multicast scouting off, explicit TCP endpoints on loopback (see :func:`mesh_endpoints`), and a
-short transport lease (1 s) so that liveliness notices a dead peer quickly. A standard Zenoh
+short transport lease (1 s; 20 s in a lossless lockstep session, see :meth:`ZenohTransport.open`)
+so that liveliness notices a dead peer quickly. A standard Zenoh
 JSON5 file (``--zenoh-config FILE``) replaces the defaults; explicit ``listen``/``connect``
 endpoints, when given, are applied on top of it.
 
@@ -42,6 +43,10 @@ from onboard.transport.base import Closer, DataCallback, LivelinessCallback, Sub
 log = logging.getLogger(__name__)
 
 DEFAULT_BASE_PORT = 7447
+DEFAULT_LEASE_MS = 1000  # in flight: a dead or unreachable peer is noticed within a second
+# lockstep: a vehicle starved of CPU for seconds lost its links (and what was in flight on
+# them) with the 1 s lease when the machine was heavily loaded
+LOSSLESS_LEASE_MS = 20000
 MAX_MESH_AGENTS = 100
 ROLE_OFFSETS = {"gs": 100, "ground": 100, "sim": 101, "recorder": 102, "monitor": 103}
 
@@ -159,13 +164,19 @@ class ZenohTransport:
         config_file: str | None = None,
         listen: Sequence[str] = (),
         connect: Sequence[str] = (),
-        lease_ms: int = 1000,
+        lease_ms: int | None = None,
         lossless: bool = False,
     ) -> ZenohTransport:
         """Open a peer session (see the module docstring); ConfigError if it cannot be opened.
 
         ``lossless`` makes every publisher block instead of dropping when a transmit queue is
-        full: for lockstep simulation, where a run must not depend on the machine's load."""
+        full: for lockstep simulation, where a run must not depend on the machine's load.
+        ``lease_ms`` (None: DEFAULT_LEASE_MS, or LOSSLESS_LEASE_MS for a lossless session):
+        a peer silent that long is taken for gone and its link closed, which loses what was in
+        flight; a process starved of CPU on a loaded machine must not be (a killed one closes
+        its TCP connections at once and is seen gone without the lease)."""
+        if lease_ms is None:
+            lease_ms = LOSSLESS_LEASE_MS if lossless else DEFAULT_LEASE_MS
         if config_file:
             try:
                 cfg = zenoh.Config.from_file(str(config_file))
@@ -289,7 +300,7 @@ def open_transport(
     role: int | str,
     listen: Sequence[str] = (),
     connect: Sequence[str] = (),
-    lease_ms: int = 1000,
+    lease_ms: int | None = None,
     lossless: bool = False,
 ) -> ZenohTransport:
     """Open a peer session the way every tool does: from a Zenoh configuration file, or else on

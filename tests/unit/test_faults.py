@@ -48,7 +48,12 @@ def test_cells_cover_the_campaign():
     assert _cell("tower-hostile-key").hostile and _cell("tower-hostile-key").keyed
     # only the open swarm flies unauthenticated; the others with the run's own key or the
     # campaign's
-    assert [c.name for c in cs if c.open_swarm] == ["tower-hostile-open"]
+    assert [c.name for c in cs if c.open_swarm] == ["tower-hostile-open", "tower-hostile-open-nf"]
+    assert "forged" not in _cell("tower-hostile-open-nf").hostile_classes
+    assert _cell("tower-hostile-open").hostile_classes == faults.ATTACK_CLASSES
+    h = faults.hostile_argv(_cell("tower-hostile-open-nf"), 1, Path("/tmp/x"), zenoh_base=24400,
+                            settings=faults.HostileSettings())
+    assert h[h.index("--classes") + 1] == "random,bitflip,truncated,oversized,replay"
     assert all(c.lockstep for c in cs if c.group != "latency")
 
 
@@ -211,6 +216,18 @@ def test_render_only_rebuilds_the_documents_from_run_folders(tmp_path, capsys):
     assert data["cells"][0]["seeds"] == [0, 1] and data["cells"][0]["min_separation_m"] == 1.0
     assert "render-only" in data["command"]
     assert "tower-kill1" in capsys.readouterr().out
+    # beside an earlier campaign: its successes and collisions per cell
+    base = tmp_path / "base.json"
+    base.write_text(json.dumps({"command": "swarm-bench faults", "cells": [
+        {"cell": "tower-kill1", "successes": 0, "runs": 3, "collisions": 2}]}))
+    assert faults.main(["--render-only", "--cells", "tower-kill1", "--runs", str(runs),
+                        "--out", str(out), "--baseline", str(base)]) == 0
+    md = (out / "faults.md").read_text()
+    assert "baseline: success (collisions) |" in md and "| 0/3 (2) |" in md
+    assert "*baseline*: the same cell in `base.json`" in md
+    base.write_text("[]")
+    assert faults.main(["--render-only", "--cells", "tower-kill1", "--runs", str(runs),
+                        "--out", str(out), "--baseline", str(base)]) == 2
     assert faults.main(["--render-only", "--cells", "tower-kill2", "--runs", str(runs),
                         "--out", str(out)]) == 2
 

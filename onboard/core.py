@@ -500,10 +500,12 @@ class AgentCore:
         return self._u
 
     def _conflict(self, u: _Update, plan_m: np.ndarray) -> tuple[int, float] | None:
-        """(j, distance [m]) if ``plan_m`` comes closer than two vehicle radii to where the
-        newest knowledge puts another vehicle within the next CONFLICT_ROWS samples: a heard
-        vehicle on its newest plan, time-shifted to now, a vehicle whose process died where it
-        was last heard; None if it does not."""
+        """(j, distance [m]) if ``plan_m`` comes closer than two vehicle radii, within the next
+        CONFLICT_ROWS samples, to a vehicle known only from older information: one whose x of
+        this update did not come (on its newest plan, time-shifted to now), or whose process
+        died (along its stopping path); None if it does not. Plans of this update are already
+        in the prediction's separation rows, and braking for those transient ADMM iterates
+        stopped fault-free flights for nothing."""
         rows = min(CONFLICT_ROWS, len(plan_m) - 1)
         limit = 2.0 * self.scenario.vehicles.radius_m
         worst: tuple[int, float] | None = None
@@ -512,6 +514,8 @@ class AgentCore:
                 theirs = self._lost_path(j, u.t_s)[1:rows + 1]
             elif j in self.last_plans:
                 steps = round((u.t_s - self.plan_times[j][0]) / self.cfg.ts_s)
+                if steps <= 0:
+                    continue  # its plan of this update
                 theirs = shift_plan(self.last_plans[j], steps)[1:rows + 1]
             else:
                 theirs = self.last_positions[j][None, :]

@@ -105,6 +105,9 @@ def cells() -> tuple[Cell, ...]:
                 + ("lockstep" if lockstep else "real time"),
                 (f"radio.latency_s={ms / 1e3:g}", f"radio.jitter_s={JITTER_S:g}"),
                 lockstep=lockstep))
+    out.append(Cell("paper-lat50-lockstep", "latency", "paper",
+                    f"latency 50 ms + jitter {1e3 * JITTER_S:.0f} ms, lockstep",
+                    ("radio.latency_s=0.05", f"radio.jitter_s={JITTER_S:g}")))
     out += [
         Cell("tower-kill1", "kill", "tower", "vehicle 3 SIGKILLed at 10 s",
              kills=(KillSpec(3, 10.0),)),

@@ -36,8 +36,10 @@ def test_cells_cover_the_campaign():
         burst = _cell(f"{sc}-burst")
         assert set(burst.overrides) == {"radio.burst_loss_probability=0.1",
                                         "radio.mean_burst_length=5"}
-    lat = [c for c in cs if c.group == "latency"]
-    assert len(lat) == 8 and all(c.scenario == "tower" for c in lat)
+    lat = [c for c in cs if c.group == "latency" and c.scenario == "tower"]
+    assert len(lat) == 8
+    assert _cell("paper-lat50-lockstep").lockstep
+    assert _cell("paper-lat50-lockstep").overrides == ("radio.latency_s=0.05", "radio.jitter_s=0.02")
     assert {(c.overrides[0], c.lockstep) for c in lat} == {
         (f"radio.latency_s={s}", ls) for s in ("0", "0.05", "0.1", "0.2") for ls in (True, False)}
     assert all("radio.jitter_s=0.02" in c.overrides for c in lat)

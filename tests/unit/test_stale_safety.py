@@ -63,22 +63,26 @@ def test_an_older_x_is_time_shifted_to_now() -> None:
     assert a._age_s[1] == 0.0
 
 
+T1 = SC.planner.ts_s  # the update of the tests below is at step 1
+
+
 def _one_iteration_core() -> tuple[AgentCore, np.ndarray, np.ndarray]:
-    """Vehicle 0 of two, one ADMM iteration per update, at its first prediction: the core,
+    """Vehicle 0 of two, one ADMM iteration per update, at its prediction of step 1: the core,
     the start positions and the x it sent."""
     planner = dataclasses.replace(SC.planner, admm_iterations=1, init_iterations=0)
     sc = dataclasses.replace(SC, planner=planner)
     start = sc.start_positions()
     core = AgentCore(0, sc)
-    core.begin_update(0, 0.0, start[0], np.zeros(2), None)
-    state1 = wire.AgentState(1, 0.0, start[1], np.zeros(2), "flying", step=0)
+    core.begin_update(1, T1, start[0], np.zeros(2), None)
+    state1 = wire.AgentState(1, T1, start[1], np.zeros(2), "flying", step=1)
     core.states_arrived({1: state1}, {1}, None)
     return core, start, core.predict().messages[0].positions_m
 
 
 def test_a_plan_through_another_vehicles_known_plan_is_not_flown() -> None:
     core, start, mine = _one_iteration_core()
-    # vehicle 1 says it will fly through where this vehicle plans to be in half a second
+    # vehicle 1's x of this update is lost; its x of the step before, standing in, holds it
+    # where this vehicle plans to be in half a second
     theirs = np.repeat(mine[3][None, :], len(mine), axis=0)
     core.x_arrived({1: wire.AdmmX(1, 0.0, 0, 0, theirs, proposed_neighbours=(0,))})
     core.duals_arrived({})
@@ -90,10 +94,19 @@ def test_a_plan_through_another_vehicles_known_plan_is_not_flown() -> None:
     assert np.all(np.isfinite(core.plan.positions_m)) and CONFLICT_ROWS >= 1
 
 
+def test_plans_of_this_update_are_left_to_the_separation_rows() -> None:
+    core, _, mine = _one_iteration_core()
+    theirs = np.repeat(mine[3][None, :], len(mine), axis=0)
+    core.x_arrived({1: wire.AdmmX(1, T1, 1, 0, theirs, proposed_neighbours=(0,))})
+    core.duals_arrived({})
+    core.classify()
+    assert core.conflict_brakes == 0
+
+
 def test_a_plan_clear_of_the_others_is_flown() -> None:
     core, start, _ = _one_iteration_core()
     far = np.repeat((start[1] + np.array([0.0, 5.0]))[None, :], SC.planner.horizon + 1, axis=0)
-    core.x_arrived({1: wire.AdmmX(1, 0.0, 0, 0, far, proposed_neighbours=(0,))})
+    core.x_arrived({1: wire.AdmmX(1, 0.0, 0, 0, far, proposed_neighbours=(0,))})  # older
     core.duals_arrived({})
     core.classify()
     assert core.conflict_brakes == 0 and core.plan is not None and not core.plan.fallback

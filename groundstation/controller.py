@@ -130,7 +130,7 @@ class ControllerCore:
         self.epoch = 0
         self.partition: Partition = (tuple(range(self.n)),)
         self.rebuilt = False  # True once the picture of the current epoch is known
-        self._rebuild_deferred = 0  # complete steps seen without the vehicles' assignments
+        self._rebuild_deferred: set[int] = set()  # steps left undecided awaiting telemetry
         self.views: dict[int, dict[int, View]] = {}  # step -> sender -> view
         self.step_pos: dict[tuple[int, int], np.ndarray] = {}  # (sender, step) -> pos [m]
         self.latest_pos: dict[int, np.ndarray] = {}
@@ -303,6 +303,14 @@ class ControllerCore:
             views = {i: latest[i] for i in sorted(live)}
             self.stats.extra["unsynchronised_decisions"] = (
                 self.stats.extra.get("unsynchronised_decisions", 0) + 1)
+        if (not self.rebuilt and self.views_from == "auto"
+                and not all(v.mission for v in views.values())
+                and len(self._rebuild_deferred | {k}) <= REBUILD_DEFER_STEPS):
+            # group reports come before the telemetry that says which assignment each vehicle
+            # flies: leave the step undecided and rebuild from the telemetry (whose first one
+            # replaces these views), unless the vehicles never send it
+            self._rebuild_deferred.add(k)
+            return []
         self.last_done_step = k
         for old in [s for s in self.views if s <= k]:
             del self.views[old]
@@ -314,12 +322,6 @@ class ControllerCore:
     def _decide(self, k: int, views: Mapping[int, View]) -> list[wire.Assignment]:
         member_views = {i: v.members for i, v in views.items()}
         if not self.rebuilt:
-            if (self.views_from == "auto" and not all(v.mission for v in views.values())
-                    and self._rebuild_deferred < REBUILD_DEFER_STEPS):
-                # group reports come before the telemetry that says which assignment each
-                # vehicle flies: rebuild from the telemetry, unless the vehicles never send it
-                self._rebuild_deferred += 1
-                return []
             self.rebuilt = True
             top = max(v.epoch for v in views.values())
             if top > self.epoch:

@@ -345,7 +345,7 @@ class AgentCore:
                 ages[j] = u.t_s - self.heard_at[j]
                 continue
             # the previous step's plan is the first prediction's usual input; older is stale
-            steps = max(1, round((u.t_s - self.plan_times[j][0]) / self.cfg.ts_s))
+            steps = max(1, self._plan_age_steps(j, u.t_s))
             others[j] = shift_plan(plan, steps)
             ages[j] = (steps - 1) * self.cfg.ts_s
         for j in self.lost_agents:
@@ -513,7 +513,7 @@ class AgentCore:
             if j in self.lost_agents:
                 theirs = self._lost_path(j, u.t_s)[1:rows + 1]
             elif j in self.last_plans:
-                steps = round((u.t_s - self.plan_times[j][0]) / self.cfg.ts_s)
+                steps = self._plan_age_steps(j, u.t_s)
                 if steps <= 0:
                     continue  # its plan of this update
                 theirs = shift_plan(self.last_plans[j], steps)[1:rows + 1]
@@ -523,6 +523,10 @@ class AgentCore:
             if d < limit and (worst is None or d < worst[1]):
                 worst = (j, d)
         return worst
+
+    def _plan_age_steps(self, j: int, t_s: float) -> int:
+        """Control periods from the start of ``j``'s newest known plan to ``t_s``."""
+        return round((t_s - self.plan_times[j][0]) / self.cfg.ts_s)
 
     def _lost_path(self, j: int, t_s: float) -> np.ndarray:
         """Where vehicle ``j``, whose process died, is at ``t_s + k ts_s`` (H, 2) [m]."""

@@ -112,7 +112,7 @@ def _world_publisher(args: argparse.Namespace, scenario: Scenario
         bus.close()
         transport.close()
 
-    return bus.publish, close, lambda i: i in bus.gone()
+    return bus.publish, close, bus.is_gone
 
 
 def _cmd_run(args: argparse.Namespace) -> int:

@@ -594,7 +594,7 @@ class Launcher:
         bus.start()
         self.sim = Simulator(self.scenario, lockstep=self.options.lockstep, speed=self.options.speed,
                              out_dir=self.out, world_publisher=bus.publish,
-                             vehicle_gone=lambda i: i in bus.gone())
+                             vehicle_gone=bus.is_gone)
         wall0 = time.monotonic()
         problems: list[str] = []
         interrupted = False

@@ -490,6 +490,11 @@ class SwarmBus:
         with self._cv:
             return set(self._gone)
 
+    def is_gone(self, ident: int | str) -> bool:
+        """True if ``ident``'s liveliness token was seen and then withdrawn (no copy)."""
+        with self._cv:
+            return ident in self._gone
+
     def alive_all(self) -> set[int | str]:
         """Every live token's id, the ground station's and the simulator's included."""
         with self._cv:

@@ -111,7 +111,12 @@ class PlannerConfig:
     qp_solver: str = "piqp"
     hyperplane_updates: int = 1  # QP re-linearisations per prediction
     safety_margin_m: float = 0.15  # extra clearance against corner clipping and tracking error
-    slack_weight: float = 1e4
+    slack_weight: float = 1e4  # relaxation of a separation row (from another vehicle's plan)
+    # relaxation of an obstacle row: far stiffer than a separation row. An obstacle does not
+    # move aside, while each of two vehicles keeps the full clearance from the other's plan, so
+    # where the two kinds of row conflict (a vehicle squeezed between a moving obstacle and
+    # neighbours whose stale plans carry a margin) the separation rows give way first.
+    obstacle_slack_weight: float = 1e6
     exchange_timeout_s: float = 0.1  # bounded wait for neighbours' messages (real time)
     # the same in lockstep simulation (wall clock): only the last resort against a frozen peer
     # (a gone one is known from its liveliness), so long enough for a live one on a loaded machine
@@ -373,8 +378,8 @@ def validate(s: Scenario) -> None:
     for name in ("rho", "eta", "gamma_z"):
         val = getattr(p, name)
         need(val > 0, f"planner.{name}", val, "a number > 0")
-    for name in ("goal_weight", "terminal_weight", "safety_margin_m", "slack_weight", "position_gain",
-                 "velocity_lead_s"):
+    for name in ("goal_weight", "terminal_weight", "safety_margin_m", "slack_weight",
+                 "obstacle_slack_weight", "position_gain", "velocity_lead_s"):
         val = getattr(p, name)
         need(val >= 0, f"planner.{name}", val, "a number >= 0")
     need(1 <= p.max_neighbours <= 12, "planner.max_neighbours", p.max_neighbours, "an integer in [1, 12]")

@@ -93,7 +93,9 @@ class AdmmAgent:
         self.backend = backend or planner.backend
         common = dict(horizon=self.N, ts_s=self.ts, max_speed_mps=vehicles.max_speed_mps,
                       max_accel_mps2=vehicles.max_accel_mps2, eta=planner.eta,
-                      slack_weight=planner.slack_weight, obstacle_slots=obstacle_slots,
+                      slack_weight=planner.slack_weight,
+                      obstacle_slack_weight=planner.obstacle_slack_weight,
+                      obstacle_slots=obstacle_slots,
                       separation_slots=separation_slots,
                       escape_tilt_rad=math.radians(planner.escape_tilt_deg))
         if self.backend == "qp":

@@ -62,7 +62,8 @@ def joint_cost(agents: Sequence[AdmmAgent], inputs: Mapping[int, np.ndarray]) ->
         q = p[1:] - ag.reference_m
         total += float(np.sum(pr.r_in * np.sum(u * u, axis=1)))
         total += float(np.sum(ag._goal_W * np.sum(q * q, axis=1)))
-        total += pr.slack_weight * float(np.sum(s_obs ** 2 + s_obs + s_sep ** 2 + s_sep))
+        total += pr.obstacle_slack_weight * float(np.sum(s_obs ** 2 + s_obs))
+        total += pr.slack_weight * float(np.sum(s_sep ** 2 + s_sep))
     gamma = agents[0].cfg.gamma_z
     for ag in agents:
         for j, d in ag._offsets.items():
@@ -126,7 +127,8 @@ def solve_central(agents: Sequence[AdmmAgent], *, tol: float = 1e-9,
         W = ca.DM(ag._goal_W)
         obj += ca.sum1(ca.DM(pr.r_in) * (u[:, 0] ** 2 + u[:, 1] ** 2))
         obj += ca.sum1(W * ((px - ref[:, 0]) ** 2 + (py - ref[:, 1]) ** 2))
-        obj += pr.slack_weight * ca.sum1(s_obs ** 2 + s_obs + s_sep ** 2 + s_sep)
+        obj += pr.obstacle_slack_weight * ca.sum1(s_obs ** 2 + s_obs)
+        obj += pr.slack_weight * ca.sum1(s_sep ** 2 + s_sep)
         U[i], P[i] = u, (px, py)
         opti.set_initial(u, ag.plan.inputs_mps2)
     done = set()

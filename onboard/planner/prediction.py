@@ -4,10 +4,11 @@ Both backends solve the same problem over the inputs u_0..u_{N-1} (and the slack
 
     minimise   eta * sum_k (k+1)^2 |u_k|^2                         (the paper's input cost)
              + sum_{k=1..N} ( W_k |p_k|^2 - 2 m_k . p_k + c_k )     (goal and ADMM terms)
-             + slack_weight * sum_k (s_k^2 + s_k)
+             + obstacle_slack_weight * sum_k (s_k^2 + s_k) + slack_weight * sum_k (t_k^2 + t_k)
     subject to the double integrator from (p0, v0), |a| <= a_max and |v| <= v_max (inscribed
-    octagons), obstacle avoidance and linearised separation from the other vehicles, both
-    relaxed by s_k >= 0.
+    octagons), obstacle avoidance relaxed by s_k >= 0 and linearised separation from the other
+    vehicles relaxed by t_k >= 0 (the obstacle slack far stiffer: see
+    ``PlannerConfig.obstacle_slack_weight``).
 
 The quadratic (W, m, c) is assembled by the ADMM agent: goal stage cost, terminal cost and the
 augmented-Lagrangian terms of z_i and every z_{j->i}. Avoidance differs between backends:
@@ -75,13 +76,16 @@ class _Base:
     def __init__(self, *, horizon: int, ts_s: float, max_speed_mps: float,
                  max_accel_mps2: float, eta: float, slack_weight: float,
                  obstacle_slots: int, separation_slots: int,
-                 escape_tilt_rad: float = 0.0) -> None:
+                 escape_tilt_rad: float = 0.0,
+                 obstacle_slack_weight: float | None = None) -> None:
         self.N = int(horizon)
         self.ts = float(ts_s)
         self.vmax = float(max_speed_mps)
         self.amax = float(max_accel_mps2)
         self.eta = float(eta)
         self.slack_weight = float(slack_weight)
+        self.obstacle_slack_weight = float(slack_weight if obstacle_slack_weight is None
+                                           else obstacle_slack_weight)
         self.O = int(obstacle_slots)
         self.S = int(separation_slots)
         self.tilt = float(escape_tilt_rad)
@@ -113,7 +117,9 @@ class _Base:
         val = float(np.sum(self.r_in * np.sum(u * u, axis=1)))
         val += float(np.sum(prob.W * np.sum(p * p, axis=1)) - 2.0 * np.sum(prob.m * p))
         val += prob.const
-        val += self.slack_weight * float(np.sum(s * s + s))
+        s_obs, s_sep = s[: self.N], s[self.N:]  # obstacle slacks, then separation slacks
+        val += self.obstacle_slack_weight * float(np.sum(s_obs * s_obs + s_obs))
+        val += self.slack_weight * float(np.sum(s_sep * s_sep + s_sep))
         return val
 
     def hard_violation(self, prob: PredictionProblem, u: np.ndarray, vel: np.ndarray) -> float:
@@ -291,9 +297,11 @@ class QpPredictor(_Base):
         self._hdiag = np.zeros(self.nv)
         self._hdiag[0:N] = 2.0 * self.r_in
         self._hdiag[N:2 * N] = 2.0 * self.r_in
-        self._hdiag[4 * N:] = 2.0 * self.slack_weight
+        self._hdiag[4 * N:5 * N] = 2.0 * self.obstacle_slack_weight
+        self._hdiag[5 * N:] = 2.0 * self.slack_weight
         self._g = np.zeros(self.nv)
-        self._g[4 * N:] = self.slack_weight
+        self._g[4 * N:5 * N] = self.obstacle_slack_weight
+        self._g[5 * N:] = self.slack_weight
         self._h_cache: dict[bytes, ca.DM] = {}
         self._buffers: dict[tuple[int, int], tuple[_Layout, tuple]] = {}
         self._get(self.O, self.S)  # build the full layout now: fail early on a bad solver
@@ -441,7 +449,8 @@ class IpoptPredictor(_Base):
         vy = v0[1] + ca.mtimes(Bv, u[:, 1])
         f = ca.sum1(ca.DM(self.r_in) * (u[:, 0] ** 2 + u[:, 1] ** 2))
         f += ca.sum1(W * (px ** 2 + py ** 2)) - 2.0 * ca.sum1(m[:, 0] * px + m[:, 1] * py)
-        f += self.slack_weight * (ca.sum1(s ** 2 + s) + ca.sum1(sv ** 2 + sv))
+        f += self.obstacle_slack_weight * ca.sum1(s ** 2 + s)
+        f += self.slack_weight * ca.sum1(sv ** 2 + sv)
         g, lbg, ubg = [], [], []
         ah, vh = self.amax * _OCT_SCALE, self.vmax * _OCT_SCALE
         for d in range(4):

@@ -8,7 +8,7 @@ import pytest
 
 from onboard.planner import geometry
 from onboard.planner.admm import AdmmAgent
-from onboard.planner.prediction import IpoptPredictor, QpLayouts
+from onboard.planner.prediction import IpoptPredictor, PredictionProblem, QpLayouts, QpPredictor
 from onboard.planner.types import SolveStatus
 from onboard.scenario import PlannerConfig, VehiclesConfig
 from onboard.world import Obstacle
@@ -40,7 +40,9 @@ def test_qp_and_ipopt_agree_in_a_closed_loop():
     agent = _agent()
     ip = IpoptPredictor(horizon=agent.N, ts_s=agent.ts, max_speed_mps=agent.veh.max_speed_mps,
                         max_accel_mps2=agent.veh.max_accel_mps2, eta=agent.cfg.eta,
-                        slack_weight=agent.cfg.slack_weight, obstacle_slots=agent.predictor.O,
+                        slack_weight=agent.cfg.slack_weight,
+                        obstacle_slack_weight=agent.cfg.obstacle_slack_weight,
+                        obstacle_slots=agent.predictor.O,
                         separation_slots=agent.predictor.S)
     agent.set_goal([22.0, 0.5])
     pos, vel = np.array([0.0, 0.8]), np.zeros(2)
@@ -128,3 +130,40 @@ def test_predictors_own_their_layouts_or_share_one():
         plans.append(agent.predict().positions_m)
     np.testing.assert_array_equal(plans[0], plans[1])
     np.testing.assert_array_equal(plans[1], plans[2])
+
+
+@pytest.mark.parametrize("backend", ["qp", "ipopt"])
+def test_separation_rows_give_way_to_an_obstacle(backend):
+    """A vehicle squeezed between a wall and another vehicle's plan (the two rows cannot both
+    hold) keeps the wall's clearance and relaxes the separation row; with equal weights the
+    violation would be shared, and the vehicle would fly into the wall's margin."""
+    cfg, veh = PlannerConfig(), VehiclesConfig()
+    wall = Obstacle(0, [2.0, 0.0], [1.0, 4.0])  # left face at x = 1.5
+    clearance = veh.radius_m + cfg.safety_margin_m
+    x_max = 1.5 - clearance  # the wall's row: p_x <= x_max
+    x_sep = x_max + 0.25  # the other vehicle's row: p_x >= x_sep, 0.25 m of conflict
+
+    def solve(obstacle_weight):
+        cls = QpPredictor if backend == "qp" else IpoptPredictor
+        pred = cls(horizon=cfg.horizon, ts_s=cfg.ts_s, max_speed_mps=veh.max_speed_mps,
+                   max_accel_mps2=veh.max_accel_mps2, eta=cfg.eta, slack_weight=cfg.slack_weight,
+                   obstacle_slack_weight=obstacle_weight, obstacle_slots=1, separation_slots=1)
+        N = pred.N
+        p0 = np.array([x_max, 0.0])
+        W = np.ones(N)
+        normals = np.zeros((1, N, 2))
+        normals[0, :, 0] = 1.0
+        prob = PredictionProblem(
+            p0=p0, v0=np.zeros(2), W=W, m=W[:, None] * p0[None, :], const=0.0, t0_s=0.0,
+            obstacles=(wall,), clearance_m=clearance, sep_normals=normals,
+            sep_rhs=np.full((1, N), x_sep), sep_active=np.array([True]),
+            destination_m=np.array([x_max, 10.0]))
+        res = pred.solve(prob, np.tile(p0, (N + 1, 1)))
+        assert res.ok, res.status
+        return float(np.max(res.positions_m[1:, 0]))
+
+    stiff = solve(cfg.obstacle_slack_weight)
+    assert cfg.obstacle_slack_weight >= 100.0 * cfg.slack_weight
+    assert stiff <= x_max + 0.005  # the wall's clearance holds (within 5 mm)
+    shared = solve(cfg.slack_weight)
+    assert shared > x_max + 0.1  # the same weights split the conflict: into the wall's margin

@@ -406,6 +406,7 @@ class Autopilot:
             "setpoints_sanitized": 0,
             "commands_sent": 0,
             "send_errors": 0,
+            "control_retries": 0,  # take-control attempts repeated (the mode was lost meanwhile)
         }
 
     # ------------------------------------------------------------ properties
@@ -522,12 +523,10 @@ class Autopilot:
             if takeoff_alt_m is not None:
                 self._arm(deadline, require_control=False)
                 self._takeoff_px4(takeoff_alt_m, deadline)
-            self._set_mode_until("OFFBOARD", deadline)
-            self._arm(deadline, require_control=True)
+            self._control_and_arm("OFFBOARD", deadline)
         elif info.flavour == "ardupilot":
             self._wait(min(prestream_s, 0.2), lambda: False)
-            self._set_mode_until("GUIDED", deadline)
-            self._arm(deadline, require_control=True)
+            self._control_and_arm("GUIDED", deadline)
             if takeoff_alt_m is not None:
                 self._takeoff_ardupilot(takeoff_alt_m, deadline)
         else:
@@ -581,6 +580,25 @@ class Autopilot:
     def _set_mode_until(self, mode_name: str, deadline: float) -> None:
         params, done = self._mode_command(mode_name)
         self._command_until(f"switch to {mode_name}", mavlink.MAV_CMD_DO_SET_MODE, params, done, deadline)
+
+    def _control_and_arm(self, mode_name: str, deadline: float) -> None:
+        """Switch to ``mode_name`` and arm, both holding at the end. Should the autopilot leave
+        the mode meanwhile (an offboard watchdog fires when this process is starved of CPU and
+        its setpoint stream stalls for a moment: seen on a heavily loaded machine), ask again
+        until ``deadline`` instead of waiting for it to come back by itself."""
+        while True:
+            self._set_mode_until(mode_name, deadline)
+            self._arm(deadline, require_control=False)
+            if self._in_control():
+                return
+            if self._clock() >= deadline:
+                texts = self._fresh_texts()
+                raise AutopilotError(f"arm: the autopilot left {mode_name} ({self._mode_name()} "
+                                     f"at the deadline{'; it said ' + repr(texts) if texts else ''})"
+                                     f" on {self.url}")
+            self.counters["control_retries"] += 1
+            log.warning("the autopilot left %s while arming (now %s; it said %r); asking again",
+                        mode_name, self._mode_name(), self._fresh_texts())
 
     def _arm(self, deadline: float, *, require_control: bool) -> None:
         if require_control:

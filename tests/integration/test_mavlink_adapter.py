@@ -181,6 +181,33 @@ def test_start_control_then_a_velocity_moves_the_vehicle(rig, flavour):
 
 
 @pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
+def test_start_control_asks_again_when_the_autopilot_leaves_the_mode_while_arming(rig, flavour):
+    """On a heavily loaded machine the companion's setpoint stream can stall long enough for the
+    offboard watchdog to fire between the mode switch and arming; taking control then asks for
+    the mode again instead of waiting for it to come back by itself."""
+    r = rig(flavour)
+    model = r.sim.endpoints[0].autopilot
+    arm, lost = model.arm, []
+
+    def arm_then_lose_the_mode(on, t_s):
+        result = arm(on, t_s)
+        if on and not lost:
+            lost.append(model.mode)
+            model._set_mode("AUTO.LOITER" if flavour == "px4" else "LOITER", t_s)
+        return result
+
+    model.arm = arm_then_lose_the_mode
+    ap = r.ap
+    ap.connect(5.0)
+    ap.request_rates(50.0)
+    ap.start_control(timeout_s=10.0, prestream_s=0.3)
+    st = ap.status()
+    assert lost == [("OFFBOARD" if flavour == "px4" else "GUIDED")]
+    assert st.armed and st.in_control
+    assert ap.counters["control_retries"] == 1
+
+
+@pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
 def test_setpoints_are_sanitised_before_they_leave(rig, flavour):
     r = rig(flavour)
     ap = r.ap

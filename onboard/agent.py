@@ -206,6 +206,8 @@ class OnboardAgent:
         self._last_state_pub = -1.0
         self._last_state_wall = wall_time()
         self._state_period = 1.0 / 10.0
+        self._connect_timeout_s = 30.0
+        self.control_retakes = 0  # control taken again before the mission started
 
     # ------------------------------------------------------------ time
 
@@ -226,6 +228,7 @@ class OnboardAgent:
             self.autopilot.request_rates(position_hz=self.cfg.setpoint_rate_hz)
             self.bus.start()
             self._wait_ready(connect_timeout_s)
+            self._connect_timeout_s = connect_timeout_s
             self.autopilot.start_control(connect_timeout_s)
         except AutopilotError as e:
             log.error("agent %d: cannot take control of the autopilot: %s", self.id, e)
@@ -277,6 +280,8 @@ class OnboardAgent:
             if not started:
                 # control steps start once simulated time has begun to run (lockstep: all armed)
                 if pos.time_boot_ms <= 0 and self.clock == "autopilot":
+                    if not self.autopilot.in_control:
+                        self._take_control_again()
                     self.autopilot.send_velocity(np.zeros(2), time_boot_ms=pos.time_boot_ms)
                     continue
                 started = True
@@ -289,6 +294,19 @@ class OnboardAgent:
                 self._publish_state(self.core.state_message(k, t_s, p, v))
             sp = self._setpoint(t_s, p)
             self.autopilot.send_velocity(sp, time_boot_ms=pos.time_boot_ms)
+
+    def _take_control_again(self) -> None:
+        """Before the mission has started (a lockstep simulator frozen at t = 0 until every
+        vehicle is in control), an autopilot that left offboard (its watchdog fired while this
+        process was starved of CPU) is taken back: time has not run, so the flight is the same.
+        Once the mission runs, a failsafe is left to the autopilot and the operator."""
+        self.control_retakes += 1
+        log.warning("agent %d: the autopilot left offboard before the mission started; "
+                    "taking control again", self.id)
+        try:
+            self.autopilot.start_control(self._connect_timeout_s)
+        except AutopilotError as e:  # keep answering: the simulator starts without this one
+            log.error("agent %d: cannot take control again: %s", self.id, e)
 
     def _setpoint(self, t_s: float, p: np.ndarray) -> np.ndarray:
         plan = self.core.plan

@@ -430,6 +430,13 @@ class Autopilot:
         return self._last_position
 
     @property
+    def in_control(self) -> bool:
+        """Armed in OFFBOARD (PX4) or GUIDED (ArduPilot) by the latest HEARTBEAT (drains
+        pending input first)."""
+        self._pump(0.0)
+        return self._armed() and self._in_control()
+
+    @property
     def lost(self) -> bool:
         """True when no HEARTBEAT came for ``heartbeat_timeout_s`` wall seconds (or never).
 

@@ -1,11 +1,14 @@
 """``swarm-gs``: the ground station and the operator's tools.
 
     swarm-gs run      --scenario S            the higher-level controller (assignments)
-    swarm-gs monitor  [--once]                live dashboard / one plain-text snapshot
+    swarm-gs monitor  [--once]                live dashboard / one plain-text snapshot (finds
+                                              the swarm on the network without --scenario)
     swarm-gs record   --out FILE.mcap         record all Zenoh traffic of the swarm
     swarm-gs replay   FILE [--speed X]        republish a recording onto Zenoh
     swarm-gs replay   FILE --verify           re-run the controller on it and compare
-    swarm-gs report   RUN_DIR                 trajectories.png and a printed summary
+    swarm-gs report   RUN_DIR [--animate]     trajectories.png (and .gif) and a summary
+    swarm-gs foxglove [--port 8765]           serve the live swarm to Foxglove (WebSocket)
+    swarm-gs export-foxglove IN.mcap OUT.mcap a recording's Foxglove topics (scene, plots)
 
 Common options: --scenario, --swarm-id, --zenoh-config FILE, --zenoh-base-port, --key FILE.
 
@@ -27,14 +30,37 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from groundstation.controller import Controller, open_ground_bus
-from groundstation.monitor import MONITOR_ID, MonitorModel, run_live, snapshot_lines, wait_for_data
+from groundstation.foxglove_io import export_recording, recording_scenario, serve
+from groundstation.monitor import (
+    MONITOR_ID,
+    MonitorModel,
+    NothingHeard,
+    choose_swarm,
+    discover_swarms,
+    run_live,
+    scenario_for_swarm,
+    snapshot_lines,
+    wait_for_data,
+)
 from groundstation.replay import infer_scenario, verify_recording
-from groundstation.report import render_report
+from groundstation.report import AnimationOptions, render_report
 from onboard.auth import INSECURE_FLAG, SwarmKey
 from onboard.errors import ConfigError
-from onboard.recording import Recorder, ReplayPublisher
+from onboard.recording import (
+    Recorder,
+    ReplayPublisher,
+    read_recording_info,
+    recording_key,
+    resolve_scenario,
+)
 from onboard.scenario import Scenario, load_scenario
-from onboard.transport.zenoh_transport import DEFAULT_BASE_PORT, ZenohTransport, open_transport
+from onboard.transport.bus import SwarmBus
+from onboard.transport.zenoh_transport import (
+    DEFAULT_BASE_PORT,
+    MAX_MESH_AGENTS,
+    ZenohTransport,
+    open_transport,
+)
 from onboard.wire import GROUND_ID, check_swarm_id
 
 log = logging.getLogger("groundstation")
@@ -68,20 +94,24 @@ def build_parser() -> argparse.ArgumentParser:
 
     m = sub.add_parser("monitor", help="live terminal dashboard")
     _common(m)
+    m.set_defaults(scenario=None)  # default: find the swarm on the network
     m.add_argument("--once", action="store_true",
                    help="print one plain-text snapshot (a line per vehicle) and exit")
     m.add_argument("--wait", type=float, default=10.0,
-                   help="--once: wait at most this long for every vehicle [s]")
+                   help="wait at most this long to find the swarm, and with --once for every "
+                        "vehicle [s]")
     m.add_argument("--rate", type=float, default=5.0, help="refresh rate [Hz]")
 
     rec = sub.add_parser("record", help="record the swarm's Zenoh traffic to MCAP")
     _common(rec)
+    rec.set_defaults(scenario=None)  # none: paper's, but not written for a --swarm-id alone
     rec.add_argument("--out", required=True, help="MCAP file to write")
     rec.add_argument("--duration", type=float, default=None, help="stop after this long [s]")
 
     rp = sub.add_parser("replay", help="republish a recording, or --verify the controller on it")
     _common(rp)
-    rp.set_defaults(scenario=None)  # default: from summary.json beside FILE or its swarm id
+    # default: the recording's own; for older ones, from summary.json beside FILE or its swarm id
+    rp.set_defaults(scenario=None)
     rp.add_argument("file", help="MCAP recording (traffic.mcap of a run)")
     rp.add_argument("--speed", type=float, default=1.0, help="replay speed factor")
     rp.add_argument("--verify", action="store_true",
@@ -96,7 +126,27 @@ def build_parser() -> argparse.ArgumentParser:
                      help="scenario if the folder has no summary.json with its parameters")
     rep.add_argument("--out", default=None, help="PNG to write (default RUN_DIR/trajectories.png)")
     rep.add_argument("--snapshots", type=int, default=3, help="number of snapshot panels")
+    rep.add_argument("--animate", action="store_true",
+                     help="also write trajectories.gif: the swarm flying, plans coloured by group")
+    rep.add_argument("--speedup", type=float, default=4.0,
+                     help="--animate: simulated seconds per second of the animation")
+    rep.add_argument("--fps", type=float, default=10.0, help="--animate: frames per second")
+    rep.add_argument("--max-frames", type=int, default=240,
+                     help="--animate: at most this many frames (fewer per second if needed)")
+    rep.add_argument("--gif", default=None,
+                     help="--animate: GIF to write (default RUN_DIR/trajectories.gif)")
     rep.add_argument("--log-level", default="WARNING")
+
+    fx = sub.add_parser("foxglove", help="serve the live swarm to Foxglove (WebSocket)")
+    _common(fx)
+    fx.add_argument("--host", default="127.0.0.1", help="address to serve on")
+    fx.add_argument("--port", type=int, default=8765, help="WebSocket port")
+    fx.add_argument("--role", default="extra0", help="mesh role whose port it listens on")
+    ex = sub.add_parser("export-foxglove", help="write a recording's Foxglove topics to MCAP")
+    _common(ex)
+    ex.set_defaults(scenario=None)  # default: the recording's own
+    ex.add_argument("file", help="MCAP recording (traffic.mcap of a run)")
+    ex.add_argument("out", help="MCAP file to write (foxglove.mcap)")
     return p
 
 
@@ -159,15 +209,42 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def cmd_monitor(args: argparse.Namespace) -> int:
-    scenario = _scenario(args)
+    key = SwarmKey.load(args.key)
+    if args.scenario is None and (args.count is not None or args.overrides):
+        raise ConfigError("-n/--set need --scenario (else the swarm is found on the network)")
+    scenario = _scenario(args) if args.scenario is not None else None
+    # without a scenario the vehicle count is unknown: the port plan's largest swarm
+    count = scenario.vehicles.count if scenario is not None else MAX_MESH_AGENTS
+    transport = open_transport(config_file=args.zenoh_config, base_port=args.zenoh_base_port,
+                               count=count, role="monitor")
+    try:
+        return _monitor(args, transport, scenario, key)
+    finally:
+        transport.close()
+
+
+def _monitor(args: argparse.Namespace, transport: ZenohTransport, scenario: Scenario | None,
+             key: SwarmKey | None) -> int:
     stop = threading.Event()
-    bus, transport = _open_bus(args, scenario, "monitor", MONITOR_ID, key=SwarmKey.load(args.key))
-    model = MonitorModel(scenario)
+    known = True
+    if scenario is None:  # find the swarm on the network
+        seen = discover_swarms(transport, timeout_s=args.wait, swarm_id=args.swarm_id)
+        try:
+            swarm = choose_swarm(seen, args.swarm_id, waited_s=args.wait)
+        except NothingHeard as e:
+            print(f"swarm-gs monitor: {e}", file=sys.stderr)
+            return 1
+        scenario, known = scenario_for_swarm(swarm)
+        swarm_id, expected = swarm.swarm_id, len(swarm.vehicles)
+    else:
+        swarm_id, expected = args.swarm_id or scenario.swarm_id, scenario.vehicles.count
+    bus = SwarmBus(transport, swarm_id, MONITOR_ID, key=key, subscribe_admm=False)
+    model = MonitorModel(scenario, scenario_known=known)
     model.attach(bus)
     bus.start()
     try:
         if args.once:
-            if not wait_for_data(model, expected=scenario.vehicles.count, timeout_s=args.wait):
+            if not wait_for_data(model, expected=expected, timeout_s=args.wait):
                 print(f"swarm-gs monitor: no vehicle of swarm {bus.swarm_id} heard within "
                       f"{args.wait:g} s", file=sys.stderr)
                 return 1
@@ -177,16 +254,19 @@ def cmd_monitor(args: argparse.Namespace) -> int:
         return run_live(model, rate_hz=args.rate, stop=stop)
     finally:
         bus.close()
-        transport.close()
 
 
 def cmd_record(args: argparse.Namespace) -> int:
-    scenario = _scenario(args)
+    named = args.scenario is not None
+    scenario = load_scenario(args.scenario or "paper", count=args.count, overrides=args.overrides)
     swarm_id = check_swarm_id(args.swarm_id or scenario.swarm_id)
+    # the file names the scenario it was told (or the default one of the default swarm id), not
+    # the default for a swarm given by id alone
+    described = scenario if named or args.swarm_id is None else None
     stop = _stop_on_signals()
     transport = _open_transport(args, scenario, "recorder")
     try:
-        recorder = Recorder(transport, swarm_id, args.out)
+        recorder = Recorder(transport, swarm_id, args.out, scenario=described)
     except OSError as e:
         transport.close()
         raise ConfigError(f"{args.out}: cannot write recording: {e.strerror or e}") from e
@@ -204,15 +284,17 @@ def cmd_record(args: argparse.Namespace) -> int:
 def cmd_replay(args: argparse.Namespace) -> int:
     if not Path(args.file).exists():
         raise ConfigError(f"{args.file}: no such recording")
-    if args.scenario is None:
+    info = read_recording_info(args.file)
+    scenario = resolve_scenario(info, args.scenario, count=args.count, overrides=args.overrides,
+                                label=args.file)
+    if scenario is None:  # an older recording that does not name its scenario
         if args.count is not None or args.overrides:
-            raise ConfigError("-n/--set need --scenario (else the recording's own is used)")
+            raise ConfigError("-n/--set need --scenario (the recording does not name its own)")
         scenario = infer_scenario(args.file)
-    else:
-        scenario = _scenario(args)
+    swarm_id = args.swarm_id or (info.swarm_id if info is not None else None)
     if args.verify:
-        key = SwarmKey.load(args.key) if args.key else None
-        res = verify_recording(args.file, scenario, key=key, swarm_id=args.swarm_id, tol_m=args.tol)
+        key = recording_key(args.file, args.key)
+        res = verify_recording(args.file, scenario, key=key, swarm_id=swarm_id, tol_m=args.tol)
         if res.ok:
             print(f"replay verify: OK: {res.compared} assignments (vehicle, epoch) match")
             return 0
@@ -234,14 +316,46 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
-    scenario = load_scenario(args.scenario) if args.scenario else None
-    res = render_report(args.run_dir, args.out, scenario=scenario, snapshots=args.snapshots)
+    scenario = None  # default: the recording's own (then summary.json's)
+    if args.scenario:
+        mcap = Path(args.run_dir) / "traffic.mcap"
+        info = read_recording_info(mcap) if mcap.is_file() else None
+        scenario = resolve_scenario(info, args.scenario, label=str(mcap))
+    animation = None
+    if args.animate:
+        animation = AnimationOptions(speedup=args.speedup, fps=args.fps,
+                                     max_frames=args.max_frames,
+                                     out=Path(args.gif) if args.gif else None)
+    res = render_report(args.run_dir, args.out, scenario=scenario, snapshots=args.snapshots,
+                        animation=animation)
     print("\n".join(res.lines))
     return 0
 
 
+def cmd_foxglove(args: argparse.Namespace) -> int:
+    scenario = _scenario(args)
+    stop = _stop_on_signals()
+    transport = _open_transport(args, scenario, args.role)
+    try:
+        serve(scenario, transport, swarm_id=check_swarm_id(args.swarm_id or scenario.swarm_id),
+              key=SwarmKey.load(args.key), host=args.host, port=args.port, stop=stop)
+    finally:
+        transport.close()
+    return 0
+
+
+def cmd_export_foxglove(args: argparse.Namespace) -> int:
+    scenario = recording_scenario(args.file, args.scenario, count=args.count,
+                                  overrides=args.overrides)
+    res = export_recording(args.file, args.out, scenario, key=recording_key(args.file, args.key))
+    print(f"wrote {args.out}: {res.scenes} scenes, {res.telemetry} telemetry records, "
+          f"{res.events} events ({res.dropped} samples dropped)")
+    return 0
+
+
 COMMANDS = {"run": cmd_run, "monitor": cmd_monitor, "record": cmd_record, "replay": cmd_replay,
-            "report": cmd_report}
+            "report": cmd_report, "foxglove": cmd_foxglove,
+            "export-foxglove": cmd_export_foxglove}
 
 
 def main(argv: Sequence[str] | None = None) -> int:

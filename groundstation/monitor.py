@@ -7,6 +7,13 @@ Two renderings read it: :func:`snapshot_lines` (plain text, one line per vehicle
 its id, for scripts and ``--once``) and :func:`render` (a ``rich`` dashboard sized for 80x24:
 vehicle table, groups with their homology classes, events and a small map).
 :func:`run_live` drives the dashboard at about 5 Hz until q or Ctrl-C and restores the terminal.
+
+Without a scenario the monitor finds the swarm: :func:`discover_swarms` listens (bounded) to the
+liveliness tokens of every swarm (``swarm/*/alive/*``), :func:`choose_swarm` takes the only one
+heard (or the one asked for, and refuses to guess among several), and
+:func:`scenario_for_swarm` draws it with the built-in scenario of the same swarm id, or else
+with what is heard (the vehicle count; the world from its ``WorldMsg``; no goal), since the
+swarm's messages do not carry its scenario.
 """
 
 from __future__ import annotations
@@ -22,7 +29,7 @@ import time
 import tty
 from collections import deque
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from rich.console import Console, Group
@@ -31,9 +38,16 @@ from rich.table import Table
 from rich.text import Text
 
 from onboard import wire
-from onboard.errors import DecodeError
+from onboard.errors import ConfigError, DecodeError
 from onboard.planner.grouping import Partition, agreed_partition, change_kind
-from onboard.scenario import Scenario
+from onboard.scenario import (
+    Scenario,
+    VehiclesConfig,
+    WorldConfig,
+    builtin_scenarios,
+    load_scenario,
+)
+from onboard.transport.base import Transport
 from onboard.world import Obstacle
 
 log = logging.getLogger(__name__)
@@ -75,8 +89,10 @@ class MonitorModel:
     """Thread-safe picture of the swarm for the dashboard. ``clock`` is wall time [s]."""
 
     def __init__(self, scenario: Scenario, *, clock: Callable[[], float] = time.monotonic,
-                 max_events: int = 50) -> None:
+                 max_events: int = 50, scenario_known: bool = True) -> None:
         self.scenario = scenario
+        # False: a stand-in made from what was heard (its goal is not the swarm's: not drawn)
+        self.scenario_known = scenario_known
         self.clock = clock
         self._lock = threading.Lock()
         self.states: dict[int, wire.AgentState] = {}
@@ -250,6 +266,15 @@ class MonitorModel:
                 return tuple(self.world.obstacles)
         return self.scenario.obstacles_at_start()
 
+    def bounds_m(self) -> tuple[np.ndarray, np.ndarray]:
+        """(bottom left, top right) of the world [m]: the world message's, else the scenario's."""
+        with self._lock:
+            if self.world is not None:
+                return (np.asarray(self.world.bottom_left_m, float),
+                        np.asarray(self.world.top_right_m, float))
+        w = self.scenario.world
+        return np.asarray(w.bottom_left, float), np.asarray(w.top_right, float)
+
     def sim_time_s(self) -> float | None:
         with self._lock:
             ts = [m.t_s for m in list(self.states.values()) + list(self.telemetry.values())
@@ -297,8 +322,9 @@ def snapshot_lines(model: MonitorModel) -> list[str]:
     obstacles = model.obstacles()
     t = model.sim_time_s()
     rows = model.rows()
+    name = model.scenario.name if model.scenario_known else "unknown"
     lines = [
-        f"# swarm {model.scenario.swarm_id} scenario {model.scenario.name} "
+        f"# swarm {model.scenario.swarm_id} scenario {name} "
         f"t={_fmt(t, '.2f')}s vehicles={len(rows)} alive={sum(r.alive for r in rows)} "
         f"epoch={model.epoch()}"
     ]
@@ -324,8 +350,7 @@ def ascii_map(model: MonitorModel, width: int = 34, height: int = 9) -> list[str
     """A character map of the world: x to the right, y up; obstacles ``#`` (radio-blocking
     ``X``), the goal ``G``, travelled tracks ``.``, vehicles by the last digit of their id."""
     sc = model.scenario
-    bl = np.asarray(sc.world.bottom_left, float)
-    tr = np.asarray(sc.world.top_right, float)
+    bl, tr = model.bounds_m()
     grid = [[" "] * width for _ in range(height)]
     span = np.maximum(tr - bl, 1e-9)
 
@@ -354,7 +379,7 @@ def ascii_map(model: MonitorModel, width: int = 34, height: int = 9) -> list[str
             rc = cell(p)
             if rc is not None and grid[rc[0]][rc[1]] == " ":
                 grid[rc[0]][rc[1]] = "."
-    g = cell(np.asarray(sc.goal.center, float))
+    g = cell(np.asarray(sc.goal.center, float)) if model.scenario_known else None
     if g is not None:
         grid[g[0]][g[1]] = "G"
     for r in model.rows():
@@ -493,3 +518,119 @@ def wait_for_data(model: MonitorModel, *, expected: int, timeout_s: float,
             return True
         time.sleep(0.05)
     return any(r.pos_m is not None for r in model.rows())
+
+
+# ---------------------------------------------------------------- finding the swarm
+
+
+@dataclass(frozen=True)
+class SwarmSeen:
+    """A swarm heard on the network: the vehicles and the other tokens (``recorder``, the
+    ground station's and the simulator's ids) alive in it."""
+
+    swarm_id: str
+    vehicles: tuple[int, ...]
+    services: tuple[str, ...] = ()
+
+    def describe(self) -> str:
+        n = len(self.vehicles)
+        return f"{self.swarm_id} ({n} vehicle{'s' if n != 1 else ''})"
+
+
+def discover_swarms(transport: Transport, *, timeout_s: float, settle_s: float = 1.0,
+                    swarm_id: str | None = None,
+                    stop: threading.Event | None = None) -> list[SwarmSeen]:
+    """The swarms (or only ``swarm_id``) whose vehicles' liveliness tokens are seen within
+    ``timeout_s``: once a first vehicle is heard, ``settle_s`` more for the others. Sorted by
+    swarm id; swarms without a live vehicle are left out."""
+    tokens: dict[str, set[str]] = {}
+    lock = threading.Lock()
+    heard = threading.Event()
+
+    def on_alive(key: str, alive: bool) -> None:
+        try:
+            parsed = wire.parse_key(key)
+        except DecodeError:
+            return
+        if parsed.kind != wire.KIND_ALIVE:
+            return
+        with lock:
+            names = tokens.setdefault(parsed.swarm_id, set())
+            if alive:
+                names.add(parsed.name)
+            else:
+                names.discard(parsed.name)
+        if alive and wire.is_agent_id(parsed.agent_id):
+            heard.set()
+
+    sub = transport.subscribe_liveliness(wire.key_alive_any(swarm_id), on_alive)
+    deadline = time.monotonic() + timeout_s
+    try:
+        while not heard.wait(0.05):
+            if time.monotonic() >= deadline or (stop is not None and stop.is_set()):
+                break
+        if heard.is_set():  # the others' tokens come within moments of the first
+            time.sleep(max(0.0, min(settle_s, deadline - time.monotonic())))
+    finally:
+        sub.close()
+    out = []
+    with lock:
+        for sid, names in sorted(tokens.items()):
+            ids = sorted(int(n) for n in names if n.isdigit() and wire.is_agent_id(int(n)))
+            if ids:
+                out.append(SwarmSeen(sid, tuple(ids), tuple(sorted(n for n in names
+                                                                   if not n.isdigit()
+                                                                   or int(n) not in ids))))
+    log.info("swarms heard: %s", ", ".join(s.describe() for s in out) or "none")
+    return out
+
+
+class NothingHeard(ConfigError):
+    """No swarm (or not the one asked for) was heard: the monitor exits 1, as when the vehicles
+    of a given scenario stay silent."""
+
+
+def choose_swarm(seen: Sequence[SwarmSeen], wanted: str | None, *, waited_s: float) -> SwarmSeen:
+    """The only swarm heard, or ``wanted``; NothingHeard, or ConfigError among several swarms,
+    saying what was heard otherwise."""
+    if wanted is not None:
+        for s in seen:
+            if s.swarm_id == wanted:
+                return s
+        raise NothingHeard(f"no vehicle of swarm {wanted} heard within {waited_s:g} s"
+                          + (f" (heard: {', '.join(s.describe() for s in seen)})" if seen else ""))
+    if not seen:
+        raise NothingHeard(f"no swarm heard within {waited_s:g} s (no vehicle's liveliness "
+                          "token): is it running, and is this the right Zenoh network "
+                          "(--zenoh-base-port / --zenoh-config)?")
+    if len(seen) > 1:
+        raise ConfigError(f"{len(seen)} swarms heard: {', '.join(s.describe() for s in seen)}: "
+                          "pass --swarm-id with the one to show")
+    return seen[0]
+
+
+def scenario_for_swarm(seen: SwarmSeen) -> tuple[Scenario, bool]:
+    """``(scenario, known)`` to draw a discovered swarm with: the built-in scenario whose swarm id
+    it has (with the heard vehicle count), else a stand-in with the count alone (``known``
+    False). The swarm's messages do not carry its scenario, so either is a fallback."""
+    count = max(seen.vehicles) + 1
+    for name in builtin_scenarios():
+        sc = load_scenario(name)
+        if sc.swarm_id == seen.swarm_id:
+            if sc.vehicles.count != count:
+                try:
+                    sc = load_scenario(name, count=count)
+                except ConfigError as e:
+                    log.warning("built-in scenario %r does not take %d vehicles: %s", name,
+                                count, e)
+                    break
+            log.warning("swarm %s does not announce its scenario: drawn with the built-in "
+                        "scenario %r of the same swarm id, %d vehicles as heard (--scenario "
+                        "overrides)", seen.swarm_id, name, count)
+            return sc, True
+    log.warning("swarm %s does not announce its scenario and no built-in one has its id: "
+                "showing the %d vehicles heard, the world from its messages and no goal "
+                "(--scenario gives the map)", seen.swarm_id, count)
+    stand_in = Scenario(name="unknown", swarm_id=seen.swarm_id, world=WorldConfig(),
+                        vehicles=replace(VehiclesConfig(), count=count))
+    return stand_in, False

@@ -30,6 +30,7 @@ from onboard.recording import (
     RecordedSample,
     ReplayTransport,
     read_recording,
+    read_recording_info,
 )
 from onboard.scenario import Scenario, builtin_scenarios, load_scenario
 from onboard.transport.bus import SwarmBus
@@ -165,9 +166,14 @@ def replay_controller(
 
 
 def infer_scenario(path: str | os.PathLike[str]) -> Scenario:
-    """The scenario of a recording: the parameters in a ``summary.json`` beside it (a launcher
-    run folder), else the built-in scenario named like the swarm id of its keys."""
+    """The scenario of a recording: the one it names itself (see
+    :func:`onboard.recording.read_recording_info`), else (older recordings) the parameters in a
+    ``summary.json`` beside it (a launcher run folder), else the built-in scenario named like
+    the swarm id of its keys."""
     p = Path(path)
+    info = read_recording_info(p)
+    if info is not None and info.scenario is not None:
+        return info.scenario
     summary = p.parent / "summary.json"
     if summary.exists():
         try:

@@ -2,7 +2,10 @@
 
 Works from whatever the run folder holds:
 
-- ``summary.json`` (the launcher's): scenario parameters, metrics, split/merge events;
+- ``traffic.mcap``'s own description (:func:`onboard.recording.read_recording_info`): the
+  scenario, unless ``--scenario`` is given;
+- ``summary.json`` (the launcher's): scenario parameters (for older recordings), metrics,
+  split/merge events;
 - ``ground_truth.csv`` (columns t,id,x,y,vx,vy,ax,ay,armed,mode) or ``ground_truth.npz`` (same
   arrays): the travelled paths;
 - ``traffic.mcap``: plans (``Telemetry.plan_m``), groups (the ground station's ``Assignment``
@@ -12,7 +15,9 @@ Works from whatever the run folder holds:
 
 ``trajectories.png`` follows the paper's Figures 1-3: an overview (obstacles, radio-blocking ones
 hatched, travelled paths in grey, the moving obstacles' tracks, split and merge points) and one
-panel per snapshot time with the plans of that moment coloured by group. Matplotlib, Agg backend.
+panel per snapshot time with the plans of that moment coloured by group. ``--animate`` adds
+``trajectories.gif`` (:func:`render_animation`): the same map as the swarm flies, at a chosen
+speed-up, the frame count bounded. Matplotlib, Agg backend.
 """
 
 from __future__ import annotations
@@ -32,7 +37,7 @@ import numpy as np
 from onboard import wire
 from onboard.errors import ConfigError, DecodeError
 from onboard.planner.grouping import agreed_partition, group_changes
-from onboard.recording import SOURCE_DATA, read_recording
+from onboard.recording import SOURCE_DATA, read_recording, read_recording_info
 from onboard.scenario import Scenario, load_scenario, scenario_from_dict
 from onboard.world import Obstacle
 
@@ -87,6 +92,20 @@ def scenario_from_summary(summary: dict) -> Scenario | None:
     except (ConfigError, TypeError, ValueError) as e:
         log.warning("summary.json parameters are not a usable scenario: %s", e)
         return None
+
+
+def recorded_scenario(run_dir: Path) -> Scenario | None:
+    """The scenario that the run's ``traffic.mcap`` names (None: no recording, or an older one
+    that does not name it; an unreadable one is only warned about, the report goes on)."""
+    path = run_dir / "traffic.mcap"
+    if not path.is_file():
+        return None
+    try:
+        info = read_recording_info(path)
+    except ConfigError as e:
+        log.warning("%s", e)
+        return None
+    return info.scenario if info is not None else None
 
 
 def _read_ground_truth(run_dir: Path) -> dict[str, np.ndarray] | None:
@@ -196,6 +215,8 @@ def load_run(run_dir: str | os.PathLike[str], scenario: Scenario | None = None) 
     if not d.is_dir():
         raise ConfigError(f"{d}: not a run folder")
     data = RunData(run_dir=d, scenario=scenario)
+    if data.scenario is None:
+        data.scenario = recorded_scenario(d)
     sp = d / "summary.json"
     if sp.exists():
         try:
@@ -366,7 +387,7 @@ def _draw_paths(ax, data: RunData, until_s: float | None) -> None:
             ax.plot(sel[:, 0], sel[:, 1], color="0.55", lw=0.8, zorder=4)
 
 
-def _draw_events(ax, data: RunData, until_s: float | None) -> None:
+def _draw_events(ax, data: RunData, until_s: float | None, *, labels: bool = True) -> None:
     for kind, t, p in _event_points(data):
         if until_s is not None and t > until_s:
             continue
@@ -374,11 +395,12 @@ def _draw_events(ax, data: RunData, until_s: float | None) -> None:
             ax.plot(*p, marker="v", ms=9, color="tab:red", mec="black", zorder=8, ls="none")
         else:
             ax.plot(*p, marker="D", ms=8, color="tab:blue", mec="black", zorder=8, ls="none")
-        ax.annotate(f"{kind} {t:.1f} s", p, xytext=(4, -11), textcoords="offset points",
-                    fontsize=7, zorder=8)
+        if labels:
+            ax.annotate(f"{kind} {t:.1f} s", p, xytext=(4, -11), textcoords="offset points",
+                        fontsize=7, zorder=8)
 
 
-def _draw_snapshot(ax, data: RunData, t_s: float, palette) -> list[str]:
+def _draw_snapshot(ax, data: RunData, t_s: float, palette, *, marker_ms: float = 4.0) -> list[str]:
     """Plans and positions at ``t_s``; returns a text per group for the title."""
     seen: dict[tuple[int, ...], str] = {}
     for i in sorted(set(data.plans) | set(data.paths)):
@@ -389,10 +411,101 @@ def _draw_snapshot(ax, data: RunData, t_s: float, palette) -> list[str]:
             ax.plot(p[1][:, 0], p[1][:, 1], color=colour, lw=1.4, zorder=5)
         pos = position_at(data, i, t_s)
         if pos is not None:
-            ax.plot(*pos, marker="o", ms=4, color=colour, mec="black", mew=0.4, zorder=6)
+            ax.plot(*pos, marker="o", ms=marker_ms, color=colour, mec="black", mew=0.4, zorder=6)
         if members:
             seen[members] = colour
     return [f"{','.join(map(str, g))}" for g in sorted(seen)]
+
+
+@dataclass(frozen=True)
+class AnimationOptions:
+    """``trajectories.gif``: ``speedup`` simulated seconds per second shown, at ``fps`` frames
+    per second unless that would take more than ``max_frames`` (then fewer frames per second,
+    the speed-up kept); ``width_in`` x ``dpi`` pixels wide. ``out`` None: RUN_DIR/trajectories.gif."""
+
+    speedup: float = 4.0
+    fps: float = 10.0
+    max_frames: int = 240
+    width_in: float = 8.0
+    dpi: float = 80.0
+    hold_s: float = 1.5  # the last frame is shown this long before the loop starts again
+    out: Path | None = None
+
+    def __post_init__(self) -> None:
+        for name, ok, expected in (("speedup", self.speedup > 0, "a factor > 0"),
+                                   ("fps", 0 < self.fps <= 50, "a rate in (0, 50] Hz"),
+                                   ("max_frames", 2 <= self.max_frames <= 5000, "2..5000 frames"),
+                                   ("width_in", 2 <= self.width_in <= 30, "2..30 inches"),
+                                   ("dpi", 20 <= self.dpi <= 300, "20..300"),
+                                   ("hold_s", 0 <= self.hold_s <= 30, "0..30 s")):
+            if not ok:
+                raise ConfigError(f"animation {name} = {getattr(self, name)!r}: expected {expected}")
+
+    def frame_times(self, t_end_s: float) -> tuple[np.ndarray, float]:
+        """Simulated times of the frames [s] and the frame rate [Hz] that keeps the speed-up."""
+        shown_s = max(t_end_s, 0.0) / self.speedup
+        intervals = max(1, min(self.max_frames - 1, round(shown_s * self.fps)))
+        fps = intervals / shown_s if shown_s > 0 else self.fps
+        return np.linspace(0.0, max(t_end_s, 0.0), intervals + 1), fps
+
+
+def _figure_size(data: RunData, width_in: float) -> tuple[float, float]:
+    """(width, height) [in] of one map panel with room for its title and axis labels."""
+    if data.worlds:
+        span = np.asarray(data.worlds[0].top_right_m) - np.asarray(data.worlds[0].bottom_left_m)
+    elif data.scenario is not None:
+        span = np.subtract(data.scenario.world.top_right, data.scenario.world.bottom_left)
+    else:
+        span = np.array([2.0, 1.0])
+    aspect = float(span[1] / span[0]) if span[0] > 0 else 0.5
+    return width_in, width_in * aspect + 0.9
+
+
+def render_animation(data: RunData, options: AnimationOptions = AnimationOptions()) -> Path:
+    """Write the swarm flying as an animated GIF (matplotlib's PillowWriter): obstacles where
+    they are at each moment (radio-blocking ones hatched), travelled paths, vehicles and their
+    current plans coloured by group, split (triangle) and merge (diamond) points once they
+    happened, the goal (star). Returns the file written."""
+    import matplotlib  # heavy, only for the figure (see render_report)
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+    from matplotlib.animation import PillowWriter
+
+    gif = options.out if options.out is not None else data.run_dir / "trajectories.gif"
+    times, fps = options.frame_times(data.t_end_s)
+    hold = round(options.hold_s * fps)
+    obstacles = data.obstacles()
+    name = data.scenario.name if data.scenario is not None else data.run_dir.name
+    fig, ax = plt.subplots(figsize=_figure_size(data, options.width_in))
+    palette: dict[tuple[int, ...], str] = {}
+    gif.parent.mkdir(parents=True, exist_ok=True)
+    log.info("animating %s: %d frames at %.3g fps (%gx, %.1f s simulated)", gif, len(times), fps,
+             options.speedup, data.t_end_s)
+    writer = PillowWriter(fps=fps)
+    step = max(1, len(times) // 10)
+    try:
+        with writer.saving(fig, str(gif), options.dpi):
+            for k, t in enumerate(times):
+                ax.cla()
+                _setup_axes(ax, data)
+                _draw_obstacles(ax, obstacles, float(t))
+                _draw_paths(ax, data, float(t))
+                _draw_events(ax, data, float(t), labels=False)  # text would cover vehicles
+                groups = _draw_snapshot(ax, data, float(t), palette, marker_ms=6.0)
+                ax.set_title(f"{name}: t = {t:.1f} s ({options.speedup:g}x), "
+                             f"{len(groups)} group{'s' if len(groups) != 1 else ''}: "
+                             f"{' | '.join(groups)}", fontsize=9)
+                if k == 0:
+                    fig.tight_layout()
+                for _ in range(1 + (hold if k == len(times) - 1 else 0)):
+                    writer.grab_frame()
+                if k % step == 0:
+                    log.info("animation: frame %d/%d (t = %.1f s)", k + 1, len(times), t)
+    finally:
+        plt.close(fig)
+    log.info("wrote %s (%.2f MB)", gif, gif.stat().st_size / 1e6)
+    return gif
 
 
 @dataclass(frozen=True)
@@ -402,6 +515,7 @@ class ReportResult:
     snapshot_times_s: tuple[float, ...]
     events: tuple[dict, ...]
     lines: tuple[str, ...]
+    gif: Path | None = None
 
 
 def summary_lines(data: RunData) -> list[str]:
@@ -455,8 +569,10 @@ def render_report(
     *,
     scenario: Scenario | None = None,
     snapshots: int = 3,
+    animation: AnimationOptions | None = None,
 ) -> ReportResult:
-    """Write ``trajectories.png`` (or ``out``) for the run in ``run_dir``; return what it did."""
+    """Write ``trajectories.png`` (or ``out``) for the run in ``run_dir``, and with ``animation``
+    ``trajectories.gif`` too; return what it did."""
     # matplotlib is heavy and only needed for the figure: imported here, not at module top
     import matplotlib
 
@@ -471,16 +587,8 @@ def render_report(
     obstacles = data.obstacles()
     t_end = data.t_end_s
     n_panels = 1 + len(times)
-    if data.worlds:
-        span = np.asarray(data.worlds[0].top_right_m) - np.asarray(data.worlds[0].bottom_left_m)
-    elif data.scenario is not None:
-        span = np.subtract(data.scenario.world.top_right, data.scenario.world.bottom_left)
-    else:
-        span = np.array([2.0, 1.0])
-    aspect = float(span[1] / span[0]) if span[0] > 0 else 0.5
-    width = 9.0
-    fig, axes = plt.subplots(n_panels, 1, figsize=(width, n_panels * (width * aspect + 0.9)),
-                             squeeze=False)
+    width, height = _figure_size(data, 9.0)
+    fig, axes = plt.subplots(n_panels, 1, figsize=(width, n_panels * height), squeeze=False)
     palette: dict[tuple[int, ...], str] = {}
 
     ax = axes[0][0]
@@ -517,4 +625,8 @@ def render_report(
     lines = summary_lines(data)
     lines.append(f"  wrote {png} ({n_panels} panels; snapshots at "
                  f"{', '.join(f'{t:.1f}' for t in times) or 'none'} s)")
-    return ReportResult(png, tuple(data.sources), tuple(times), tuple(data.events), tuple(lines))
+    gif = render_animation(data, animation) if animation is not None else None
+    if gif is not None:
+        lines.append(f"  wrote {gif} ({animation.speedup:g}x, {gif.stat().st_size / 1e6:.2f} MB)")
+    return ReportResult(png, tuple(data.sources), tuple(times), tuple(data.events), tuple(lines),
+                        gif)

@@ -2,7 +2,7 @@
 
     swarm-onboard --id I --scenario S [--mavlink URL] [--zenoh-config FILE] --key FILE
     swarm-onboard --id I --scenario S --insecure      (no key: messages unauthenticated)
-    swarm-onboard replay FILE.mcap --id I --verify
+    swarm-onboard replay FILE.mcap --id I --verify     (scenario and key from the recording)
 
 A vehicle publishes to the swarm, so it refuses to start without a swarm key (``--key FILE`` or
 ``$SWARM_KEY``) unless ``--insecure`` is given: exit code 2 with a message naming the flags.
@@ -72,12 +72,16 @@ def build_replay_parser() -> argparse.ArgumentParser:
     p.add_argument("file", help="MCAP recording (traffic.mcap of a run)")
     p.add_argument("--id", type=int, required=True)
     _add_common(p)
+    # default: the scenario the recording names (a warning when --scenario differs from it)
+    p.set_defaults(scenario=None)
     p.add_argument("--verify", action="store_true",
                    help="compare the re-computed outbound messages with the recorded ones; exit "
                         "0 if they match, 1 on a mismatch, 3 if the recording lacks an input "
                         "the vehicle used")
     p.add_argument("--tol", type=float, default=1e-6, help="absolute tolerance [m] of plans")
-    p.add_argument("--key", default=None)
+    p.add_argument("--key", default=None,
+                   help="swarm key file to authenticate the recording with (default: swarm.key "
+                        "beside FILE if there is one)")
     return p
 
 

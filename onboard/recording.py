@@ -6,14 +6,28 @@ sample to an MCAP file: one channel per key, message encoding ``msgpack`` with t
 liveliness changes on channels ``swarm/<id>/alive/<i>`` (encoding ``json``, ``{"alive": bool}``).
 Log and publish times are the wall-clock receive time [ns since the epoch].
 
+Self-describing: the file's first record after the schemas is an MCAP *metadata* record named
+``swarm-recording`` (:data:`INFO_METADATA`), a string map: ``format`` (``"1"``), ``swarm_id``,
+``version`` (the package version) and, when the recorder is told the swarm's scenario (the
+launcher's is), ``scenario_name``, ``vehicle_count``, ``seed`` and ``scenario_toml`` (the
+scenario as loaded, overrides applied, in the TOML of :func:`onboard.scenario.scenario_to_toml`,
+which loads back equal). A metadata record rather than an attachment: it is a small string map,
+listed by ``mcap info`` and Foxglove, and written first, so that even a recorder killed without
+a summary leaves it readable. :func:`read_recording_info` reads it back (None for recordings
+made before it existed); :func:`resolve_scenario` picks the scenario a replay uses (an explicit
+one wins, with a warning naming the fields where it differs from the recorded one), and
+:func:`recording_key` the key it authenticates with (``--key``, else the run's ``swarm.key``
+beside the file).
+
 :func:`read_recording` yields the samples back; :class:`ReplayPublisher` republishes them onto
 a transport at the recorded timing (``speed`` times faster); :class:`ReplayTransport` is a
 :class:`~onboard.transport.base.Transport` that feeds recorded samples to in-process
 subscribers when :meth:`ReplayTransport.run` or :meth:`ReplayTransport.step` is called.
 
-CLI: ``python -m onboard.recording --swarm-id S --out F.mcap [endpoint options] [--key FILE]``
-records until SIGINT/SIGTERM (or ``--duration``). The recorder stores every payload as it came,
-signed or not; the swarm key (``--key`` or ``$SWARM_KEY``, optional: the recorder only listens)
+CLI: ``python -m onboard.recording --swarm-id S --out F.mcap [endpoint options] [--key FILE]
+[--scenario S [-n N] [--set K=V]]`` records until SIGINT/SIGTERM (or ``--duration``); the
+launcher gives it the swarm's scenario and overrides, which it writes into the file. The
+recorder stores every payload as it came, signed or not; the swarm key (``--key`` or ``$SWARM_KEY``, optional: the recorder only listens)
 is used by the JSON mirror alone, which then shows only the messages that verify under it.
 """
 
@@ -21,6 +35,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import importlib.metadata
 import io
 import json
 import logging
@@ -43,6 +58,13 @@ from mcap.writer import Writer
 from onboard import wire
 from onboard.auth import SwarmKey
 from onboard.errors import ConfigError, DecodeError
+from onboard.scenario import (
+    Scenario,
+    load_scenario,
+    scenario_from_toml,
+    scenario_to_dict,
+    scenario_to_toml,
+)
 from onboard.transport.base import (
     Closer,
     DataCallback,
@@ -63,6 +85,9 @@ SOURCE_DECODED = "decoded"  # optional JSON mirror of data samples, for viewers;
 CHUNK_BYTES = 128 * 1024
 DECODED_PREFIX = "decoded/"  # mirror topics: decoded/<key>
 RECORDER_TOKEN = "recorder"  # the recorder's liveliness token is alive/recorder
+INFO_METADATA = "swarm-recording"  # name of the MCAP metadata record describing the recording
+INFO_FORMAT = "1"
+PACKAGE = "swarm-formation"
 
 _WIRE_SCHEMA = {
     "$schema": "https://json-schema.org/draft/2020-12/schema",
@@ -120,6 +145,160 @@ class RecordingCounts:
     per_kind: dict[str, int] = field(default_factory=dict)
 
 
+@dataclass(frozen=True)
+class RecordingInfo:
+    """What a recording says about itself (its ``swarm-recording`` metadata record).
+
+    ``scenario`` is the recorded scenario loaded back (None when the recorder was not told one,
+    or when its text does not load under this version: ``scenario_toml`` still holds it);
+    ``vehicle_count`` and ``seed`` are the scenario's (None without one)."""
+
+    swarm_id: str
+    version: str
+    scenario: Scenario | None = None
+    scenario_toml: str = ""
+    vehicle_count: int | None = None
+    seed: int | None = None
+
+
+def software_version() -> str:
+    """The installed package's version (``"unknown"`` when run from a bare source tree)."""
+    try:
+        return importlib.metadata.version(PACKAGE)
+    except importlib.metadata.PackageNotFoundError:
+        return "unknown"
+
+
+def info_metadata(swarm_id: str, scenario: Scenario | None) -> dict[str, str]:
+    """The ``swarm-recording`` metadata record of a recording of ``swarm_id`` (see the module
+    docstring)."""
+    out = {"format": INFO_FORMAT, "swarm_id": wire.check_swarm_id(swarm_id),
+           "version": software_version()}
+    if scenario is not None:
+        out |= {"scenario_name": scenario.name, "vehicle_count": str(scenario.vehicles.count),
+                "seed": str(scenario.sim.seed), "scenario_toml": scenario_to_toml(scenario)}
+    return out
+
+
+def _find_metadata(f: io.BufferedReader) -> dict[str, str] | None:
+    """The ``swarm-recording`` record: from the summary's index, else read from the start (a
+    file without summary, as far as it is intact)."""
+    try:
+        for m in make_reader(f).iter_metadata():
+            if m.name == INFO_METADATA:
+                return dict(m.metadata)
+        return None
+    except Exception as e:  # mcap raises McapError, struct.error, EOFError, ValueError...
+        log.debug("recording summary unreadable (%s): reading metadata from the start", e)
+    f.seek(0)
+    try:
+        for m in make_reader(_Sequential(f)).iter_metadata():
+            if m.name == INFO_METADATA:
+                return dict(m.metadata)
+    except Exception as e:
+        log.debug("recording metadata unreadable: %s", e)
+    return None
+
+
+def read_recording_info(path: str | os.PathLike[str]) -> RecordingInfo | None:
+    """What the recording at ``path`` says about itself; None for a recording without it (made
+    by an older version). ConfigError if the file cannot be opened or its record is malformed."""
+    p = Path(path)
+    try:
+        with open(p, "rb") as f:
+            meta = _find_metadata(f)
+    except OSError as e:
+        raise ConfigError(f"{p}: cannot open recording: {e.strerror or e}") from e
+    if meta is None:
+        return None
+
+    def field_of(name: str, *, number: bool = False) -> str:
+        value = meta.get(name)
+        if value is None or (number and not value.lstrip("-").isdigit()):
+            raise ConfigError(f"{p}: metadata {INFO_METADATA}.{name} = {value!r}: expected "
+                              + ("an integer" if number else "a string"))
+        return value
+
+    swarm_id = field_of("swarm_id")
+    version = field_of("version")
+    text = meta.get("scenario_toml", "")
+    if not text:
+        return RecordingInfo(swarm_id=swarm_id, version=version)
+    scenario: Scenario | None = None
+    try:
+        scenario = scenario_from_toml(text, source=f"{p} (recorded scenario)")
+    except ConfigError as e:
+        log.warning("%s: the recorded scenario (version %s) does not load under version %s: %s",
+                    p, version, software_version(), e)
+    return RecordingInfo(swarm_id=swarm_id, version=version, scenario=scenario,
+                         scenario_toml=text, vehicle_count=int(field_of("vehicle_count", number=True)),
+                         seed=int(field_of("seed", number=True)))
+
+
+def scenario_differences(a: Scenario, b: Scenario) -> list[str]:
+    """Dotted names of the parameters in which two scenarios differ (``source`` aside)."""
+    out: list[str] = []
+
+    def walk(x: object, y: object, path: str) -> None:
+        if isinstance(x, dict) and isinstance(y, dict):
+            for k in sorted(set(x) | set(y)):
+                if k != "source" or path:
+                    walk(x.get(k), y.get(k), f"{path}.{k}" if path else k)
+        elif x != y:
+            out.append(path)
+
+    walk(scenario_to_dict(a), scenario_to_dict(b), "")
+    return out
+
+
+def resolve_scenario(
+    info: RecordingInfo | None,
+    given: str | None,
+    *,
+    count: int | None = None,
+    overrides: Sequence[str] = (),
+    label: str = "recording",
+) -> Scenario | None:
+    """The scenario to use a recording with: ``given`` (a ``--scenario`` name or file, loaded with
+    ``count`` and ``overrides``; a warning when it differs from the recorded one), else the
+    recorded one (with ``count`` and ``overrides`` applied); None when the recording has none
+    (the caller keeps its old default)."""
+    recorded = info.scenario if info is not None else None
+    if given is not None:
+        scenario = load_scenario(given, count=count, overrides=overrides)
+        if recorded is not None:
+            diff = scenario_differences(recorded, scenario)
+            if diff:
+                shown = ", ".join(diff[:6]) + (f" and {len(diff) - 6} more" if len(diff) > 6 else "")
+                log.warning("%s: --scenario %s differs from the recorded scenario %r in %s; "
+                            "using --scenario", label, given, recorded.name, shown)
+        return scenario
+    if recorded is None or info is None:
+        return None
+    if count is None and not overrides:
+        log.info("%s: scenario %r (%d vehicles, seed %d) from the recording", label,
+                 recorded.name, recorded.vehicles.count, recorded.sim.seed)
+        return recorded
+    log.info("%s: the recorded scenario %r with -n/--set applied", label, recorded.name)
+    return scenario_from_toml(info.scenario_toml, source=f"{label} (recorded scenario)",
+                              count=count, overrides=overrides)
+
+
+KEY_FILE_NAME = "swarm.key"  # the launcher's run key, beside traffic.mcap
+
+
+def recording_key(path: str | os.PathLike[str], key_file: str | None) -> SwarmKey | None:
+    """The key to read a recording with: ``key_file`` if given, else the run's ``swarm.key``
+    beside the recording (logged), else None (payloads decoded without authentication)."""
+    if key_file:
+        return SwarmKey.from_file(key_file)
+    beside = Path(path).parent / KEY_FILE_NAME
+    if beside.is_file():
+        log.info("%s: authenticating with the run's key %s (--key overrides)", path, beside)
+        return SwarmKey.from_file(beside)
+    return None
+
+
 class Recorder:
     """Writes every sample of swarm ``swarm_id`` seen on ``transport`` to the MCAP file ``path``."""
 
@@ -132,6 +311,7 @@ class Recorder:
         max_queue: int = 100_000,
         json_mirror: bool = False,
         key: SwarmKey | None = None,
+        scenario: Scenario | None = None,
     ) -> None:
         self.swarm_id = wire.check_swarm_id(swarm_id)
         self._key = key  # for the JSON mirror only: every payload is recorded as it came
@@ -147,6 +327,7 @@ class Recorder:
         self._alive_schema = self._writer.register_schema(
             ALIVE_SCHEMA_NAME, "jsonschema", json.dumps(_ALIVE_SCHEMA).encode()
         )
+        self._writer.add_metadata(INFO_METADATA, info_metadata(self.swarm_id, scenario))
         self._channels: dict[str, int] = {}
         self._json_mirror = json_mirror
         self._mirror_schemas: dict[str, int] = {}
@@ -603,6 +784,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="swarm key file (else $SWARM_KEY; optional): the JSON mirror shows only messages "
         "that verify under it",
     )
+    p.add_argument(
+        "--scenario", default=None,
+        help="the swarm's scenario (built-in name or TOML file), written into the recording",
+    )
+    p.add_argument("-n", "--count", type=int, default=None, help="override vehicles.count")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="scenario override as the swarm was given it (repeatable)")
     p.add_argument("--log-level", default="INFO")
     return p
 
@@ -623,12 +811,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     signal.signal(signal.SIGINT, on_signal)
     try:
         key = SwarmKey.load(args.key, warn_if_missing=False)
+        scenario = None
+        if args.scenario is not None:
+            scenario = load_scenario(args.scenario, count=args.count, overrides=args.overrides)
+        elif args.count is not None or args.overrides:
+            raise ConfigError("-n/--set need --scenario")
         transport = open_transport(
             config_file=args.zenoh_config, base_port=args.base_port, count=args.agents,
             role="recorder", listen=args.listen, connect=args.connect, lease_ms=args.lease_ms,
         )
         recorder = Recorder(transport, args.swarm_id, args.out, json_mirror=args.json_mirror,
-                            key=key)
+                            key=key, scenario=scenario)
     except (ConfigError, OSError, ValueError) as e:
         log.error("%s", e)
         return 2

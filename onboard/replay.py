@@ -34,7 +34,7 @@ from onboard import wire
 from onboard.auth import SwarmKey
 from onboard.core import AgentCore, UpdateTimings
 from onboard.errors import ConfigError, DecodeError
-from onboard.recording import read_recording
+from onboard.recording import read_recording, read_recording_info, recording_key, resolve_scenario
 from onboard.scenario import Scenario, load_scenario
 
 log = logging.getLogger(__name__)
@@ -337,12 +337,29 @@ def verify(scenario: Scenario, rec: Recording, *, tol: float, max_steps: int | N
     return compared, None
 
 
+DEFAULT_SCENARIO = "paper"  # for a recording that does not name its own (older versions)
+
+
+def replay_scenario(path: str, given: str | None, *, count: int | None = None,
+                    overrides: Sequence[str] = ()) -> Scenario:
+    """The scenario to replay ``path`` with: ``given`` (warning if it differs from the recorded
+    one), else the recording's own, else :data:`DEFAULT_SCENARIO` (a recording without one)."""
+    scenario = resolve_scenario(read_recording_info(path), given, count=count,
+                                overrides=overrides, label=path)
+    if scenario is None:
+        log.info("%s: the recording does not name its scenario: replaying with %r (--scenario "
+                 "overrides)", path, DEFAULT_SCENARIO)
+        scenario = load_scenario(DEFAULT_SCENARIO, count=count, overrides=overrides)
+    return scenario
+
+
 def replay_main(args: argparse.Namespace) -> int:
-    scenario = load_scenario(args.scenario, count=args.count, overrides=args.overrides)
+    scenario = replay_scenario(args.file, args.scenario, count=args.count,
+                               overrides=args.overrides)
     if not 0 <= args.id < scenario.vehicles.count:
         raise ConfigError(f"--id {args.id}: expected a vehicle id in [0, "
-                          f"{scenario.vehicles.count - 1}]")
-    key = SwarmKey.load(args.key) if args.key else None
+                          f"{scenario.vehicles.count - 1}] (scenario {scenario.name!r})")
+    key = recording_key(args.file, args.key)
     try:
         rec = load_recording(args.file, args.id, key=key)
     except OSError as e:

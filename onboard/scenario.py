@@ -464,6 +464,18 @@ def load_scenario(
     (``planner.rho=1.5``, ``sim.autopilot="ardupilot"`` or ``sim.autopilot=ardupilot``).
     """
     source, text = _read_source(name_or_path)
+    return scenario_from_toml(text, source=source, count=count, overrides=overrides)
+
+
+def scenario_from_toml(
+    text: str,
+    *,
+    source: str = "<memory>",
+    count: int | None = None,
+    overrides: Sequence[str] = (),
+) -> Scenario:
+    """Build a scenario from TOML text (e.g. :func:`scenario_to_toml`'s), with the same ``-n``
+    and ``--set`` overrides as :func:`load_scenario`; ``source`` names it in errors."""
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
@@ -499,3 +511,60 @@ def scenario_to_dict(s: Scenario) -> dict[str, Any]:
     """A JSON-able dict of every parameter (for summaries and logs)."""
     out = dataclasses.asdict(s)
     return out
+
+
+# ---------------------------------------------------------------- writing
+
+
+def scenario_to_toml(s: Scenario) -> str:
+    """The scenario as TOML text that loads back equal (every field written, defaults too, so
+    that the text keeps its meaning when a later version changes a default):
+    ``scenario_from_toml(scenario_to_toml(s), source=s.source) == s``."""
+    lines = [f"{name} = {_toml_value(getattr(s, name))}" for name in ("name", "description", "swarm_id")]
+    for section in _SECTION_TYPES:
+        _toml_table(lines, section, getattr(s, section))
+    for o in s.obstacles:
+        _toml_table(lines, "obstacles", o, array=True)
+    return "\n".join(lines) + "\n"
+
+
+def _toml_table(lines: list[str], name: str, value: object, *, array: bool = False) -> None:
+    """Append ``[name]`` (``[[name]]``) with the dataclass ``value``'s fields; nested
+    dataclasses become sub-tables after the plain keys."""
+    lines.append("")
+    lines.append(f"[[{name}]]" if array else f"[{name}]")
+    nested = []
+    for f in fields(value):  # type: ignore[arg-type]
+        v = getattr(value, f.name)
+        if dataclasses.is_dataclass(v):
+            nested.append((f.name, v))
+        else:
+            lines.append(f"{f.name} = {_toml_value(v)}")
+    for sub, v in nested:
+        _toml_table(lines, f"{name}.{sub}", v)
+
+
+_TOML_ESCAPES = {'"': '\\"', "\\": "\\\\", "\b": "\\b", "\t": "\\t", "\n": "\\n",
+                 "\f": "\\f", "\r": "\\r"}
+
+
+def _toml_value(v: object) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        if math.isnan(v):
+            return "nan"
+        if math.isinf(v):
+            return "inf" if v > 0 else "-inf"
+        return repr(v)  # shortest text that reads back as the same double
+    if isinstance(v, str):
+        body = "".join(
+            _TOML_ESCAPES.get(ch) or (f"\\u{ord(ch):04X}" if ord(ch) < 0x20 or ord(ch) == 0x7F else ch)
+            for ch in v
+        )
+        return f'"{body}"'
+    if isinstance(v, (tuple, list)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"no TOML form for {type(v).__name__} {v!r}")

@@ -267,6 +267,11 @@ def key_alive(swarm_id: str, i: int | str) -> str:
     return f"swarm/{swarm_id}/alive/{i}"
 
 
+def key_alive_any(swarm_id: str | None = None) -> str:
+    """Every liveliness token of ``swarm_id``, or of every swarm (None): for discovery."""
+    return f"swarm/{swarm_id or '*'}/alive/*"
+
+
 # ---------------------------------------------------------------- limits and identifiers
 
 MAX_PAYLOAD_BYTES = 512 * 1024  # no payload, encoded or received, is larger

@@ -183,7 +183,7 @@ def add_launch_arguments(p: argparse.ArgumentParser) -> None:
                    help="simulated seconds before giving up (default from the scenario size)")
     p.add_argument("--wall-timeout", type=float, default=1800.0, help="wall seconds cap")
     p.add_argument("--no-gs", action="store_true", help="fly without the ground station")
-    p.add_argument("--no-report", action="store_true", help="skip trajectories.png")
+    p.add_argument("--no-report", action="store_true", help="skip trajectories.png and foxglove.mcap")
     p.add_argument("--zenoh-base-port", type=int, default=DEFAULT_BASE_PORT,
                    help="base TCP port of the Zenoh mesh on this machine")
     p.add_argument("--base-port", type=int, default=None, help="MAVLink base port (sim.base_port)")

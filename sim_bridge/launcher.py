@@ -5,7 +5,8 @@ recorder, the ground-station controller and one onboard process per vehicle, eac
 log. It supervises them (a child that dies unexpectedly is reported with the tail of its log),
 shows a progress line, injects faults (``--kill I@T``, ``--kill-gs T[:R]``), stops everything
 cleanly, and writes the run folder: ``summary.json``, ``traffic.mcap``, ``vehicle<i>.tlog``,
-``ground_truth.csv``, ``trajectories.png``, ``logs/`` and ``swarm.key``.
+``ground_truth.csv``, ``trajectories.png`` and ``foxglove.mcap`` (unless ``--no-report``),
+``logs/`` and ``swarm.key``.
 
 Secure by default: every run makes a new random swarm key, ``<out>/swarm.key`` (mode 0600), and
 every process of the run (the simulator's world publisher, the vehicles, the ground station,
@@ -39,6 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
+from groundstation.foxglove_io import FOXGLOVE_FILE, export_recording
 from groundstation.report import render_report
 from onboard import wire
 from onboard.auth import INSECURE_FLAG, SwarmKey, write_key_file
@@ -451,7 +453,9 @@ class Launcher:
         key = ["--key", str(self.key_file)] if self.key_file is not None else []
         # a process that publishes to the swarm runs without a key only when told so
         auth = key or [INSECURE_FLAG]
-        out = [("recorder", [py, "-m", "onboard.recording", "--swarm-id", self.scenario.swarm_id,
+        # the recorder writes the scenario into the recording (self-describing)
+        out = [("recorder", [py, "-m", "onboard.recording", *common,
+                             "--swarm-id", self.scenario.swarm_id,
                              "--out", str(self.out / "traffic.mcap"), *key,
                              "--zenoh-base-port", str(self.zenoh_base), "--n-agents", str(self.n)])]
         if opts.ground_station:
@@ -620,6 +624,11 @@ class Launcher:
                 render_report(self.out)
             except Exception as e:  # the run is judged by summary.json; the picture is extra
                 log.error("could not render trajectories.png: %s", e)
+            try:  # the run as Foxglove opens it (the topics of swarm-gs foxglove)
+                export_recording(self.out / "traffic.mcap", self.out / FOXGLOVE_FILE,
+                                 self.scenario, key=key)
+            except Exception as e:
+                log.warning("could not write %s: %s", FOXGLOVE_FILE, e)
         return summary
 
     _t_started_wall: float | None = None

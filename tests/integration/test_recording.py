@@ -182,7 +182,10 @@ def test_replay_publisher_onto_zenoh(tmp_path) -> None:
     path = tmp_path / "t.mcap"
     live, _ = live_exchange(17500, path)
     base = 17520
-    pub_t = ZenohTransport.open(listen=mesh_endpoints(base, 0, "extra0")[0], connect=[])
+    # BLOCK, not DROP, under congestion (as swarm-gs replay opens it): the burst of a 20x replay
+    # on a loaded machine must not lose what the test then counts
+    pub_t = ZenohTransport.open(listen=mesh_endpoints(base, 0, "extra0")[0], connect=[],
+                                lossless=True)
     sub_t = ZenohTransport.open(
         listen=mesh_endpoints(base, 0, "monitor")[0], connect=mesh_endpoints(base, 0, "extra0")[0]
     )

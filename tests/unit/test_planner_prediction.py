@@ -167,3 +167,42 @@ def test_separation_rows_give_way_to_an_obstacle(backend):
     assert stiff <= x_max + 0.005  # the wall's clearance holds (within 5 mm)
     shared = solve(cfg.slack_weight)
     assert shared > x_max + 0.1  # the same weights split the conflict: into the wall's margin
+
+
+@pytest.mark.parametrize("backend", ["qp", "ipopt"])
+def test_a_stale_neighbours_margin_never_buys_contact_with_a_fresh_one(backend):
+    """Between a neighbour known from a fresh plan (on the left, 0.75 m of full clearance) and
+    one known from an old plan (on the right, 0.5 m of age margin on top) the full clearances
+    cannot both hold. The separation slack is one per step, shared by the rows; relaxing it as
+    far as the stale row needs would relax the fresh one as much and let the vehicle touch the
+    fresh neighbour. The contact tier (two radii from each plan, stiff) forbids that."""
+    cfg, veh = PlannerConfig(), VehiclesConfig()
+    full = 2.0 * veh.radius_m + cfg.safety_margin_m
+    contact = 2.0 * veh.radius_m
+    age_margin = cfg.stale_margin_max_m
+    left_m, right_m = -0.65, 0.9  # the others' planned x (their y is ours)
+    cls = QpPredictor if backend == "qp" else IpoptPredictor
+    pred = cls(horizon=cfg.horizon, ts_s=cfg.ts_s, max_speed_mps=veh.max_speed_mps,
+               max_accel_mps2=veh.max_accel_mps2, eta=cfg.eta, slack_weight=cfg.slack_weight,
+               obstacle_slack_weight=cfg.obstacle_slack_weight, obstacle_slots=1,
+               separation_slots=2)
+    N = pred.N
+    normals = np.zeros((2, N, 2))
+    normals[0, :, 0] = 1.0  # from the left one: p_x >= left + clearance
+    normals[1, :, 0] = -1.0  # from the right one: -p_x >= -right + clearance
+    on_line = np.stack([np.full(N, left_m), np.full(N, -right_m)])
+    p0 = np.zeros(2)
+    W = np.ones(N)
+    prob = PredictionProblem(
+        p0=p0, v0=np.zeros(2), W=W, m=W[:, None] * p0[None, :], const=0.0, t0_s=0.0,
+        obstacles=(), clearance_m=veh.radius_m + cfg.safety_margin_m, sep_normals=normals,
+        sep_rhs=on_line + np.array([[full], [full + age_margin]]),
+        sep_active=np.array([True, True]), destination_m=np.array([0.0, 10.0]),
+        sep_contact_rhs=on_line + contact)
+    res = pred.solve(prob, np.tile(p0, (N + 1, 1)))
+    assert res.ok, res.status
+    x = res.positions_m[1:, 0]
+    assert np.all(x - left_m >= contact - 0.005) and np.all(right_m - x >= contact - 0.005)
+    # one tier alone: the shared slack takes the vehicle into the fresh neighbour's disc
+    loose = pred.solve(dataclasses.replace(prob, sep_contact_rhs=None), np.tile(p0, (N + 1, 1)))
+    assert float(np.min(loose.positions_m[1:, 0] - left_m)) < contact - 0.04

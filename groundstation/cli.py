@@ -7,7 +7,7 @@
     swarm-gs replay   FILE [--speed X]        republish a recording onto Zenoh
     swarm-gs replay   FILE --verify           re-run the controller on it and compare
     swarm-gs report   RUN_DIR [--animate]     trajectories.png (and .gif) and a summary
-    swarm-gs foxglove [--port 8765]           serve the live swarm to Foxglove (WebSocket)
+    swarm-gs foxglove [--port 8765]           serve the live swarm (found on the network) to Foxglove
     swarm-gs export-foxglove IN.mcap OUT.mcap a recording's Foxglove topics (scene, plots)
 
 Common options: --scenario, --swarm-id, --zenoh-config FILE, --zenoh-base-port, --key FILE.
@@ -139,6 +139,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     fx = sub.add_parser("foxglove", help="serve the live swarm to Foxglove (WebSocket)")
     _common(fx)
+    fx.set_defaults(scenario=None)  # none: the swarm is found on the network
+    fx.add_argument("--wait", type=float, default=10.0,
+                    help="without --scenario: listen this long to find the swarm [s]")
     fx.add_argument("--host", default="127.0.0.1", help="address to serve on")
     fx.add_argument("--port", type=int, default=8765, help="WebSocket port")
     fx.add_argument("--role", default="extra0", help="mesh role whose port it listens on")
@@ -210,34 +213,52 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 def cmd_monitor(args: argparse.Namespace) -> int:
     key = SwarmKey.load(args.key)
-    if args.scenario is None and (args.count is not None or args.overrides):
-        raise ConfigError("-n/--set need --scenario (else the swarm is found on the network)")
-    scenario = _scenario(args) if args.scenario is not None else None
-    # without a scenario the vehicle count is unknown: the port plan's largest swarm
-    count = scenario.vehicles.count if scenario is not None else MAX_MESH_AGENTS
-    transport = open_transport(config_file=args.zenoh_config, base_port=args.zenoh_base_port,
-                               count=count, role="monitor")
+    scenario = _live_scenario(args)
+    transport = _open_live(args, scenario, "monitor")
     try:
         return _monitor(args, transport, scenario, key)
     finally:
         transport.close()
 
 
+def _live_scenario(args: argparse.Namespace) -> Scenario | None:
+    """``--scenario`` (with -n/--set) if given; None: the swarm is to be found on the network."""
+    if args.scenario is None and (args.count is not None or args.overrides):
+        raise ConfigError("-n/--set need --scenario (else the swarm is found on the network)")
+    return _scenario(args) if args.scenario is not None else None
+
+
+def _open_live(args: argparse.Namespace, scenario: Scenario | None, role: str) -> ZenohTransport:
+    # without a scenario the vehicle count is unknown: the port plan's largest swarm
+    count = scenario.vehicles.count if scenario is not None else MAX_MESH_AGENTS
+    return open_transport(config_file=args.zenoh_config, base_port=args.zenoh_base_port,
+                          count=count, role=role)
+
+
+def _find_swarm(args: argparse.Namespace, transport: ZenohTransport, scenario: Scenario | None,
+                command: str) -> tuple[Scenario, str, int, bool] | None:
+    """``(scenario, swarm id, vehicles expected, scenario known)`` of the swarm to watch: the
+    given scenario's, else the one heard on the network (``--swarm-id`` picks among several;
+    None after a message when none was heard)."""
+    if scenario is not None:
+        return scenario, args.swarm_id or scenario.swarm_id, scenario.vehicles.count, True
+    seen = discover_swarms(transport, timeout_s=args.wait, swarm_id=args.swarm_id)
+    try:
+        swarm = choose_swarm(seen, args.swarm_id, waited_s=args.wait)
+    except NothingHeard as e:
+        print(f"swarm-gs {command}: {e}", file=sys.stderr)
+        return None
+    found, known = scenario_for_swarm(swarm)
+    return found, swarm.swarm_id, len(swarm.vehicles), known
+
+
 def _monitor(args: argparse.Namespace, transport: ZenohTransport, scenario: Scenario | None,
              key: SwarmKey | None) -> int:
     stop = threading.Event()
-    known = True
-    if scenario is None:  # find the swarm on the network
-        seen = discover_swarms(transport, timeout_s=args.wait, swarm_id=args.swarm_id)
-        try:
-            swarm = choose_swarm(seen, args.swarm_id, waited_s=args.wait)
-        except NothingHeard as e:
-            print(f"swarm-gs monitor: {e}", file=sys.stderr)
-            return 1
-        scenario, known = scenario_for_swarm(swarm)
-        swarm_id, expected = swarm.swarm_id, len(swarm.vehicles)
-    else:
-        swarm_id, expected = args.swarm_id or scenario.swarm_id, scenario.vehicles.count
+    found = _find_swarm(args, transport, scenario, "monitor")
+    if found is None:
+        return 1
+    scenario, swarm_id, expected, known = found
     bus = SwarmBus(transport, swarm_id, MONITOR_ID, key=key, subscribe_admm=False)
     model = MonitorModel(scenario, scenario_known=known)
     model.attach(bus)
@@ -333,12 +354,20 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 
 def cmd_foxglove(args: argparse.Namespace) -> int:
-    scenario = _scenario(args)
+    key = SwarmKey.load(args.key)
+    scenario = _live_scenario(args)
     stop = _stop_on_signals()
-    transport = _open_transport(args, scenario, args.role)
+    transport = _open_live(args, scenario, args.role)
     try:
-        serve(scenario, transport, swarm_id=check_swarm_id(args.swarm_id or scenario.swarm_id),
-              key=SwarmKey.load(args.key), host=args.host, port=args.port, stop=stop)
+        found = _find_swarm(args, transport, scenario, "foxglove")
+        if found is None:
+            return 1
+        scenario, swarm_id, _expected, known = found
+        if not known:
+            log.warning("swarm %s: no built-in scenario of that id: the scene shows the vehicles "
+                        "and what their messages say (give --scenario for the obstacles)", swarm_id)
+        serve(scenario, transport, swarm_id=check_swarm_id(swarm_id), key=key, host=args.host,
+              port=args.port, stop=stop)
     finally:
         transport.close()
     return 0

@@ -108,7 +108,6 @@ class AdmmAgent:
             raise ValueError(f"backend {self.backend!r}: expected 'qp' or 'ipopt'")
         self.obstacle_clearance_m = vehicles.radius_m + planner.safety_margin_m
         self.vehicle_clearance_m = 2.0 * vehicles.radius_m + planner.safety_margin_m
-        self.vehicle_contact_m = 2.0 * vehicles.radius_m  # the separation rows' stiff tier
         self.cruise_mps = vehicles.max_speed_mps * planner.cruise_fraction
         self.guidance_margin_m = planner.guidance_margin_m
         self.goal_m: np.ndarray | None = None
@@ -130,9 +129,8 @@ class AdmmAgent:
         self._obstacles: tuple[Obstacle, ...] = ()
         self._others: dict[int, np.ndarray] = {}
         self._age_s: dict[int, float] = {}  # age of each of _others' plans at t_s [s]
-        # separation rows: normals, full-clearance and contact right-hand sides, used slots
         self._sep = (np.zeros((separation_slots, self.N, 2)), np.zeros((separation_slots, self.N)),
-                     np.zeros((separation_slots, self.N)), np.zeros(separation_slots, dtype=bool))
+                     np.zeros(separation_slots, dtype=bool))
         self._goal_W = np.zeros(self.N)
         self._goal_m = np.zeros((self.N, 2))
         self._goal_c = 0.0
@@ -292,7 +290,7 @@ class AdmmAgent:
 
     def _build_separation(self) -> None:
         self._sep_stale = False
-        normals, rhs, contact, active = self._sep
+        normals, rhs, active = self._sep
         active[:] = False
         if not self._others:
             return
@@ -311,9 +309,7 @@ class AdmmAgent:
             n = np.where(dk[:, None] > 1e-6, diff[k, 1:] / np.maximum(dk, 1e-6)[:, None],
                          fallback)
             normals[slot] = n
-            on_line = n[:, 0] * q[:, 0] + n[:, 1] * q[:, 1]
-            rhs[slot] = on_line + self.vehicle_clearance_m
-            contact[slot] = on_line + self.vehicle_contact_m
+            rhs[slot] = n[:, 0] * q[:, 0] + n[:, 1] * q[:, 1] + self.vehicle_clearance_m
             age = self._age_s.get(j, 0.0)
             if age > 0.0:
                 rhs[slot] += self.stale_margin_m(age)
@@ -404,12 +400,11 @@ class AdmmAgent:
             lsum += p.lam_ji[1:]
             const += float(np.sum(0.5 * rho * p.z_ji[1:] ** 2 - p.lam_ji[1:] * p.z_ji[1:]))
         m = self._goal_m + 0.5 * (rho * zsum - lsum)
-        normals, rhs, contact, active = self._sep
+        normals, rhs, active = self._sep
         return PredictionProblem(p0=self.pos, v0=self.vel, W=W, m=m, const=const, t0_s=self.t_s,
                                  obstacles=self._obstacles,
                                  clearance_m=self.obstacle_clearance_m, sep_normals=normals,
-                                 sep_rhs=rhs, sep_active=active, destination_m=self.goal_m,
-                                 sep_contact_rhs=contact)
+                                 sep_rhs=rhs, sep_active=active, destination_m=self.goal_m)
 
     def predict(self) -> AdmmX:
         """Step 1: the prediction; returns the AdmmX to send to every neighbour (step 2)."""

@@ -4,15 +4,11 @@ Both backends solve the same problem over the inputs u_0..u_{N-1} (and the slack
 
     minimise   eta * sum_k (k+1)^2 |u_k|^2                         (the paper's input cost)
              + sum_{k=1..N} ( W_k |p_k|^2 - 2 m_k . p_k + c_k )     (goal and ADMM terms)
-             + obstacle_slack_weight * sum_k (s_k^2 + s_k + c_k^2 + c_k)
-             + slack_weight * sum_k (t_k^2 + t_k)
+             + obstacle_slack_weight * sum_k (s_k^2 + s_k) + slack_weight * sum_k (t_k^2 + t_k)
     subject to the double integrator from (p0, v0), |a| <= a_max and |v| <= v_max (inscribed
     octagons), obstacle avoidance relaxed by s_k >= 0 and linearised separation from the other
-    vehicles in two tiers: the full clearance (two radii, the safety margin and the age margin)
-    relaxed by t_k >= 0, and contact (two radii alone, on the same line) relaxed by c_k >= 0.
-    Obstacle and contact slacks are far stiffer than t_k (``PlannerConfig.obstacle_slack_weight``
-    against ``slack_weight``): in a crowd or a squeeze the margins give way first, never a
-    vehicle's disc.
+    vehicles relaxed by t_k >= 0 (the obstacle slack far stiffer: see
+    ``PlannerConfig.obstacle_slack_weight``).
 
 The quadratic (W, m, c) is assembled by the ADMM agent: goal stage cost, terminal cost and the
 augmented-Lagrangian terms of z_i and every z_{j->i}. Avoidance differs between backends:
@@ -56,9 +52,7 @@ class PredictionProblem:
     """Numeric data of one prediction. Arrays: W (N,), m (N, 2), const (float).
 
     ``sep_normals`` (S, N, 2) and ``sep_rhs`` (S, N) encode n . p_k >= rhs for the other
-    vehicles; ``sep_active`` (S,) masks unused slots; ``sep_contact_rhs`` (S, N), the same rows'
-    right-hand sides for contact (two radii, no margins), None for no contact rows.
-    ``obstacles`` has at most the
+    vehicles; ``sep_active`` (S,) masks unused slots. ``obstacles`` has at most the
     predictor's number of obstacle slots; ``t0_s`` is the time of row 0; ``clearance_m`` is
     the required obstacle clearance (radius + margin); ``destination_m`` sets the headings of
     the escape tilt.
@@ -76,7 +70,6 @@ class PredictionProblem:
     sep_rhs: np.ndarray
     sep_active: np.ndarray
     destination_m: np.ndarray
-    sep_contact_rhs: np.ndarray | None = None
 
 
 class _Base:
@@ -124,11 +117,9 @@ class _Base:
         val = float(np.sum(self.r_in * np.sum(u * u, axis=1)))
         val += float(np.sum(prob.W * np.sum(p * p, axis=1)) - 2.0 * np.sum(prob.m * p))
         val += prob.const
-        N = self.N  # obstacle slacks, separation slacks, then contact slacks
-        s_obs, s_sep, s_con = s[:N], s[N:2 * N], s[2 * N:]
+        s_obs, s_sep = s[: self.N], s[self.N:]  # obstacle slacks, then separation slacks
         val += self.obstacle_slack_weight * float(np.sum(s_obs * s_obs + s_obs))
         val += self.slack_weight * float(np.sum(s_sep * s_sep + s_sep))
-        val += self.obstacle_slack_weight * float(np.sum(s_con * s_con + s_con))
         return val
 
     def hard_violation(self, prob: PredictionProblem, u: np.ndarray, vel: np.ndarray) -> float:
@@ -163,12 +154,11 @@ class _Layout:
 
     def __init__(self, *, N: int, ts: float, n_obs: int, n_sep: int, amax: float, vmax: float,
                  solver: str) -> None:
-        self.nv = 7 * N  # [u_x, u_y, p_x, p_y, s_obstacles, s_vehicles, s_contact]
+        self.nv = 6 * N  # [u_x, u_y, p_x, p_y, s_obstacles, s_vehicles]
         U = lambda k, ax: ax * N + k  # noqa: E731
         P = lambda k, ax: 2 * N + ax * N + k  # noqa: E731
         SL = lambda k: 4 * N + k  # noqa: E731
         SV = lambda k: 5 * N + k  # noqa: E731
-        SC = lambda k: 6 * N + k  # noqa: E731
         rows: list[int] = []
         cols: list[int] = []
         vals: list[float] = []
@@ -228,14 +218,6 @@ class _Layout:
                 self.sep_idx[j, k, 0] = put(r, P(k, 0), 0.0)
                 self.sep_idx[j, k, 1] = put(r, P(k, 1), 0.0)
                 put(r, SV(k), 1.0)
-                r += 1
-        self.con_row0 = r  # contact rows: the separation rows' normals, their own slack
-        self.con_idx = np.zeros((n_sep, N, 2), dtype=int)
-        for j in range(n_sep):
-            for k in range(N):
-                self.con_idx[j, k, 0] = put(r, P(k, 0), 0.0)
-                self.con_idx[j, k, 1] = put(r, P(k, 1), 0.0)
-                put(r, SC(k), 1.0)
                 r += 1
         self.nr = r
         rows_a, cols_a = np.array(rows), np.array(cols)
@@ -307,7 +289,7 @@ class QpPredictor(_Base):
         N = self.N
         self.updates = int(hyperplane_updates)
         self.solver_name = solver
-        self.nv = 7 * N
+        self.nv = 6 * N
         lbx = np.full(self.nv, -_INF)
         lbx[4 * N:] = 0.0
         self._lbx = ca.DM(lbx)
@@ -316,12 +298,10 @@ class QpPredictor(_Base):
         self._hdiag[0:N] = 2.0 * self.r_in
         self._hdiag[N:2 * N] = 2.0 * self.r_in
         self._hdiag[4 * N:5 * N] = 2.0 * self.obstacle_slack_weight
-        self._hdiag[5 * N:6 * N] = 2.0 * self.slack_weight
-        self._hdiag[6 * N:] = 2.0 * self.obstacle_slack_weight
+        self._hdiag[5 * N:] = 2.0 * self.slack_weight
         self._g = np.zeros(self.nv)
         self._g[4 * N:5 * N] = self.obstacle_slack_weight
-        self._g[5 * N:6 * N] = self.slack_weight
-        self._g[6 * N:] = self.obstacle_slack_weight
+        self._g[5 * N:] = self.slack_weight
         self._h_cache: dict[bytes, ca.DM] = {}
         self._buffers: dict[tuple[int, int], tuple[_Layout, tuple]] = {}
         self._get(self.O, self.S)  # build the full layout now: fail early on a bad solver
@@ -386,11 +366,7 @@ class QpPredictor(_Base):
             uba[r0:r1] = (offsets[:n_o] - prob.clearance_m).reshape(-1)
         if n_s:
             vals[lay.sep_idx] = prob.sep_normals[:n_s]
-            r2 = lay.con_row0
-            lba[r1:r2] = prob.sep_rhs[:n_s].reshape(-1)
-            vals[lay.con_idx] = prob.sep_normals[:n_s]
-            lba[r2:] = (-_INF if prob.sep_contact_rhs is None
-                        else prob.sep_contact_rhs[:n_s].reshape(-1))
+            lba[r1:] = prob.sep_rhs[:n_s].reshape(-1)
         hd = self._hdiag
         hd[2 * N:3 * N] = 2.0 * prob.W
         hd[3 * N:4 * N] = 2.0 * prob.W
@@ -414,7 +390,7 @@ class QpPredictor(_Base):
             return _failed(N, 0.0, SolveStatus.ERROR), iters
         u = np.column_stack([w[0:N], w[N:2 * N]])
         s_all = np.maximum(w[4 * N:], 0.0)
-        s, sv, sc = s_all[:N], s_all[N:2 * N], s_all[2 * N:]
+        s, sv = s_all[:N], s_all[N:]
         pos, vel = self.plan_from_inputs(p0, v0, u)
         # our own residual check (the status alone is not trusted): rows evaluated on the
         # rollout of u, with the solver's slacks
@@ -426,12 +402,8 @@ class QpPredictor(_Base):
             viol = max(viol, float(np.max(ex[active])))
         if np.any(prob.sep_active):
             sn = prob.sep_normals
-            at = sn[..., 0] * p[None, :, 0] + sn[..., 1] * p[None, :, 1]
-            ex = prob.sep_rhs - at - sv[None]
+            ex = prob.sep_rhs - (sn[..., 0] * p[None, :, 0] + sn[..., 1] * p[None, :, 1]) - sv[None]
             viol = max(viol, float(np.max(ex[prob.sep_active])))
-            if prob.sep_contact_rhs is not None:
-                ex = prob.sep_contact_rhs - at - sc[None]
-                viol = max(viol, float(np.max(ex[prob.sep_active])))
         if stats.get("success", False):
             status = SolveStatus.CONVERGED
         elif "infeas" in status_text.lower():
@@ -456,7 +428,6 @@ class IpoptPredictor(_Base):
         u = ca.SX.sym("u", N, 2)
         s = ca.SX.sym("s", N)
         sv = ca.SX.sym("sv", N)
-        sc = ca.SX.sym("sc", N)
         a = ca.SX.sym("a", O * N, 2)
         b = ca.SX.sym("b", O * N)
         p0 = ca.SX.sym("p0", 2)
@@ -468,7 +439,6 @@ class IpoptPredictor(_Base):
         clear = ca.SX.sym("clear")
         sepn = ca.SX.sym("sepn", S * N, 2)
         seprhs = ca.SX.sym("seprhs", S * N)
-        conrhs = ca.SX.sym("conrhs", S * N)
         smask = ca.SX.sym("smask", S)
         Bp = ca.DM(self.Bp)
         Bv = ca.DM(self.Bv)
@@ -481,7 +451,6 @@ class IpoptPredictor(_Base):
         f += ca.sum1(W * (px ** 2 + py ** 2)) - 2.0 * ca.sum1(m[:, 0] * px + m[:, 1] * py)
         f += self.obstacle_slack_weight * ca.sum1(s ** 2 + s)
         f += self.slack_weight * ca.sum1(sv ** 2 + sv)
-        f += self.obstacle_slack_weight * ca.sum1(sc ** 2 + sc)
         g, lbg, ubg = [], [], []
         ah, vh = self.amax * _OCT_SCALE, self.vmax * _OCT_SCALE
         for d in range(4):
@@ -513,18 +482,14 @@ class IpoptPredictor(_Base):
                                      - seprhs[row]))
                 lbg.append(0.0)
                 ubg.append(_INF)
-                g.append(smask[j] * (sepn[row, 0] * px[k] + sepn[row, 1] * py[k] + sc[k]
-                                     - conrhs[row]))
-                lbg.append(0.0)
-                ubg.append(_INF)
-        x = ca.vertcat(ca.vec(u), s, sv, sc, ca.vec(a), b)
+        x = ca.vertcat(ca.vec(u), s, sv, ca.vec(a), b)
         par = ca.vertcat(p0, v0, W, ca.vec(m), ca.vec(corners), omask, clear, ca.vec(sepn),
-                         seprhs, conrhs, smask)
+                         seprhs, smask)
         self.nx = int(x.shape[0])
         self._lbg = np.array(lbg)
         self._ubg = np.array(ubg)
         self._lbx = np.full(self.nx, -_INF)
-        self._lbx[2 * N:5 * N] = 0.0
+        self._lbx[2 * N:4 * N] = 0.0
         self._ubx = np.full(self.nx, _INF)
         opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
                 "ipopt.max_iter": int(max_iter), "ipopt.tol": float(tol),
@@ -554,15 +519,12 @@ class IpoptPredictor(_Base):
                 prob.p0, prob.v0, prob.W, prob.m.reshape(-1, order="F"),
                 corners.reshape(-1, order="F"), active.astype(float), [prob.clearance_m],
                 prob.sep_normals.reshape(S * N, 2).reshape(-1, order="F"),
-                prob.sep_rhs.reshape(-1),
-                (np.full(S * N, -1e9) if prob.sep_contact_rhs is None  # no contact rows
-                 else prob.sep_contact_rhs.reshape(-1)),
-                prob.sep_active.astype(float)])
+                prob.sep_rhs.reshape(-1), prob.sep_active.astype(float)])
             x0 = np.zeros(self.nx)
             if warm_u is not None:
                 x0[0:2 * N] = warm_u.reshape(-1, order="F")
-            x0[5 * N:5 * N + 2 * O * N] = normals.reshape(O * N, 2).reshape(-1, order="F")
-            x0[5 * N + 2 * O * N:] = offsets.reshape(-1) - 1e-3
+            x0[4 * N:4 * N + 2 * O * N] = normals.reshape(O * N, 2).reshape(-1, order="F")
+            x0[4 * N + 2 * O * N:] = offsets.reshape(-1) - 1e-3
             out = self._solver(x0=x0, p=par, lbx=self._lbx, ubx=self._ubx, lbg=self._lbg,
                                ubg=self._ubg)
             stats = self._solver.stats()
@@ -574,7 +536,7 @@ class IpoptPredictor(_Base):
         if not np.all(np.isfinite(w)):
             return _failed(N, elapsed)
         u = w[0:2 * N].reshape(N, 2, order="F")
-        s = np.maximum(w[2 * N:5 * N], 0.0)
+        s = np.maximum(w[2 * N:4 * N], 0.0)
         pos, vel = self.plan_from_inputs(prob.p0, prob.v0, u)
         gval = np.asarray(out["g"]).reshape(-1)
         viol = float(max(np.max(self._lbg - gval), np.max(gval - self._ubg), 0.0))

@@ -36,7 +36,7 @@ def _separation_rhs(ages: dict[int, float] | None) -> np.ndarray:
     a.set_goal(np.array([10.0, 0.0]))
     other = np.column_stack([np.linspace(1.0, 3.0, a.H), np.zeros(a.H)])
     a.begin_step(0, 0.0, np.zeros(2), np.zeros(2), (), {1: other}, ages)
-    _normals, rhs, _contact, active = a._sep
+    _normals, rhs, active = a._sep
     assert active[0] and not active[1:].any()
     return rhs[0].copy()
 

@@ -177,9 +177,10 @@ def failure_reason(summary: Mapping | None, exit_code: int | None, *, wall_timeo
         parts.append(f"hit the wall-clock cap ({wall_timeout_s:.0f} s)")
     if summary.get("collisions"):
         parts.append(f"{len(summary['collisions'])} collision(s)")
-    if summary.get("time_to_destination_s") is None:
-        live = int(summary.get("n_agents", 0)) - len(summary.get("killed") or [])
-        parts.append(f"not arrived ({len(summary.get('arrived') or [])}/{live} live vehicles "
+    live = int(summary.get("n_agents", 0)) - len(summary.get("killed") or [])
+    arrived = len(summary.get("arrived") or [])
+    if summary.get("time_to_destination_s") is None or arrived < live:
+        parts.append(f"not arrived ({arrived}/{live} live vehicles "
                      f"at {float(summary.get('sim_s') or 0.0):.0f} s)")
     if summary.get("problems"):
         parts.append(f"{len(summary['problems'])} process(es) exited unexpectedly")

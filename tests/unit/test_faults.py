@@ -124,6 +124,10 @@ def test_failure_reasons():
     r = faults.failure_reason(_summary(success=False, t=None, wall_s=301.0), 1,
                               wall_timeout_s=300.0)
     assert r.startswith("hit the wall-clock cap (300 s); not arrived")
+    # the swarm arrived, one vehicle short of its slot
+    short = dict(_summary(success=False), arrived=[1, 2, 3, 4, 5], sim_s=28.2)
+    assert faults.failure_reason(short, 1, wall_timeout_s=300.0) == \
+        "not arrived (5/6 live vehicles at 28 s)"
     assert "no summary.json" in faults.failure_reason(None, -9, wall_timeout_s=300.0)
     assert "killed" in faults.failure_reason(None, -9, wall_timeout_s=300.0, killed_at_cap=True)
 

@@ -53,6 +53,18 @@ class FakeSwarm:
         with self._lock:
             return self.got[i][-1] if self.got[i] else None
 
+    def wait_ground(self, *, alive: bool = True, timeout_s: float = 10.0) -> None:
+        """Until this session sees the ground station's liveliness token (``alive=False``: its
+        end). A SwarmBus declares its subscriptions before its token, and Zenoh delivers one
+        session's declarations in order, so once the token is seen a step published here is
+        delivered to the ground station: on a loaded machine its subscriptions can otherwise
+        still be on the way when the vehicles of a peer it already sees publish."""
+        if alive:
+            ok = self.bus.wait_alive({wire.GROUND_ID}, timeout_s)
+        else:
+            ok = self.bus.wait_gone({wire.GROUND_ID}, timeout_s)
+        assert ok, f"the fake swarm did not see the ground station {'come' if alive else 'go'}"
+
     def step(self, k: int, partition, positions, epochs) -> None:
         group_of = {i: tuple(sorted(g)) for g in partition for i in g}
         t_s = k * self.sc.planner.ts_s

@@ -29,6 +29,7 @@ def test_controller_epoch_bump_resend_and_restart(tower) -> None:
     try:
         assert gs.bus.wait_alive(set(range(n)), 10.0), "ground station never saw the swarm"
         assert gs.t.wait_for_peers(1, 10.0)
+        swarm.wait_ground()
         whole = [list(range(n))]
         pos = {i: p for i, p in enumerate(tower.start_positions() + np.array([8.0, 0.0]))}
         left = [i for i in range(n) if pos[i][1] > 0]
@@ -60,9 +61,11 @@ def test_controller_epoch_bump_resend_and_restart(tower) -> None:
 
         # restart: a new controller rebuilds epoch 1 from the reports and stays quiet ...
         gs.close()
+        swarm.wait_ground(alive=False)
         gs2 = GroundStation(tower, PORT_GS2, PORT_SWARM, resend_s=0.2)
         assert gs2.bus.wait_alive(set(range(n)), 10.0)
         assert gs2.t.wait_for_peers(1, 10.0)
+        swarm.wait_ground()
         seen = sum(len(v) for v in swarm.got.values())
         swarm.step(4, [left, right], pos, 1)
         wait_until(lambda: gs2.ctl.core.stats.steps_complete >= 1, what="rebuild")

@@ -39,6 +39,7 @@ def recording(tmp_path_factory) -> Path:
     try:
         assert gs.bus.wait_alive(set(range(n)), 10.0)
         assert rec_t.wait_for_peers(1, 10.0) and gs.t.wait_for_peers(1, 10.0)
+        swarm.wait_ground()
         wait_until(lambda: recorder.counts().liveliness >= n, what="recorder sees the swarm")
         rng = np.random.default_rng(5)
         base = sc.start_positions()
@@ -74,8 +75,10 @@ def recording(tmp_path_factory) -> Path:
         # the ground station restarts: the new one rebuilds epoch 2 and answers the next split
         changes = recorder.counts().liveliness
         gs.close()
+        swarm.wait_ground(alive=False)
         gs = GroundStation(sc, PORT_GS2, PORT_SWARM, resend_s=0.3)
         assert gs.bus.wait_alive(set(range(n)), 10.0) and gs.t.wait_for_peers(1, 10.0)
+        swarm.wait_ground()
         # (its token went and came back before it hears anything, as in the recording's order)
         wait_until(lambda: recorder.counts().liveliness >= changes + 2, what="restart recorded")
         step(whole, 24.0, 2)

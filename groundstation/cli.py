@@ -182,10 +182,13 @@ def _open_bus(args: argparse.Namespace, scenario: Scenario, role: str, self_id: 
                            swarm_id=args.swarm_id, self_id=self_id, lossless=lossless)
 
 
-def _open_transport(args: argparse.Namespace, scenario: Scenario, role: str, *,
+def _open_transport(args: argparse.Namespace, scenario: Scenario | None, role: str, *,
                     lossless: bool = False) -> ZenohTransport:
+    # without a scenario (the swarm is found on the network) the vehicle count is unknown: the
+    # port plan's largest swarm
+    count = scenario.vehicles.count if scenario is not None else MAX_MESH_AGENTS
     return open_transport(config_file=args.zenoh_config, base_port=args.zenoh_base_port,
-                          count=scenario.vehicles.count, role=role, lossless=lossless)
+                          count=count, role=role, lossless=lossless)
 
 
 # ---------------------------------------------------------------- commands
@@ -214,7 +217,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 def cmd_monitor(args: argparse.Namespace) -> int:
     key = SwarmKey.load(args.key)
     scenario = _live_scenario(args)
-    transport = _open_live(args, scenario, "monitor")
+    transport = _open_transport(args, scenario, "monitor")
     try:
         return _monitor(args, transport, scenario, key)
     finally:
@@ -226,13 +229,6 @@ def _live_scenario(args: argparse.Namespace) -> Scenario | None:
     if args.scenario is None and (args.count is not None or args.overrides):
         raise ConfigError("-n/--set need --scenario (else the swarm is found on the network)")
     return _scenario(args) if args.scenario is not None else None
-
-
-def _open_live(args: argparse.Namespace, scenario: Scenario | None, role: str) -> ZenohTransport:
-    # without a scenario the vehicle count is unknown: the port plan's largest swarm
-    count = scenario.vehicles.count if scenario is not None else MAX_MESH_AGENTS
-    return open_transport(config_file=args.zenoh_config, base_port=args.zenoh_base_port,
-                          count=count, role=role)
 
 
 def _find_swarm(args: argparse.Namespace, transport: ZenohTransport, scenario: Scenario | None,
@@ -357,7 +353,7 @@ def cmd_foxglove(args: argparse.Namespace) -> int:
     key = SwarmKey.load(args.key)
     scenario = _live_scenario(args)
     stop = _stop_on_signals()
-    transport = _open_live(args, scenario, args.role)
+    transport = _open_transport(args, scenario, args.role)
     try:
         found = _find_swarm(args, transport, scenario, "foxglove")
         if found is None:

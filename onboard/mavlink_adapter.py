@@ -528,7 +528,7 @@ class Autopilot:
         if info.flavour == "px4":
             self._wait(prestream_s, lambda: False)
             if takeoff_alt_m is not None:
-                self._arm(deadline, require_control=False)
+                self._arm(deadline)
                 self._takeoff_px4(takeoff_alt_m, deadline)
             self._control_and_arm("OFFBOARD", deadline)
         elif info.flavour == "ardupilot":
@@ -595,7 +595,7 @@ class Autopilot:
         until ``deadline`` instead of waiting for it to come back by itself."""
         while True:
             self._set_mode_until(mode_name, deadline)
-            self._arm(deadline, require_control=False)
+            self._arm(deadline)
             if self._in_control():
                 return
             if self._clock() >= deadline:
@@ -607,12 +607,10 @@ class Autopilot:
             log.warning("the autopilot left %s while arming (now %s; it said %r); asking again",
                         mode_name, self._mode_name(), self._fresh_texts())
 
-    def _arm(self, deadline: float, *, require_control: bool) -> None:
-        if require_control:
-            done = lambda: self._armed() and self._in_control()  # noqa: E731
-        else:
-            done = self._armed
-        self._command_until("arm", mavlink.MAV_CMD_COMPONENT_ARM_DISARM, (1.0,), done, deadline)
+    def _arm(self, deadline: float) -> None:
+        """Arm, in whatever mode (:meth:`_control_and_arm` checks the mode afterwards)."""
+        self._command_until("arm", mavlink.MAV_CMD_COMPONENT_ARM_DISARM, (1.0,), self._armed,
+                            deadline)
 
     def _takeoff_px4(self, alt_m: float, deadline: float) -> None:
         target_amsl = math.nan

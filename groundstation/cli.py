@@ -9,6 +9,9 @@
     swarm-gs report   RUN_DIR [--animate]     trajectories.png (and .gif) and a summary
     swarm-gs foxglove [--port 8765]           serve the live swarm (found on the network) to Foxglove
     swarm-gs export-foxglove IN.mcap OUT.mcap a recording's Foxglove topics (scene, plots)
+    swarm-gs cmd KIND [X Y] [--vehicles I,J]  an operator command (takeoff, hold, resume, goto X
+                                              Y, return, land); waits for every vehicle's answer
+    swarm-gs router   [--zenoh-config F]      a Zenoh router for vehicles that are its clients
 
 Common options: --scenario, --swarm-id, --zenoh-config FILE, --zenoh-base-port, --key FILE.
 
@@ -29,6 +32,13 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
+from groundstation.commands import (
+    CommandIssuer,
+    CommandKeys,
+    CommandSpec,
+    describe,
+    parse_vehicles,
+)
 from groundstation.controller import Controller, open_ground_bus
 from groundstation.foxglove_io import export_recording, recording_scenario, serve
 from groundstation.monitor import (
@@ -44,6 +54,7 @@ from groundstation.monitor import (
 )
 from groundstation.replay import infer_scenario, verify_recording
 from groundstation.report import AnimationOptions, render_report
+from groundstation.router import add_router_arguments, run_router
 from onboard.auth import INSECURE_FLAG, SwarmKey
 from onboard.errors import ConfigError
 from onboard.recording import (
@@ -61,7 +72,7 @@ from onboard.transport.zenoh_transport import (
     ZenohTransport,
     open_transport,
 )
-from onboard.wire import GROUND_ID, check_swarm_id
+from onboard.wire import COMMAND_KINDS, GROUND_ID, check_swarm_id
 
 log = logging.getLogger("groundstation")
 
@@ -145,11 +156,27 @@ def build_parser() -> argparse.ArgumentParser:
     fx.add_argument("--host", default="127.0.0.1", help="address to serve on")
     fx.add_argument("--port", type=int, default=8765, help="WebSocket port")
     fx.add_argument("--role", default="extra0", help="mesh role whose port it listens on")
+    c = sub.add_parser("cmd", help="send an operator command and wait for the answers")
+    _common(c)
+    c.add_argument("kind", choices=COMMAND_KINDS, help="the command")
+    c.add_argument("goal", nargs="*", type=float, metavar="X Y",
+                   help="goto: the new goal (formation centre) [m, x north, y east]")
+    c.add_argument("--formation", default="", help="goto: the formation to fly (default the "
+                                                   "scenario's)")
+    c.add_argument("--vehicles", default=None, metavar="I,J",
+                   help="the vehicles addressed (default every vehicle of the scenario)")
+    c.add_argument("--timeout", type=float, default=5.0,
+                   help="wait this long for the answers [s]")
+    c.add_argument("--role", default="extra1", help="mesh role whose port it listens on")
+    c.add_argument(INSECURE_FLAG, action="store_true",
+                   help="send the command unsigned (a swarm flying without a key)")
     ex = sub.add_parser("export-foxglove", help="write a recording's Foxglove topics to MCAP")
     _common(ex)
     ex.set_defaults(scenario=None)  # default: the recording's own
     ex.add_argument("file", help="MCAP recording (traffic.mcap of a run)")
     ex.add_argument("out", help="MCAP file to write (foxglove.mcap)")
+    ro = sub.add_parser("router", help="run a Zenoh router for vehicles that are its clients")
+    add_router_arguments(ro)
     return p
 
 
@@ -268,7 +295,13 @@ def _monitor(args: argparse.Namespace, transport: ZenohTransport, scenario: Scen
             print("\n".join(snapshot_lines(model)))
             return 0
         signal.signal(signal.SIGTERM, lambda *_: stop.set())
-        return run_live(model, rate_hz=args.rate, stop=stop)
+        issuer = CommandIssuer(transport, swarm_id, key=key)
+        issuer.start()
+        keys = CommandKeys(issuer, lambda: range(expected))
+        try:
+            return run_live(model, rate_hz=args.rate, stop=stop, commands=keys)
+        finally:
+            issuer.close()
     finally:
         bus.close()
 
@@ -378,9 +411,41 @@ def cmd_export_foxglove(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_command(args: argparse.Namespace) -> int:
+    """``swarm-gs cmd``: exit 0 when every addressed vehicle accepted, 1 when one refused or did
+    not answer within ``--timeout`` (named on stderr), 2 on bad arguments."""
+    if args.kind == "goto":
+        if len(args.goal) != 2:
+            raise ConfigError("goto: expected the goal as two numbers X Y [m]")
+        spec = CommandSpec("goto", (args.goal[0], args.goal[1]), args.formation,
+                           parse_vehicles(args.vehicles))
+    else:
+        if args.goal:
+            raise ConfigError(f"{args.kind}: takes no goal")
+        spec = CommandSpec(args.kind, None, "", parse_vehicles(args.vehicles))
+    scenario = _scenario(args)
+    key = SwarmKey.load_for_publisher(args.key, insecure=args.insecure)
+    transport = _open_transport(args, scenario, args.role)
+    issuer = CommandIssuer(transport, args.swarm_id or scenario.swarm_id, key=key)
+    try:
+        issuer.start()
+        item = issuer.issue(spec, range(scenario.vehicles.count))
+        missing = issuer.wait_acks(item, args.timeout)
+        line = describe(item, missing)
+        if missing or item.refused:
+            print(f"swarm-gs cmd: {line}", file=sys.stderr)
+            return 1
+        print(line)
+        return 0
+    finally:
+        issuer.close()
+        transport.close()
+
+
 COMMANDS = {"run": cmd_run, "monitor": cmd_monitor, "record": cmd_record, "replay": cmd_replay,
             "report": cmd_report, "foxglove": cmd_foxglove,
-            "export-foxglove": cmd_export_foxglove}
+            "export-foxglove": cmd_export_foxglove, "cmd": cmd_command,
+            "router": lambda args: run_router(args, _stop_on_signals())}
 
 
 def main(argv: Sequence[str] | None = None) -> int:

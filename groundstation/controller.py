@@ -36,6 +36,7 @@ to a ``SwarmBus`` (signing, if a key is configured, is the bus's job).
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import threading
 import time
@@ -47,6 +48,7 @@ import numpy as np
 from groundstation.allocator import allocate
 from onboard import wire
 from onboard.auth import SwarmKey
+from onboard.commands import CommandGate
 from onboard.planner.grouping import Partition, change_kind, mutual_components, views_agree
 from onboard.scenario import Scenario
 from onboard.transport.bus import SwarmBus
@@ -147,6 +149,22 @@ class ControllerCore:
         self._lost: set[int] = set()
         self._first_view_s: float | None = None
         self.last_view_s: dict[int, float] = {}  # vehicle -> controller time of its newest view
+        # operator goto/return: the goal the allocator places the formations at, and the
+        # command not yet turned into assignments
+        self.goal_scenario = scenario
+        self.command_seq = 0
+        self._goto: wire.Command | None = None
+
+    def on_command(self, cmd: wire.Command) -> bool:
+        """An accepted operator command (:mod:`onboard.commands`): a ``goto`` or ``return`` to
+        every vehicle becomes the next epoch of assignments (every group re-allocated at the
+        new goal, as after a split or merge) at the first complete step from which its
+        vehicles can fly it by its ``apply_step``. True if taken."""
+        if cmd.kind not in ("goto", "return") or cmd.targets or cmd.cmd_seq <= self.command_seq:
+            return False
+        self.command_seq = cmd.cmd_seq
+        self._goto = cmd
+        return True
 
     # ------------------------------------------------------------ inputs
 
@@ -343,6 +361,19 @@ class ControllerCore:
                     log.info("rebuilt: epoch %d with views in transition; issuing the next "
                              "epoch", top)
                     return self._issue(k, views, mutual_components(member_views))
+        delay = self.scenario.planner.assignment_delay_steps
+        goto = self._goto
+        if goto is not None and (goto.apply_step < 0 or k + delay >= goto.apply_step):
+            self._goto = None
+            goal = (goto.goal_m if goto.kind == "goto"
+                    else np.asarray(self.scenario.vehicles.formation.center, dtype=float))
+            self.goal_scenario = dataclasses.replace(
+                self.scenario, goal=dataclasses.replace(
+                    self.scenario.goal, center=(float(goal[0]), float(goal[1]))))
+            log.info("step %d: %s to %s: re-allocating every group", k, goto.kind,
+                     np.round(goal, 2).tolist())
+            return self._issue(k, views, mutual_components(member_views), kind=goto.kind,
+                               apply_step=max(k + delay, goto.apply_step))
         group_of = {i: g for g in self.partition for i in g}
         # a change confirmed by a vehicle that flies the current epoch (older views predate it)
         confirmed = [i for i, v in views.items()
@@ -368,7 +399,8 @@ class ControllerCore:
         obstacles = self.world.obstacles if self.world is not None else self.scenario.obstacles_at_start()
         return tuple(o.at(t_s) for o in obstacles)
 
-    def _issue(self, k: int, views: Mapping[int, View], partition: Partition) -> list[wire.Assignment]:
+    def _issue(self, k: int, views: Mapping[int, View], partition: Partition, *,
+               kind: str | None = None, apply_step: int | None = None) -> list[wire.Assignment]:
         t_s = max(v.t_s for v in views.values())
         ids = [i for g in partition for i in g]
         pos = self._positions_at({i: views[i].step if i in views else k for i in ids})
@@ -379,7 +411,7 @@ class ControllerCore:
             return []
         obstacles = self._obstacles(t_s)
         try:
-            plans = allocate(partition, pos, self.scenario,
+            plans = allocate(partition, pos, self.goal_scenario,
                              blocking_obstacles=[o for o in obstacles if o.blocks_radio],
                              obstacles=obstacles, t_s=t_s)
         except ValueError as e:
@@ -391,7 +423,7 @@ class ControllerCore:
         self.partition = partition
         self.history.append((self.epoch, partition))
         self.stats.epochs_issued += 1
-        kind = "confirm" if partition == old else change_kind(old, partition)
+        kind = kind or ("confirm" if partition == old else change_kind(old, partition))
         self._event(t_s, kind, f"epoch {self.epoch}: groups {[list(g) for g in partition]}")
         out = []
         for i in sorted(plans):
@@ -406,7 +438,8 @@ class ControllerCore:
                 destination_m=np.asarray(p.destination_m, dtype=float),
                 group_center_m=np.asarray(p.group_center_m, dtype=float),
                 offsets_m={int(j): np.asarray(v, dtype=float) for j, v in p.offsets_m.items()},
-                apply_step=int(k) + self.scenario.planner.assignment_delay_steps,
+                apply_step=int(k) + self.scenario.planner.assignment_delay_steps
+                if apply_step is None else int(apply_step),
             ))
         return out
 
@@ -476,6 +509,23 @@ class Controller:
         self.bus.on(wire.Telemetry, self._on_telemetry)
         self.bus.on(wire.WorldMsg, self._on_world)
         self.bus.on_liveliness(lambda _ident, _alive: self._wake.set())
+        # operator commands: a goto or return becomes a new epoch (judged as a vehicle does)
+        self._gate = CommandGate(wire.GROUND_ID, key=self.bus.key)
+        try:
+            self._cmd_sub = self.bus.transport.subscribe(wire.key_command(self.bus.swarm_id),
+                                                         self._on_command)
+        except Exception as e:  # a transport without subscriptions (a test double)
+            log.warning("no operator commands: %s", e)
+
+    def _on_command(self, _key: str, payload: bytes) -> None:
+        try:
+            cmd, _ack = self._gate.judge(payload)
+            if cmd is not None:
+                with self._lock:
+                    self.core.on_command(cmd)
+                self._wake.set()
+        except Exception:  # never into the transport's thread
+            log.exception("operator command could not be handled")
 
     def _alive(self) -> set[int] | None:
         try:

@@ -398,8 +398,9 @@ _BOTTOM_LINES = 9  # the map's height: groups and events share it, so 12 vehicle
 _GROUP_STYLES = ("cyan", "magenta", "green", "yellow", "blue", "red", "bright_white")
 
 
-def render(model: MonitorModel) -> Group:
-    """The dashboard as one ``rich`` renderable (fits 80x24 for up to ~12 vehicles)."""
+def render(model: MonitorModel, status: str = "") -> Group:
+    """The dashboard as one ``rich`` renderable (fits 80x24 for up to ~12 vehicles);
+    ``status``: a line under the header (the operator commands' keys and answers)."""
     obstacles = model.obstacles()
     rows = model.rows()
     t = model.sim_time_s()
@@ -448,6 +449,8 @@ def render(model: MonitorModel) -> Group:
     bottom.add_column(width=42, no_wrap=True)
     bottom.add_column(no_wrap=True)
     bottom.add_row(side, Text("\n".join(ascii_map(model)), style="white on grey11"))
+    if status:
+        head.append("\n " + status[:78], style="bold yellow")
     return Group(head, table, bottom)
 
 
@@ -486,19 +489,27 @@ class _Keys:
 
 
 def run_live(model: MonitorModel, *, rate_hz: float = 5.0, stop: threading.Event | None = None,
-             stdin=None, console=None) -> int:
-    """Show the dashboard until q, Ctrl-C or ``stop``; the terminal is restored on every exit."""
+             stdin=None, console=None, commands=None) -> int:
+    """Show the dashboard until q, Ctrl-C or ``stop``; the terminal is restored on every exit.
+    ``commands`` (a :class:`groundstation.commands.CommandKeys`): every other key goes to it,
+    and its status line is shown."""
     stop = stop or threading.Event()
     console = console or Console()
     keys = _Keys(stdin or sys.stdin)
     period = 1.0 / rate_hz
     try:
-        with Live(render(model), console=console, screen=True, auto_refresh=False,
+        def status() -> str:
+            return commands.status() if commands is not None else ""
+
+        with Live(render(model, status()), console=console, screen=True, auto_refresh=False,
                   transient=True) as live:
             while not stop.is_set():
-                if "q" in keys.read(period).lower():
+                pressed = keys.read(period)
+                if "q" in pressed.lower():
                     break
-                live.update(render(model), refresh=True)
+                if commands is not None:
+                    commands.on_key(pressed)
+                live.update(render(model, status()), refresh=True)
     except KeyboardInterrupt:
         pass
     finally:

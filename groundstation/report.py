@@ -348,6 +348,13 @@ def _group_colour(members: tuple[int, ...], palette: dict[tuple[int, ...], str])
 def _event_points(data: RunData) -> list[tuple[str, float, np.ndarray]]:
     out = []
     for e in data.events:
+        if e.get("kind") == "command":  # an operator command: at the swarm's centre then
+            t = float(e["t"])
+            pts = [position_at(data, i, t) for i in sorted(data.paths)]
+            pts = [p for p in pts if p is not None]
+            if pts:
+                out.append((str(e.get("command", "command")), t, np.mean(pts, axis=0)))
+            continue
         if e.get("kind") not in ("split", "merge"):
             continue
         t = float(e["t"])
@@ -393,8 +400,10 @@ def _draw_events(ax, data: RunData, until_s: float | None, *, labels: bool = Tru
             continue
         if kind == "split":
             ax.plot(*p, marker="v", ms=9, color="tab:red", mec="black", zorder=8, ls="none")
-        else:
+        elif kind == "merge":
             ax.plot(*p, marker="D", ms=8, color="tab:blue", mec="black", zorder=8, ls="none")
+        else:  # an operator command
+            ax.plot(*p, marker="s", ms=8, color="tab:orange", mec="black", zorder=8, ls="none")
         if labels:
             ax.annotate(f"{kind} {t:.1f} s", p, xytext=(4, -11), textcoords="offset points",
                         fontsize=7, zorder=8)
@@ -544,6 +553,10 @@ def summary_lines(data: RunData) -> list[str]:
     lines.append(f"  splits {len(splits)}, merges {len(merges)}")
     for e in data.events:
         groups = " | ".join(",".join(map(str, g)) for g in e.get("groups", []))
+        if e.get("kind") == "command":
+            groups = f"{e.get('command', '')}, acknowledged by {e.get('acknowledged', [])}"
+            if e.get("missing"):
+                groups += f", missing {e['missing']}"
         lines.append(f"    t={float(e['t']):.1f} s {e['kind']}: {groups}")
     if data.malformed:
         lines.append(f"  undecodable samples skipped: {data.malformed}")

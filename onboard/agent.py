@@ -35,12 +35,15 @@ from typing import ParamSpec, TypeVar
 import numpy as np
 
 from onboard import wire
+from onboard.commands import CommandChannel
 from onboard.core import AgentCore, Outgoing, UpdateTimings
 from onboard.errors import AutopilotError
 from onboard.protocols import AgentBus, AutopilotLink, PositionSample
 from onboard.scenario import PlannerConfig, Scenario
 
 log = logging.getLogger(__name__)
+
+LAND_BELOW_MPS = 0.1  # command land: the autopilot lands the vehicle once it is this slow
 
 _P = ParamSpec("_P")
 _R = TypeVar("_R")
@@ -208,6 +211,10 @@ class OnboardAgent:
         self._state_period = 1.0 / 10.0
         self._connect_timeout_s = 30.0
         self.control_retakes = 0  # control taken again before the mission started
+        # operator commands (gs/cmd), judged and answered; started with the bus in run()
+        self.commands: CommandChannel | None = None
+        self._step_t_s = 0.0  # t_s of the latest control update
+        self._land_sent = False  # command land: the autopilot was told to land
 
     # ------------------------------------------------------------ time
 
@@ -227,6 +234,9 @@ class OnboardAgent:
             # one setpoint answers each position, so the position rate is the setpoint rate
             self.autopilot.request_rates(position_hz=self.cfg.setpoint_rate_hz)
             self.bus.start()
+            self.commands = CommandChannel(self.bus, self.id,
+                                           clock=lambda: (self._step, self._step_t_s))
+            self.commands.start()
             self._wait_ready(connect_timeout_s)
             self._connect_timeout_s = connect_timeout_s
             self.autopilot.start_control(connect_timeout_s)
@@ -294,6 +304,21 @@ class OnboardAgent:
                 self._publish_state(self.core.state_message(k, t_s, p, v))
             sp = self._setpoint(t_s, p)
             self.autopilot.send_velocity(sp, time_boot_ms=pos.time_boot_ms)
+            if (self.core.landing and not self._land_sent
+                    and float(np.hypot(*v)) < LAND_BELOW_MPS):
+                self._land()
+
+    def _land(self) -> None:
+        """Command ``land``, once held and slow: hand over to the autopilot's own land mode
+        (PX4 AUTO.LAND, ArduPilot LAND), which descends and disarms on the ground."""
+        self._land_sent = True
+        land = getattr(self.autopilot, "land", None)
+        ok = bool(land()) if land is not None else False
+        if ok:
+            log.info("agent %d: landing (autopilot land mode)", self.id)
+            self.core.handed_to_land()
+        else:
+            log.error("agent %d: the autopilot did not take the land mode; holding", self.id)
 
     def _take_control_again(self) -> None:
         """Before the mission has started (a lockstep simulator frozen at t = 0 until every
@@ -326,6 +351,8 @@ class OnboardAgent:
 
     def _shutdown(self) -> None:
         log.info("agent %d: stopping: hold", self.id)
+        if self.commands is not None:
+            self.commands.close()
         self.core.stopping()
         try:
             self.autopilot.hold()
@@ -361,7 +388,9 @@ class OnboardAgent:
         t_start = time.perf_counter()
         budget.start()
         bus.set_own_position(p)
-        self._publish_state(core.begin_update(k, t_s, p, v, bus.latest_assignment()))
+        self._step_t_s = t_s
+        command = self.commands.due(k) if self.commands is not None else None
+        self._publish_state(core.begin_update(k, t_s, p, v, bus.latest_assignment(), command))
         alive = bus.alive() - {self.id}
         (states, _), tm.waiting_ms = timed_ms(bus.wait_states, k, alive, budget.wait_s())
         core.states_arrived(states, alive, bus.latest_world())
@@ -381,4 +410,7 @@ class OnboardAgent:
         core.reports_arrived(reports)
         tm.total_ms = (time.perf_counter() - t_start) * 1e3
         self.timings.add(tm)
-        bus.publish(core.finish(tm, bus.counters))
+        counters = bus.counters
+        if self.commands is not None:
+            counters = {**counters, **self.commands.counters}
+        bus.publish(core.finish(tm, counters))

@@ -7,6 +7,10 @@
 A vehicle publishes to the swarm, so it refuses to start without a swarm key (``--key FILE`` or
 ``$SWARM_KEY``) unless ``--insecure`` is given: exit code 2 with a message naming the flags.
 The replay only reads a recording: its ``--key`` is optional.
+
+``--mavlink-key FILE`` signs the autopilot link (MAVLink 2 signing) and accepts only signed
+messages. Positions are put into the scenario's mission frame (``[world] origin_*``) from the
+origin the autopilot reports; without one the vehicle refuses to take control (exit code 3).
 """
 
 from __future__ import annotations
@@ -22,7 +26,9 @@ from onboard import wire
 from onboard.agent import OnboardAgent
 from onboard.auth import INSECURE_FLAG, SwarmKey
 from onboard.errors import ConfigError
+from onboard.geo import GeoPoint
 from onboard.mavlink_adapter import Autopilot
+from onboard.mavlink_signing import SigningKey
 from onboard.replay import replay_main
 from onboard.scenario import load_scenario
 from onboard.transport.bus import SwarmBus
@@ -51,6 +57,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--zenoh-base-port", type=int, default=DEFAULT_BASE_PORT,
                    help="port plan for one machine when no --zenoh-config is given")
     p.add_argument("--key", default=None, help="pre-shared swarm key file (else $SWARM_KEY)")
+    p.add_argument("--mavlink-key", default=None, metavar="FILE",
+                   help="MAVLink 2 signing key of the autopilot link (64 hex digits or a "
+                        "passphrase): sign every message sent, accept only signed ones")
     p.add_argument(INSECURE_FLAG, action="store_true",
                    help="run without a swarm key: send and accept messages unauthenticated")
     p.add_argument("--lockstep", action="store_true",
@@ -132,9 +141,14 @@ def run(args: argparse.Namespace) -> int:
     bus = SwarmBus(transport, scenario.swarm_id, args.id, key=key, link=link)
     url = args.mavlink or f"udpin:0.0.0.0:{scenario.sim.base_port + args.id}"
     # a lockstep simulator starved of CPU may fall silent for seconds: that is no lost autopilot
+    mavlink_key = SigningKey.from_file(args.mavlink_key) if args.mavlink_key else None
+    w = scenario.world
+    # positions into the mission frame about the scenario's origin: no origin, no control
     autopilot = Autopilot(url, target_system=args.id + 1,
                           max_speed_mps=scenario.vehicles.max_speed_mps,
-                          heartbeat_timeout_s=LOCKSTEP_HEARTBEAT_TIMEOUT_S if args.lockstep else 3.0)
+                          heartbeat_timeout_s=LOCKSTEP_HEARTBEAT_TIMEOUT_S if args.lockstep else 3.0,
+                          signing_key=mavlink_key,
+                          mission_origin=GeoPoint(w.origin_lat_deg, w.origin_lon_deg, w.origin_alt_m))
     stop = threading.Event()
 
     def _on_signal(signum, _frame) -> None:

@@ -246,6 +246,15 @@ class AgentCore:
         self.fallbacks = 0
         self.conflict_brakes = 0  # plans not flown because they came too close to another's
         self.plan: FlightPlan | None = None
+        # operator commands (onboard.commands): the newest one flown and what it asks
+        self.command_seq = 0
+        self.command_kind = ""
+        self.held = False  # hold (or land): brake and keep a hold point until resumed
+        self.landing = False  # land: the driver hands over to the autopilot's land mode
+        self.hold_point_m: np.ndarray | None = None
+        # while held: j -> (own hold point - j's), the formation the vehicles brake into
+        self.hold_offsets: dict[int, np.ndarray] = {}
+        self._hold_started = False  # a hold began at this update: its offsets are still due
         self._phase = _Phase.IDLE
         self._u: _Update | None = None
 
@@ -264,6 +273,11 @@ class AgentCore:
     def stopping(self) -> None:
         self.mode = "stopping"
 
+    def handed_to_land(self) -> None:
+        """The driver switched the autopilot to its land mode (command ``land``): the vehicle
+        descends and disarms on the ground; it stays held where it is."""
+        self.mode = "landing"
+
     def autopilot_lost(self, t_s: float) -> wire.AgentState:
         """No heartbeat of the autopilot: planning stops; returns the state to publish, stamped
         ``t_s`` (the driver's estimate of the time now: later than any state published
@@ -280,7 +294,7 @@ class AgentCore:
         if self.health & wire.HEALTH_AUTOPILOT_LOST:
             log.warning("agent %d: autopilot heartbeat back", self.id)
             self.health &= ~wire.HEALTH_AUTOPILOT_LOST
-            self.mode = "flying"
+            self.mode = "holding" if self.held else "flying"
 
     @property
     def iterations(self) -> int:
@@ -290,16 +304,25 @@ class AgentCore:
     # ------------------------------------------------------------ phases of one update
 
     def begin_update(self, step: int, t_s: float, pos_m: np.ndarray, vel_mps: np.ndarray,
-                     assignment: wire.Assignment | None) -> wire.AgentState:
+                     assignment: wire.Assignment | None,
+                     command: wire.Command | None = None) -> wire.AgentState:
         """Start control step ``step`` from the vehicle's own position and velocity at ``t_s``;
-        fly ``assignment`` (the newest one received, if any) once its step has come. Returns
-        the state of this step to publish; the driver then collects the states of this step."""
+        fly ``assignment`` (the newest one received, if any) once its step has come, and the
+        operator ``command`` (the newest accepted one due, if any). Returns the state of this
+        step to publish; the driver then collects the states of this step."""
         self._advance(_Phase.IDLE, _Phase.STATES)
         self._u = _Update(step, t_s, pos_m, vel_mps)
         self.step = step
         self.last_positions[self.id] = pos_m
         if assignment is not None:
             self._apply_assignment(step, assignment)
+        if command is not None:
+            self._apply_command(step, command, pos_m, vel_mps)
+        if self.held and not self._hold_started:
+            # the hold point follows the vehicle: where it stops braking from now. A point
+            # fixed once is overshot by the autopilot's lag and then flown back to at speed.
+            self.hold_point_m = self._stop_point(pos_m, vel_mps)
+            self.planner.set_goal(self.hold_point_m)
         return self.state_message(step, t_s, pos_m, vel_mps)
 
     def states_arrived(self, states: Mapping[int, wire.AgentState], alive: Iterable[int],
@@ -330,6 +353,8 @@ class AgentCore:
                                        self.heard_at.get(j, u.t_s))
         for j in u.alive:
             self.lost_agents.pop(j, None)
+        if self._hold_started:
+            self._set_hold_offsets(u)
         if world is None:
             u.obstacles = self._start_obstacles
             self.health |= wire.HEALTH_NO_WORLD
@@ -466,7 +491,7 @@ class AgentCore:
         inputs = wire.UpdateInputs(
             alive=tuple(sorted(u.alive)), states=u.states_used,
             xs=tuple(u.xs_used), duals=tuple(u.duals_used), reports=u.reports_used,
-            world_t_s=u.world_t_s, epoch=self.mission.epoch)
+            world_t_s=u.world_t_s, epoch=self.mission.epoch, command_seq=self.command_seq)
         self.updates += 1
         self._u = None
         log.debug("agent %d step %d: predict %.2f coord %.2f wait %.2f total %.2f ms, nb %s, "
@@ -524,6 +549,22 @@ class AgentCore:
                 worst = (j, d)
         return worst
 
+    def _hold_conflict(self, u: _Update, plan_m: np.ndarray) -> int | None:
+        """A vehicle whose newest plan (time-shifted to now; its position if none) the braking
+        path ``plan_m`` comes within the vehicle clearance of, over the horizon; None if none."""
+        limit = 2.0 * self.scenario.vehicles.radius_m + self.cfg.safety_margin_m
+        for j in sorted(self.heard | set(self.lost_agents)):
+            if j in self.lost_agents:
+                theirs = self._lost_path(j, u.t_s)
+            elif j in self.last_plans:
+                theirs = shift_plan(self.last_plans[j], max(0, self._plan_age_steps(j, u.t_s)))
+            else:
+                theirs = np.repeat(self.last_positions[j][None, :], len(plan_m), axis=0)
+            rows = min(len(theirs), len(plan_m))
+            if float(np.min(np.hypot(*(plan_m[:rows] - theirs[:rows]).T))) < limit:
+                return j
+        return None
+
     def _plan_age_steps(self, j: int, t_s: float) -> int:
         """Control periods from the start of ``j``'s newest known plan to ``t_s``."""
         return round((t_s - self.plan_times[j][0]) / self.cfg.ts_s)
@@ -555,6 +596,8 @@ class AgentCore:
         self.planner.set_neighbours({j: self._offset(j) for j in self.neighbours})
 
     def _offset(self, j: int) -> np.ndarray:
+        if self.held and j in self.hold_offsets:
+            return self.hold_offsets[j]
         off = self.mission.offsets_m.get(j)
         if off is not None:
             return np.asarray(off, dtype=float)
@@ -572,16 +615,93 @@ class AgentCore:
             log.warning("agent %d step %d: assignment epoch %d arrived late (for step %d)",
                         self.id, k, a.epoch, a.apply_step)
         self.mission = mission_from_assignment(a)
-        self.planner.set_goal(self.mission.destination_m)
+        self.planner.set_goal(self._goal_m())
         # the group view stays the vehicle's own (it may already have moved on); the assignment
         # gives the destination and the formation offsets
         log.info("agent %d: assignment epoch %d: group %d %s, destination %s", self.id, a.epoch,
                  a.group_id, self.mission.members, np.round(self.mission.destination_m, 2))
 
+    def _goal_m(self) -> np.ndarray:
+        """Where the planner steers: the hold point while held, else the mission's slot."""
+        if self.held and self.hold_point_m is not None:
+            return self.hold_point_m
+        return self.mission.destination_m
+
+    def _apply_command(self, k: int, c: wire.Command, pos_m: np.ndarray,
+                       vel_mps: np.ndarray) -> None:
+        """Fly operator command ``c`` (newer than the one flown, addressed to this vehicle, its
+        step come). ``hold`` and ``land``: the hold point is where braking at the acceleration
+        limit stops the vehicle; the planner steers there with its collision rows and formation
+        terms as ever. ``resume``, ``takeoff``, ``goto`` and ``return`` end a hold: the vehicle
+        flies its mission (a ``goto`` or ``return`` comes as the controller's new assignments)."""
+        if c.cmd_seq <= self.command_seq or (0 <= k < c.apply_step):
+            return
+        if c.targets and self.id not in c.targets:
+            return
+        if c.apply_step >= 0 and k > c.apply_step:
+            log.warning("agent %d step %d: command %d (%s) arrived late (for step %d)",
+                        self.id, k, c.cmd_seq, c.kind, c.apply_step)
+        self.command_seq = c.cmd_seq
+        self.command_kind = c.kind
+        if c.kind in ("hold", "land"):
+            if not self.held:
+                self.hold_point_m = self._stop_point(pos_m, vel_mps)
+                self._hold_started = True
+            self.held = True
+            self.landing = self.landing or c.kind == "land"
+            if self.mode in ("flying", "arrived"):
+                self.mode = "holding"
+        else:
+            if c.kind in ("goto", "return"):
+                # the classes of the plans are taken towards the new goal (every vehicle
+                # switches at the same step); the controller's assignments bring the slots
+                new = (np.asarray(c.goal_m, dtype=float) if c.kind == "goto" else
+                       np.asarray(self.scenario.vehicles.formation.center, dtype=float))
+                if float(np.hypot(*(new - self.goal_center_m))) > 1e-6:
+                    self.axis_m = new - self.goal_center_m
+                self.goal_center_m = new
+            self.held = False
+            self.hold_point_m = None
+            self.hold_offsets = {}
+            self._hold_started = False
+            if self.mode == "holding":
+                self.mode = "flying"
+        self.planner.set_goal(self._goal_m())
+        log.info("agent %d step %d: command %d: %s%s", self.id, k, c.cmd_seq, c.kind,
+                 f", holding at {np.round(self.hold_point_m, 2)}" if self.held else "")
+
+    def _stop_point(self, pos_m: np.ndarray, vel_mps: np.ndarray) -> np.ndarray:
+        """Where braking at the acceleration limit from ``pos_m``, ``vel_mps`` stops [m]."""
+        stop = coast_then_brake_m(pos_m, vel_mps, np.array([1e3]), coast_s=0.0,
+                                  decel_mps2=self.scenario.vehicles.max_accel_mps2)
+        return stop[0].copy()
+
+    def _set_hold_offsets(self, u: _Update) -> None:
+        """At the update a hold began: the formation to hold is where every vehicle stops, each
+        braking from its state of this step as this one does (the same rule on the same
+        states gives every vehicle the same offsets)."""
+        self._hold_started = False
+        assert self.hold_point_m is not None
+        self.hold_offsets = {}
+        for j in sorted(self.heard):
+            if j in self.last_positions and j in self.last_velocities:
+                stop_j = self._stop_point(self.last_positions[j], self.last_velocities[j])
+                self.hold_offsets[j] = self.hold_point_m - stop_j
+
     def _plan_to_fly(self, u: _Update) -> FlightPlan:
         """The planner's answer if usable; else the time-shifted previous plan while it lasts,
-        else brake and hold."""
+        else brake and hold. Held (operator hold or land): brake at the acceleration limit and
+        stay, unless that comes too close to another vehicle's plan: then the planner's answer
+        (steered to the hold point, with its separation rows) is flown."""
         result = self.planner.plan
+        if self.held:
+            brake = self.planner.hold_plan()
+            path = np.asarray(brake.positions_m, dtype=float)
+            if not result.ok or self._hold_conflict(u, path) is None:
+                return FlightPlan(u.t_s, path, np.asarray(brake.velocities_mps, dtype=float),
+                                  brake.inputs_mps2, SolveStatus.CONVERGED, 0.0, False)
+            log.info("agent %d step %d: braking would come too close to another vehicle; "
+                     "flying the planner's avoiding plan", self.id, u.step)
         if result.ok:
             blocker = self._conflict(u, np.asarray(result.positions_m, dtype=float))
             if blocker is None:

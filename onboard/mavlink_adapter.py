@@ -19,6 +19,10 @@ What it does, in the order a flight uses it:
 5. :meth:`Autopilot.hold` hands control back (PX4 AUTO.LOITER, ArduPilot BRAKE then LOITER).
 
 Coordinates: local NED, x north, y east [m]; altitude is the autopilot's business (vz = 0).
+Given a ``mission_origin``, positions are shifted from the autopilot's own frame (about its EKF
+origin, learnt from GPS_GLOBAL_ORIGIN or HOME_POSITION) into the mission frame, and
+:meth:`Autopilot.start_control` first learns that origin or refuses (:mod:`onboard.geo`).
+Given a ``signing_key``, the link is MAVLink 2 signed both ways (:mod:`onboard.mavlink_signing`).
 
 On a real vehicle (the simulator needs none of this):
 
@@ -58,6 +62,14 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from onboard.errors import AutopilotError, ConfigError
+from onboard.geo import FrameShift, GeoPoint, geo_from_ned
+from onboard.mavlink_signing import (
+    SignatureVerifier,
+    SigningKey,
+    is_signed,
+    packet_message_id,
+    signing_timestamp,
+)
 
 log = logging.getLogger(__name__)
 
@@ -152,6 +164,8 @@ _UINT32_MAX = 2**32 - 1
 _COMMAND_RETRY_S = 1.0  # resend an unanswered COMMAND_LONG after this long
 _SETPOINT_STREAM_HZ = 20.0  # minimum setpoint rate while waiting inside this module
 _MAX_PENDING_POSITIONS = 64
+ORIGIN_TIMEOUT_S = 5.0  # start_control with a mission origin: how long to ask for the vehicle's
+# origin (the heartbeat timeout instead if longer)
 
 
 def default_url(vehicle_id: int, base_port: int = DEFAULT_BASE_PORT) -> str:
@@ -171,6 +185,10 @@ class LocalPosition:
     ``pos_m`` [m; local NED, (north, east)], ``vel_mps`` [m/s; (north, east)], ``z_m`` [m; down
     positive], ``time_boot_ms`` the autopilot's stamp (simulated time in lockstep) and ``time_s``
     the same in seconds. Arrays are read-only.
+
+    With a mission origin (:class:`Autopilot` ``mission_origin``) and the vehicle's origin known,
+    ``pos_m`` is in the mission frame (``in_mission_frame``) and ``local_pos_m`` is what the
+    autopilot reported; otherwise the two are the same. ``z_m`` is always the autopilot's.
     """
 
     time_boot_ms: int
@@ -178,6 +196,8 @@ class LocalPosition:
     pos_m: np.ndarray
     vel_mps: np.ndarray
     z_m: float
+    local_pos_m: np.ndarray | None = None
+    in_mission_frame: bool = False
 
 
 @dataclass(frozen=True)
@@ -315,6 +335,16 @@ class Autopilot:
     every setpoint. ``heartbeat_timeout_s`` is how long without a HEARTBEAT makes the link
     :attr:`lost`. ``tlog_path`` writes every message sent and received as a ``.tlog``.
     ``clock`` is the wall clock [s] behind every timeout (injectable for tests).
+
+    ``signing_key``: sign every message sent (MAVLink 2 signing, link id ``signing_link_id``)
+    and accept only correctly signed ones (see :mod:`onboard.mavlink_signing`); refused ones are
+    counted ``refused_<reason>`` (unsigned, bad_signature, replayed, old_stream) and logged.
+
+    ``mission_origin``: put positions into the mission frame about this point. The vehicle's
+    own origin comes from GPS_GLOBAL_ORIGIN (or HOME_POSITION with home's local position); every
+    :class:`LocalPosition` then carries mission-frame coordinates (``local_pos_m`` keeps the
+    autopilot's), and :meth:`start_control` refuses to take control while the origin is unknown.
+    Velocity setpoints need no conversion (the frames' axes are parallel, :mod:`onboard.geo`).
     """
 
     def __init__(
@@ -326,6 +356,9 @@ class Autopilot:
         heartbeat_timeout_s: float = 3.0,
         tlog_path: str | os.PathLike[str] | None = None,
         clock: Callable[[], float] = time.monotonic,
+        signing_key: SigningKey | None = None,
+        signing_link_id: int = 1,
+        mission_origin: GeoPoint | None = None,
     ) -> None:
         parse_url(url)  # refuse a bad URL before anything else
         if not (_is_real(max_speed_mps) and math.isfinite(max_speed_mps) and max_speed_mps > 0):
@@ -359,6 +392,23 @@ class Autopilot:
             raise AutopilotError(f"cannot open MAVLink connection {url!r}: {e}") from e
         self._conn.robust_parsing = True
         self._conn.mav.robust_parsing = True
+        self._verifier: SignatureVerifier | None = None
+        self._signing_warned: dict[str, float] = {}
+        if signing_key is not None:
+            if not 0 <= int(signing_link_id) <= 255:
+                raise ConfigError(f"signing_link_id {signing_link_id!r}: expected a link id in [0, 255]")
+            self._conn.setup_signing(signing_key.secret, sign_outgoing=True, allow_unsigned_callback=None,
+                                     initial_timestamp=signing_timestamp(time.time()),
+                                     link_id=int(signing_link_id))
+            # pymavlink's own check records a stream's timestamp before it compares the signature
+            # (a forged packet could then block the genuine ones); this one checks it first
+            self._verifier = SignatureVerifier(signing_key)
+            self._conn.mav.check_signature = self._verifier.check
+            log.info("MAVLink signing on (key %s, link id %d): unsigned messages are refused",
+                     signing_key.fingerprint(), signing_link_id)
+        self._mission_origin = mission_origin
+        self._frame: FrameShift | None = None
+        self._origin_source = ""
 
         self._tlog = None
         if tlog_path is not None:
@@ -407,6 +457,13 @@ class Autopilot:
             "commands_sent": 0,
             "send_errors": 0,
             "control_retries": 0,  # take-control attempts repeated (the mode was lost meanwhile)
+            # signing (with a key): messages refused, by reason; without a key: signed ones seen
+            "refused_unsigned": 0,
+            "refused_bad_signature": 0,
+            "refused_replayed": 0,
+            "refused_old_stream": 0,
+            "signed_unchecked": 0,
+            "origin_updates": 0,  # the vehicle's origin learnt or changed (mission_origin)
         }
 
     # ------------------------------------------------------------ properties
@@ -460,6 +517,7 @@ class Autopilot:
                 who = f"system {self._target_system}" if self._target_system else "any autopilot"
                 raise AutopilotError(
                     f"no autopilot HEARTBEAT from {who} on {self.url} within {timeout_s:g} s"
+                    + self._signing_hint()
                 )
             self._pump(min(remaining, 0.1))
         log.info(
@@ -525,6 +583,7 @@ class Autopilot:
         if takeoff_alt_m is not None and not (math.isfinite(takeoff_alt_m) and takeoff_alt_m > 0):
             raise ConfigError(f"takeoff_alt_m {takeoff_alt_m!r}: expected an altitude > 0 m or None")
         deadline = self._clock() + timeout_s
+        self._require_origin(deadline)  # before any mode change: no origin, no control
         if info.flavour == "px4":
             self._wait(prestream_s, lambda: False)
             if takeoff_alt_m is not None:
@@ -892,7 +951,7 @@ class Autopilot:
                     f"{what}: timed out ({ack}; autopilot reports {self._mode_name() or 'no mode'}, "
                     f"{'armed' if self._armed() else 'disarmed'}"
                     + (f"; it said {self._fresh_texts()!r}" if self._fresh_texts() else "")
-                    + ")"
+                    + ")" + self._signing_hint()
                 )
             # return at once on an ACK or a confirming heartbeat: in lockstep every moment spent
             # here is simulated time answered with zero velocity
@@ -967,15 +1026,22 @@ class Autopilot:
             m = mav.parse_char(b"")
         if mav.buf_len() > 0:
             self.counters["malformed"] += 1  # a truncated packet at the end of the datagram
+        if self._verifier is not None:  # never sign below what the other side has signed
+            mav.signing.timestamp = max(mav.signing.timestamp, self._verifier.newest_timestamp + 1)
         return msgs
 
     def _handle(self, msg: Any) -> bool:
         """Digest one pymavlink message; True if it queued a position."""
         mtype = msg.get_type()
         if mtype == "BAD_DATA":
-            self.counters["malformed"] += 1
+            if self._verifier is not None and "signature" in str(getattr(msg, "reason", "")):
+                self._on_refused_signature(bytes(msg.get_msgbuf()))
+            else:
+                self.counters["malformed"] += 1
             return False
         self.counters["received"] += 1
+        if self._verifier is None and is_signed(msg.get_msgbuf()):
+            self.counters["signed_unchecked"] += 1  # the autopilot signs; we hold no key
         src_sys, src_comp = msg.get_srcSystem(), msg.get_srcComponent()
         if mtype == "HEARTBEAT":
             return self._on_heartbeat(msg, src_sys, src_comp)
@@ -1011,6 +1077,13 @@ class Autopilot:
                 self._home_amsl_m = (int(msg.alt) - int(msg.relative_alt)) / 1000.0
         elif mtype == "SYSTEM_TIME":
             self._last_time_boot_ms = int(msg.time_boot_ms)
+        elif mtype == "GPS_GLOBAL_ORIGIN":
+            self._on_origin(int(msg.latitude), int(msg.longitude), int(msg.altitude), (0.0, 0.0, 0.0),
+                            "GPS_GLOBAL_ORIGIN")
+        elif mtype == "HOME_POSITION":
+            # home's own local position tells where the local origin is from home
+            self._on_origin(int(msg.latitude), int(msg.longitude), int(msg.altitude),
+                            (float(msg.x), float(msg.y), float(msg.z)), "HOME_POSITION")
         else:
             self.counters["ignored"] += 1
         return False
@@ -1069,12 +1142,16 @@ class Autopilot:
         if stamp + 1000 < self._last_time_boot_ms:
             log.warning("autopilot time went back from %d ms to %d ms (reboot?)", self._last_time_boot_ms, stamp)
         self._last_time_boot_ms = stamp
+        local = _readonly(np.array([x, y]))
+        frame = self._frame if self._mission_origin is not None else None
         pos = LocalPosition(
             time_boot_ms=stamp,
             time_s=stamp / 1000.0,
-            pos_m=_readonly(np.array([x, y])),
+            pos_m=local if frame is None else _readonly(frame.to_mission_m(local)),
             vel_mps=_readonly(np.array([vx, vy])),
-            z_m=z,
+            z_m=z,  # altitude stays the autopilot's business (its own frame)
+            local_pos_m=local,
+            in_mission_frame=frame is not None,
         )
         self._last_position = pos
         self.counters["positions"] += 1
@@ -1083,6 +1160,110 @@ class Autopilot:
             self.counters["positions_skipped"] += len(self._pending) - 1
             del self._pending[:-1]
         return True
+
+    def _on_origin(self, lat_e7: int, lon_e7: int, alt_mm: int, home_local_m: tuple[float, float, float],
+                   source: str) -> None:
+        """The vehicle's local origin from GPS_GLOBAL_ORIGIN (``home_local_m`` zero) or from
+        HOME_POSITION (home's geodetic position and its local position ``home_local_m``)."""
+        if self._mission_origin is None:
+            self.counters["ignored"] += 1
+            return
+        if lat_e7 == 0 and lon_e7 == 0:
+            return  # what autopilots send while they have no origin yet
+        if source != "GPS_GLOBAL_ORIGIN" and self._origin_source == "GPS_GLOBAL_ORIGIN":
+            return  # the origin itself beats one worked out from home
+        try:
+            point = GeoPoint.from_mavlink(lat_e7, lon_e7, alt_mm)
+            if any(home_local_m):
+                if not all(math.isfinite(v) for v in home_local_m):
+                    raise ConfigError(f"{source}: non-finite local position {home_local_m}")
+                point = geo_from_ned(point, -home_local_m[0], -home_local_m[1], -home_local_m[2])
+        except ConfigError as e:
+            self.counters["malformed"] += 1
+            log.warning("ignoring the vehicle origin in %s: %s", source, e)
+            return
+        if self._frame is not None and self._frame.vehicle_origin == point:
+            return
+        old, old_source = self._frame, self._origin_source
+        self._frame = FrameShift.between(self._mission_origin, point)
+        self._origin_source = source
+        self.counters["origin_updates"] += 1
+        n, e, d = self._frame.origin_in_mission_m
+        if old is None or old_source != source:
+            log.info("vehicle origin %.7f, %.7f, %.2f m AMSL (%s): %.3f m north, %.3f m east, %.3f m "
+                     "down of the mission origin", point.lat_deg, point.lon_deg, point.alt_m, source, n, e, d)
+        else:
+            jump = float(np.hypot(*(np.array([n, e]) - np.array(old.origin_in_mission_m[:2]))))
+            log.warning("vehicle origin changed (%s, EKF origin reset?): positions jump by %.3f m in the "
+                        "mission frame; now %.3f m north, %.3f m east of the mission origin",
+                        source, jump, n, e)
+
+    @property
+    def frame(self) -> FrameShift | None:
+        """The vehicle's frame against the mission frame, once its origin is known (else None,
+        also without a mission origin)."""
+        return self._frame
+
+    def learn_origin(self, timeout_s: float = ORIGIN_TIMEOUT_S) -> FrameShift:
+        """The vehicle's frame against the mission frame, asking the autopilot for its origin if
+        it is not known yet (what :meth:`start_control` does first). AutopilotError saying why
+        when it cannot be learnt within ``timeout_s`` (at most the longer of ORIGIN_TIMEOUT_S and
+        the heartbeat timeout); ConfigError without a mission origin."""
+        self._require_connected("learn_origin")
+        if self._mission_origin is None:
+            raise ConfigError("learn_origin: this Autopilot has no mission_origin to put positions against")
+        self._require_origin(self._clock() + timeout_s)
+        assert self._frame is not None
+        return self._frame
+
+    def _require_origin(self, deadline: float) -> None:
+        """Learn the vehicle's origin (asking for GPS_GLOBAL_ORIGIN and HOME_POSITION with
+        MAV_CMD_REQUEST_MESSAGE, once a second) before ``deadline``, at most ORIGIN_TIMEOUT_S
+        (or the heartbeat timeout if longer);
+        AutopilotError naming why not otherwise. Positions keep being answered with zero
+        setpoints meanwhile."""
+        if self._frame is not None or self._mission_origin is None:
+            return
+        t0 = self._clock()
+        # a lockstep simulator starved of CPU (a long heartbeat timeout) may answer late
+        limit = min(deadline, t0 + max(ORIGIN_TIMEOUT_S, self.heartbeat_timeout_s))
+        while self._frame is None:
+            for msg_id in (mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN, mavlink.MAVLINK_MSG_ID_HOME_POSITION):
+                self._send_command(mavlink.MAV_CMD_REQUEST_MESSAGE, float(msg_id))
+            remaining = limit - self._clock()
+            if remaining <= 0:
+                break
+            self._wait(min(remaining, _COMMAND_RETRY_S), lambda: self._frame is not None)
+        if self._frame is None:
+            o = self._mission_origin
+            raise AutopilotError(
+                "refusing to take control: the vehicle's origin is unknown (no GPS_GLOBAL_ORIGIN and no "
+                f"HOME_POSITION within {self._clock() - t0:.1f} s of asking), so its LOCAL_POSITION_NED cannot "
+                f"be put into the mission frame about {o.lat_deg:.7f}, {o.lon_deg:.7f}; does the autopilot "
+                f"have a position fix and an EKF origin (ArduPilot indoors: SET_GPS_GLOBAL_ORIGIN)? on {self.url}"
+            )
+
+    def _on_refused_signature(self, packet: bytes) -> None:
+        assert self._verifier is not None
+        reason = self._verifier.reason_for(packet)
+        self.counters[f"refused_{reason}"] = self.counters.get(f"refused_{reason}", 0) + 1
+        now = self._clock()
+        if now - self._signing_warned.get(reason, -math.inf) >= 5.0:
+            self._signing_warned[reason] = now
+            msg_id = packet_message_id(packet)
+            log.warning("signing: refused MAVLink message id %s: %s (%d refused so far for this reason); "
+                        "does the autopilot sign with the same key?",
+                        msg_id, reason.replace("_", " "), self.counters[f"refused_{reason}"])
+
+    def _signing_hint(self) -> str:
+        """Why nothing may be answering: signing refusals on either side."""
+        refused = {k[len("refused_"):]: v for k, v in self.counters.items() if k.startswith("refused_") and v}
+        if refused:
+            return ("; refused for signing: " + ", ".join(f"{v} {k.replace('_', ' ')}" for k, v in refused.items())
+                    + " (the same --mavlink-key on both ends?)")
+        if self._verifier is None and self.counters["signed_unchecked"]:
+            return "; the autopilot signs its messages: it may refuse ours unless given its --mavlink-key"
+        return ""
 
     def _on_ack(self, msg: Any) -> None:
         tgt_sys = int(getattr(msg, "target_system", 0) or 0)

@@ -60,6 +60,7 @@ class Recording:
     telemetry: dict[int, wire.Telemetry] = field(default_factory=dict)
     assignments: list[wire.Assignment] = field(default_factory=list)
     worlds: list[wire.WorldMsg] = field(default_factory=list)
+    commands: dict[int, wire.Command] = field(default_factory=dict)  # by cmd_seq
     malformed: int = 0
 
     def add(self, msg: object) -> None:
@@ -81,6 +82,8 @@ class Recording:
                 self.assignments.append(msg)
         elif isinstance(msg, wire.WorldMsg):
             self.worlds.append(msg)
+        elif isinstance(msg, wire.Command):
+            self.commands.setdefault(msg.cmd_seq, msg)
 
     def my_steps(self) -> list[int]:
         """The steps at which the vehicle ran a control update (its telemetry, or the state it
@@ -175,6 +178,16 @@ class _Feed:
         if epoch > flying_epoch:
             raise _lacks(self.k, f"the assignment of epoch {epoch}", (self.rec.me,))
         return None
+
+    def command(self, flying_seq: int) -> wire.Command | None:
+        """The operator command the vehicle flew (None: it flies that one already)."""
+        seq = self.used.command_seq
+        if seq <= flying_seq:
+            return None
+        found = self.rec.commands.get(seq)
+        if found is None:
+            raise _lacks(self.k, f"the operator command {seq}", (wire.GROUND_ID,))
+        return found
 
     def world(self) -> wire.WorldMsg | None:
         t = self.used.world_t_s
@@ -293,7 +306,8 @@ def _replay_update(core: AgentCore, feed: _Feed, judge: _Judge) -> None:
     """One control update of the re-run: the core's phases with the recorded inputs."""
     k, tel = feed.k, feed.tel
     pos, vel = np.asarray(tel.pos_m, dtype=float), np.asarray(tel.vel_mps, dtype=float)
-    core.begin_update(k, tel.t_s, pos, vel, feed.assignment(core.mission.epoch))
+    core.begin_update(k, tel.t_s, pos, vel, feed.assignment(core.mission.epoch),
+                      feed.command(core.command_seq))
     core.states_arrived(feed.states(), feed.used.alive, feed.world())
     if core.iterations != len(feed.used.xs):
         raise _Stop(Difference(k, "admm", f"{core.iterations} iterations, the vehicle ran "

@@ -6,7 +6,9 @@ unknown keys and wrong types; every error is one line naming the file, the field
 what was expected. Built-in scenarios ship inside this package (``onboard/scenarios/*.toml``);
 ``load_scenario("paper")`` finds one by name, a path works too.
 
-Coordinates: x north, y east [m] (local NED, altitude held).
+Coordinates: x north, y east [m] (local NED, altitude held) about the mission origin
+``world.origin_lat_deg`` / ``origin_lon_deg`` / ``origin_alt_m`` (the mission frame;
+``onboard.geo``).
 """
 
 from __future__ import annotations
@@ -38,6 +40,12 @@ else:  # pragma: no cover
 class WorldConfig:
     bottom_left: tuple[float, float] = (-10.0, -10.0)
     top_right: tuple[float, float] = (10.0, 10.0)
+    # the mission origin: the point on the earth that every scenario coordinate is relative to
+    # (local NED about it); each vehicle puts its autopilot's positions into this frame
+    # (onboard.geo, onboard.mavlink_adapter)
+    origin_lat_deg: float = 47.397742
+    origin_lon_deg: float = 8.545594
+    origin_alt_m: float = 488.0  # AMSL [m]
 
 
 @dataclass(frozen=True)
@@ -90,6 +98,12 @@ class RadioConfig:
     burst_loss_probability: float = 0.0  # share of messages in the bad state (all lost)
     mean_burst_length: float = 5.0  # mean length of a bad period [messages]
     duplicate_probability: float = 0.0  # a message arrives twice (the copy a little later)
+    # "app": the application applies loss, delay and duplicates (onboard.transport.radio);
+    # "kernel": tc netem on each vehicle's interface does (swarm-sim launch --netns; jitter_s is
+    # then netem's uniform spread +- jitter_s) and the application only judges range and line of
+    # sight (sim_bridge.netns)
+    mode: str = "app"
+    rate_kbit: float = 0.0  # kernel mode: rate limit of each vehicle's radio [kbit/s] (0: none)
 
 
 @dataclass(frozen=True)
@@ -117,6 +131,10 @@ class PlannerConfig:
     # where the two kinds of row conflict (a vehicle squeezed between a moving obstacle and
     # neighbours whose stale plans carry a margin) the separation rows give way first.
     obstacle_slack_weight: float = 1e6
+    # relaxation of the age margin of a separation row (the clearance added because the other's
+    # plan is old): cheaper than the clearance itself, so a vehicle squeezed between a fresh and a
+    # stale neighbour gives up the stale one's margin before any of the fresh one's clearance
+    stale_slack_weight: float = 1e3
     exchange_timeout_s: float = 0.1  # bounded wait for neighbours' messages (real time)
     # the same in lockstep simulation (wall clock): only the last resort against a frozen peer
     # (a gone one is known from its liveliness), so long enough for a live one on a loaded machine
@@ -161,6 +179,9 @@ class SimConfig:
     home_lon_deg: float = 8.545594
     home_alt_m: float = 488.0
     world_rate_hz: float = 2.0
+    # "shared": every vehicle's LOCAL_POSITION_NED about one origin (sim.home_*), as one EKF
+    # origin for all; "per_vehicle": each about its own spawn point, as PX4 multi-vehicle SITL
+    local_frame: str = "shared"
 
 
 @dataclass(frozen=True)
@@ -370,6 +391,11 @@ def validate(s: Scenario) -> None:
          f"a length in [{shortest:.4g}, 1000] messages (at least 1 / (1 - radio.burst_loss_probability))")
     need(0.0 <= r.duplicate_probability < 1.0, "radio.duplicate_probability", r.duplicate_probability,
          "a probability in [0, 1)")
+    need(r.mode in ("app", "kernel"), "radio.mode", r.mode, "'app' or 'kernel'")
+    need(r.rate_kbit == 0.0 or 8.0 <= r.rate_kbit <= 1e7, "radio.rate_kbit", r.rate_kbit,
+         "0 (no limit) or a rate in [8, 1e7] kbit/s")
+    need(r.rate_kbit == 0.0 or r.mode == "kernel", "radio.rate_kbit", r.rate_kbit,
+         "0 unless radio.mode = 'kernel' (the application radio has no rate limit)")
     p = s.planner
     need(0.0 < p.ts_s <= 2.0, "planner.ts_s", p.ts_s, "a period in (0, 2] s")
     need(2 <= p.horizon <= 100, "planner.horizon", p.horizon, "an integer in [2, 100]")
@@ -382,6 +408,8 @@ def validate(s: Scenario) -> None:
                  "obstacle_slack_weight", "position_gain", "velocity_lead_s"):
         val = getattr(p, name)
         need(val >= 0, f"planner.{name}", val, "a number >= 0")
+    need(0.0 < p.stale_slack_weight <= p.slack_weight, "planner.stale_slack_weight",
+         p.stale_slack_weight, "a number > 0 and at most planner.slack_weight")
     need(1 <= p.max_neighbours <= 12, "planner.max_neighbours", p.max_neighbours, "an integer in [1, 12]")
     need(p.split_hysteresis >= 1, "planner.split_hysteresis", p.split_hysteresis, "an integer >= 1")
     need(p.merge_hysteresis >= 1, "planner.merge_hysteresis", p.merge_hysteresis, "an integer >= 1")
@@ -421,6 +449,14 @@ def validate(s: Scenario) -> None:
     need(-90 <= m.home_lat_deg <= 90, "sim.home_lat_deg", m.home_lat_deg, "a latitude in [-90, 90]")
     need(-180 <= m.home_lon_deg <= 180, "sim.home_lon_deg", m.home_lon_deg, "a longitude in [-180, 180]")
     need(0.0 < m.world_rate_hz <= 50.0, "sim.world_rate_hz", m.world_rate_hz, "a rate in (0, 50] Hz")
+    need(m.local_frame in ("shared", "per_vehicle"), "sim.local_frame", m.local_frame,
+         "'shared' or 'per_vehicle'")
+    w = s.world
+    need(-89.0 <= w.origin_lat_deg <= 89.0, "world.origin_lat_deg", w.origin_lat_deg, "a latitude in [-89, 89]")
+    need(-180.0 <= w.origin_lon_deg <= 180.0, "world.origin_lon_deg", w.origin_lon_deg,
+         "a longitude in [-180, 180]")
+    need(-1000.0 <= w.origin_alt_m <= 100_000.0, "world.origin_alt_m", w.origin_alt_m,
+         "an altitude in [-1000, 100000] m AMSL")
     need(bool(s.swarm_id) and all(ch.isalnum() or ch in "-_" for ch in s.swarm_id), "swarm_id", s.swarm_id,
          "letters, digits, '-' or '_'")
 

@@ -24,7 +24,9 @@ shape, finiteness, ranges, sizes) and raises only :class:`~onboard.errors.Decode
 A body is a msgpack array of the message's fields in a fixed order (sender and t_s travel in
 the envelope). A field added later, with a default, is appended at the end and the decoder also
 accepts the shorter body of an older sender (AdmmX neighbour proposal and group, Telemetry
-members, the inputs of the update and the members of its assignment). ``encode`` refuses (EncodeError) anything ``decode`` would refuse: nothing non-finite
+members, the inputs of the update and the members of its assignment, and of the inputs the
+operator command flown). Operator commands (:class:`Command` on ``gs/cmd``, answered by
+:class:`CommandAck` on ``agent/<i>/cmd_ack``) are judged by :mod:`onboard.commands`. ``encode`` refuses (EncodeError) anything ``decode`` would refuse: nothing non-finite
 or mis-shaped is ever sent.
 """
 
@@ -58,7 +60,7 @@ class AgentState:
     t_s: float
     pos_m: np.ndarray  # (2,)
     vel_mps: np.ndarray  # (2,)
-    mode: str  # "init" | "flying" | "holding" | "arrived" | "no_autopilot" | "stopping"
+    mode: str  # "init" | "flying" | "holding" | "arrived" | "landing" | "no_autopilot" | "stopping"
     health: int = 0  # bit flags, see HEALTH_*
     step: int = -1  # control step this state belongs to (lockstep), -1 if none
 
@@ -159,6 +161,7 @@ class UpdateInputs:
     reports: tuple[tuple[int, int], ...] = ()
     world_t_s: float | None = None
     epoch: int = 0
+    command_seq: int = 0  # the operator command it flew (0: none); appended in a later version
 
 
 @dataclass(frozen=True)
@@ -225,7 +228,49 @@ class WorldMsg:
     obstacles: tuple[Obstacle, ...]
 
 
-MESSAGE_TYPES = (AgentState, AdmmX, AdmmDuals, GroupReport, Telemetry, Assignment, WorldMsg)
+COMMAND_KINDS = ("takeoff", "hold", "resume", "goto", "return", "land")
+MAX_COMMAND_SEQ = 2**62  # command sequence numbers are 1 .. MAX_COMMAND_SEQ
+
+
+@dataclass(frozen=True)
+class Command:
+    """``gs/cmd``: ground -> all; an operator command (see :mod:`onboard.commands`).
+
+    ``cmd_seq`` names the command and orders it: a vehicle flies the newest command it accepted
+    and refuses one not newer than the newest (``stale``) or a payload it has seen (``replay``);
+    the same ``cmd_seq`` sent again (a re-send, another envelope seq) is acknowledged again and
+    changes nothing. ``targets`` empty: every vehicle. ``goal_m`` is the new formation centre of
+    ``goto`` (zeros otherwise), ``formation`` the formation it names ("" : the scenario's).
+    ``apply_step``: the control step from which the vehicles fly it (-1: at once), so that a
+    lockstep run is repeatable.
+    """
+
+    sender: int
+    t_s: float
+    cmd_seq: int
+    kind: str
+    targets: tuple[int, ...] = ()
+    goal_m: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    formation: str = ""
+    apply_step: int = -1
+
+
+@dataclass(frozen=True)
+class CommandAck:
+    """``agent/<i>/cmd_ack``: i -> ground; vehicle i's answer to command ``cmd_seq``:
+    ``accepted`` (it flies it from ``apply_step``, or flies it already) or refused with
+    ``reason`` (``stale``: not newer than the newest it accepted)."""
+
+    sender: int
+    t_s: float
+    cmd_seq: int
+    accepted: bool
+    reason: str = ""
+    step: int = -1  # its newest control step when it answered
+
+
+MESSAGE_TYPES = (AgentState, AdmmX, AdmmDuals, GroupReport, Telemetry, Assignment, WorldMsg,
+                 Command, CommandAck)
 
 
 # ---------------------------------------------------------------- key expressions
@@ -263,6 +308,15 @@ def key_world(swarm_id: str) -> str:
     return f"swarm/{swarm_id}/world/obstacles"
 
 
+def key_command(swarm_id: str) -> str:
+    return f"swarm/{swarm_id}/gs/cmd"
+
+
+def key_command_ack(swarm_id: str, i: int | str) -> str:
+    """Vehicle ``i``'s command acknowledgements (``"*"``: every vehicle's)."""
+    return f"swarm/{swarm_id}/agent/{i}/cmd_ack"
+
+
 def key_alive(swarm_id: str, i: int | str) -> str:
     return f"swarm/{swarm_id}/alive/{i}"
 
@@ -290,7 +344,8 @@ SERVICE_IDS = (GROUND_ID, SIM_ID)
 
 # code 3 was the per-receiver AdmmDual of the first wire version; it is not reused
 TYPE_CODES: dict[type, int] = {AgentState: 1, AdmmX: 2, GroupReport: 4, Telemetry: 5,
-                               Assignment: 6, WorldMsg: 7, AdmmDuals: 8}
+                               Assignment: 6, WorldMsg: 7, AdmmDuals: 8, Command: 9,
+                               CommandAck: 10}
 TYPES_BY_CODE: dict[int, type] = {k: t for t, k in TYPE_CODES.items()}
 
 # kinds returned by parse_key
@@ -302,6 +357,8 @@ KIND_TELEMETRY = "telemetry"
 KIND_ASSIGN = "assign"
 KIND_WORLD = "world"
 KIND_ALIVE = "alive"
+KIND_COMMAND = "command"
+KIND_COMMAND_ACK = "command_ack"
 
 KIND_OF_TYPE: dict[type, str] = {
     AgentState: KIND_STATE,
@@ -311,6 +368,8 @@ KIND_OF_TYPE: dict[type, str] = {
     Telemetry: KIND_TELEMETRY,
     Assignment: KIND_ASSIGN,
     WorldMsg: KIND_WORLD,
+    Command: KIND_COMMAND,
+    CommandAck: KIND_COMMAND_ACK,
 }
 
 AUTH_REASONS = ("bad_tag", "unsigned", "sender_mismatch", "replay")
@@ -379,10 +438,14 @@ def parse_key(key_expr: str) -> ParsedKey:
             return ParsedKey(sid, KIND_GROUP, i)
         if tail == ["telemetry"]:
             return ParsedKey(sid, KIND_TELEMETRY, i)
+        if tail == ["cmd_ack"]:
+            return ParsedKey(sid, KIND_COMMAND_ACK, i)
     elif rest[:2] == ["gs", "assign"] and len(rest) == 3:
         return ParsedKey(sid, KIND_ASSIGN, _parse_id(rest[2], key_expr))
     elif rest == ["world", "obstacles"]:
         return ParsedKey(sid, KIND_WORLD)
+    elif rest == ["gs", "cmd"]:
+        return ParsedKey(sid, KIND_COMMAND)
     elif rest[0] == "alive" and len(rest) == 2 and rest[1]:
         agent = int(rest[1]) if rest[1].isdigit() and len(rest[1]) <= 6 else None
         return ParsedKey(sid, KIND_ALIVE, agent, name=rest[1])
@@ -406,6 +469,10 @@ def key_for(swarm_id: str, msg: object) -> str:
         return key_assign(swarm_id, msg.receiver)
     if isinstance(msg, WorldMsg):
         return key_world(swarm_id)
+    if isinstance(msg, Command):
+        return key_command(swarm_id)
+    if isinstance(msg, CommandAck):
+        return key_command_ack(swarm_id, msg.sender)
     raise TypeError(f"not a wire message: {type(msg).__name__}")
 
 
@@ -415,7 +482,7 @@ def key_matches_message(parsed: ParsedKey, msg: object) -> bool:
         return False
     if isinstance(msg, Assignment):
         return msg.receiver == parsed.agent_id
-    if isinstance(msg, WorldMsg):
+    if isinstance(msg, (WorldMsg, Command)):
         return True
     return getattr(msg, "sender", None) == parsed.agent_id
 
@@ -432,6 +499,8 @@ def sub_keys(swarm_id: str) -> dict[str, str]:
         KIND_ASSIGN: f"{r}/gs/assign/*",
         KIND_WORLD: f"{r}/world/obstacles",
         KIND_ALIVE: f"{r}/alive/*",
+        KIND_COMMAND: f"{r}/gs/cmd",
+        KIND_COMMAND_ACK: f"{r}/agent/*/cmd_ack",
         "all": f"{r}/**",
     }
 
@@ -608,6 +677,24 @@ def _body(msg: object) -> list:
             _enc_arr(msg.top_right_m, "top_right_m", None),
             [_enc_obstacle(o) for o in msg.obstacles],
         ]
+    if isinstance(msg, Command):
+        if msg.kind not in COMMAND_KINDS:
+            raise EncodeError(f"kind: {msg.kind!r}, expected one of {', '.join(COMMAND_KINDS)}")
+        return [
+            _enc_int(msg.cmd_seq, "cmd_seq", 1, MAX_COMMAND_SEQ),
+            msg.kind,
+            _enc_ids(msg.targets, "targets"),
+            _enc_arr(msg.goal_m, "goal_m", None),
+            _enc_str(msg.formation, "formation"),
+            _enc_int(msg.apply_step, "apply_step", -1),
+        ]
+    if isinstance(msg, CommandAck):
+        return [
+            _enc_int(msg.cmd_seq, "cmd_seq", 1, MAX_COMMAND_SEQ),
+            bool(msg.accepted),
+            _enc_str(msg.reason, "reason"),
+            _enc_int(msg.step, "step", -1),
+        ]
     raise EncodeError(f"not a wire message: {type(msg).__name__}")
 
 
@@ -645,6 +732,7 @@ def _enc_inputs(u: UpdateInputs) -> list:
         _enc_refs(u.reports, "inputs.reports", 2),
         None if u.world_t_s is None else _enc_float(u.world_t_s, "inputs.world_t_s"),
         _enc_int(u.epoch, "inputs.epoch", 0),
+        _enc_int(u.command_seq, "inputs.command_seq", 0, MAX_COMMAND_SEQ),
     ]
 
 
@@ -698,7 +786,7 @@ def seal(signed: bytes, key: SwarmKey | None = None) -> bytes:
 
 
 def _check_sender_kind(cls: type, sender: int, err: type[Exception]) -> None:
-    if cls is Assignment:
+    if cls in (Assignment, Command):
         ok = sender == GROUND_ID
     elif cls is WorldMsg:
         ok = sender in SERVICE_IDS
@@ -836,7 +924,9 @@ def _old_inputs(v: object) -> bool:
 
 
 def _d_inputs(v: object) -> UpdateInputs:
-    b = _d_list(v, "inputs", 7)
+    if isinstance(v, list) and len(v) == 7:
+        v = [*v, 0]  # before the operator command it flew
+    b = _d_list(v, "inputs", 8)
     xs, duals = (
         tuple(_d_refs(refs, f"inputs.{name}", 3) for refs in _d_list(b[k], f"inputs.{name}"))
         for k, name in ((2, "xs"), (3, "duals"))
@@ -853,6 +943,7 @@ def _d_inputs(v: object) -> UpdateInputs:
         reports=_d_refs(b[4], "inputs.reports", 2),  # type: ignore[arg-type]
         world_t_s=None if b[5] is None else _d_float(b[5], "inputs.world_t_s"),
         epoch=_d_int(b[6], "inputs.epoch", 0),
+        command_seq=_d_int(b[7], "inputs.command_seq", 0, MAX_COMMAND_SEQ),
     )
 
 
@@ -990,6 +1081,31 @@ def _decode_body(cls: type, sender: int, t_s: float, body: object) -> object:
             bottom_left_m=_d_arr(b[0], "bottom_left_m", None),
             top_right_m=_d_arr(b[1], "top_right_m", None),
             obstacles=tuple(_d_obstacle(o, f"obstacle[{k}]") for k, o in enumerate(obs)),
+        )
+    if cls is Command:
+        b = _d_list(body, name, 6)
+        kind = _d_str(b[1], "kind")
+        if kind not in COMMAND_KINDS:
+            raise _bad(f"kind: {kind!r}, expected one of {', '.join(COMMAND_KINDS)}", "range")
+        return Command(
+            sender=sender,
+            t_s=t_s,
+            cmd_seq=_d_int(b[0], "cmd_seq", 1, MAX_COMMAND_SEQ),
+            kind=kind,
+            targets=_d_ids(b[2], "targets"),
+            goal_m=_d_arr(b[3], "goal_m", None),
+            formation=_d_str(b[4], "formation"),
+            apply_step=_d_int(b[5], "apply_step", -1),
+        )
+    if cls is CommandAck:
+        b = _d_list(body, name, 4)
+        return CommandAck(
+            sender=sender,
+            t_s=t_s,
+            cmd_seq=_d_int(b[0], "cmd_seq", 1, MAX_COMMAND_SEQ),
+            accepted=_d_bool(b[1], "accepted"),
+            reason=_d_str(b[2], "reason"),
+            step=_d_int(b[3], "step", -1),
         )
     raise _bad(f"no decoder for {name}")  # pragma: no cover
 

@@ -10,7 +10,7 @@ import sys
 from collections.abc import Callable, Sequence
 
 from onboard.planner import bench as planner_bench
-from sim_bridge import faults, hostile, tables
+from sim_bridge import faults, hostile, scale, tables
 
 
 def _planner(argv: Sequence[str]) -> int:
@@ -29,6 +29,10 @@ def _hostile(argv: Sequence[str]) -> int:
     return hostile.main(list(argv))
 
 
+def _scale(argv: Sequence[str]) -> int:
+    return scale.main(list(argv))
+
+
 # subcommand -> (one-line help, entry taking the remaining arguments and returning an exit code)
 _SUBCOMMANDS: dict[str, tuple[str, Callable[[Sequence[str]], int]]] = {
     "planner": ("time the planner core and its gap to the central optimum", _planner),
@@ -36,6 +40,7 @@ _SUBCOMMANDS: dict[str, tuple[str, Callable[[Sequence[str]], int]]] = {
                _tables),
     "faults": ("missions under radio loss, latency, kills and a hostile peer", _faults),
     "hostile": ("a hostile peer on a running swarm's mesh (fault injection)", _hostile),
+    "scale": ("the swarm mission at growing sizes: CPU, messages, memory per vehicle", _scale),
 }
 
 

@@ -2,7 +2,9 @@
 
     swarm-sim run --scenario S [-n N] [--set k=v ...] [--lockstep] [--speed X] [--out DIR]
                   [--base-port P] [--duration S] [--no-zenoh] [--zenoh-base-port P]
+                  [--mavlink-key [I=]FILE ...]   (vehicles that sign and require signing)
     swarm-sim launch ...   (see ``swarm-sim launch --help``)
+    swarm-sim netns-clean [TAG_OR_RUN_DIR ...] [--all]   (leftovers of ``launch --netns``)
 
 ``run`` simulates the scenario's vehicles, each a MAVLink endpoint like a PX4 SITL instance
 (vehicle i sends to 127.0.0.1:base_port+i), and publishes the world on Zenoh. Exit codes:
@@ -23,11 +25,18 @@ from pathlib import Path
 from onboard import wire
 from onboard.auth import SwarmKey
 from onboard.errors import ConfigError
+from onboard.mavlink_signing import keys_by_vehicle
 from onboard.scenario import Scenario, load_scenario
 from onboard.transport.bus import SwarmBus
 from onboard.transport.zenoh_transport import DEFAULT_BASE_PORT, open_transport
-from sim_bridge import launcher
-from sim_bridge.launcher import LaunchOptions, launch, parse_kill, parse_kill_gs
+from sim_bridge import launcher, netns
+from sim_bridge.launcher import (
+    LaunchOptions,
+    launch,
+    parse_command_at,
+    parse_kill,
+    parse_kill_gs,
+)
 from sim_bridge.simulator import Simulator
 
 log = logging.getLogger(__name__)
@@ -52,6 +61,10 @@ def _build_run_parser(p: argparse.ArgumentParser) -> None:
                    help="base port of the one-machine Zenoh mesh (simulator listens on base+101)")
     p.add_argument("--zenoh-config", default=None, help="Zenoh JSON5 configuration file")
     p.add_argument("--key", default=None, help="pre-shared swarm key file (else $SWARM_KEY)")
+    p.add_argument("--mavlink-key", dest="mavlink_keys", action="append", default=[],
+                   metavar="[I=]FILE",
+                   help="MAVLink 2 signing key of every vehicle (FILE) or of vehicle I (I=FILE): "
+                        "it signs and refuses unsigned or wrongly signed messages (repeatable)")
     p.add_argument("--log-level", default="INFO")
 
 
@@ -61,6 +74,8 @@ def build_parser() -> argparse.ArgumentParser:
     _build_run_parser(sub.add_parser("run", help="run the simulator"))
     sub.add_parser("launch", help="launch a whole mission (sim + onboard + ground station)",
                    add_help=False)
+    sub.add_parser("netns-clean", help="remove what launch --netns runs left behind",
+                   add_help=False)
     return parser
 
 
@@ -68,6 +83,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     args_list = list(sys.argv[1:] if argv is None else argv)
     if args_list and args_list[0] == "launch":
         return _cmd_launch(args_list[1:])
+    if args_list and args_list[0] == "netns-clean":
+        return netns.clean_main(args_list[1:])
     parser = build_parser()
     try:
         args = parser.parse_args(args_list)
@@ -96,11 +113,12 @@ def _validate_args(args: argparse.Namespace) -> None:
 
 
 def _world_publisher(args: argparse.Namespace, scenario: Scenario
-                     ) -> tuple[Callable | None, Callable[[], None], Callable[[int], bool] | None]:
-    """The Zenoh world publisher, a closer and "is vehicle i's process gone" (no-ops with
-    --no-zenoh)."""
+                     ) -> tuple[Callable | None, Callable[[], None], Callable[[int], bool] | None,
+                                Callable[[int], bool] | None]:
+    """The Zenoh world publisher, a closer, "is vehicle i's process gone" and "is it alive"
+    (its liveliness token; no-ops with --no-zenoh)."""
     if args.no_zenoh:
-        return None, lambda: None, None
+        return None, lambda: None, None, None
     key = SwarmKey.load(args.key)
     transport = open_transport(config_file=args.zenoh_config, base_port=args.zenoh_base_port,
                                count=scenario.vehicles.count, role="sim", lossless=args.lockstep)
@@ -112,7 +130,7 @@ def _world_publisher(args: argparse.Namespace, scenario: Scenario
         bus.close()
         transport.close()
 
-    return bus.publish, close, bus.is_gone
+    return bus.publish, close, bus.is_gone, lambda i: i in bus.alive()
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
@@ -121,7 +139,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     try:
         _validate_args(args)
         scenario = load_scenario(args.scenario, count=args.count, overrides=args.overrides)
-        publisher, close_pub, gone = _world_publisher(args, scenario)
+        mavlink_keys = keys_by_vehicle(args.mavlink_keys, scenario.vehicles.count)
+        publisher, close_pub, gone, alive = _world_publisher(args, scenario)
     except ConfigError as e:
         print(f"swarm-sim: error: {e}", file=sys.stderr)
         return 2
@@ -137,7 +156,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
             previous[sig] = signal.signal(sig, on_signal)
     try:
         sim = Simulator(scenario, lockstep=args.lockstep, speed=args.speed, out_dir=args.out,
-                        world_publisher=publisher, base_port=args.base_port, vehicle_gone=gone)
+                        world_publisher=publisher, base_port=args.base_port, vehicle_gone=gone,
+                        vehicle_alive=alive, mavlink_keys=mavlink_keys)
     except OSError as e:
         close_pub()
         print(f"swarm-sim: error: cannot open the vehicles' UDP sockets: {e}", file=sys.stderr)
@@ -192,8 +212,19 @@ def add_launch_arguments(p: argparse.ArgumentParser) -> None:
                         "OUT/swarm.key)")
     p.add_argument("--no-auth", action="store_true",
                    help="fly unauthenticated: no swarm key, the processes run --insecure")
+    p.add_argument("--mavlink-key", default=None, metavar="FILE",
+                   help="sign every vehicle's MAVLink link with this key (MAVLink 2 signing)")
+    p.add_argument("--mavlink-signing", action="store_true",
+                   help="sign every vehicle's MAVLink link, each with a new key of its own "
+                        "(OUT/mavlink/vehicle<i>.key)")
+    p.add_argument("--netns", action="store_true",
+                   help="every process on its own network namespace, joined by a bridge, "
+                        "Zenoh discovery by multicast scouting (Linux, root; sim_bridge.netns)")
     p.add_argument("--log-level", default="INFO")
     p.add_argument("--quiet", action="store_true", help="no progress line")
+    p.add_argument("--cmd", dest="commands", action="append", default=[], metavar="COMMAND@T",
+                   help="operator command flown from simulated time T, e.g. hold@8, resume@12, "
+                        "'goto 40 10@25', land@60 (repeatable)")
 
 
 def build_launch_parser() -> argparse.ArgumentParser:
@@ -212,8 +243,10 @@ def launch_options(args: argparse.Namespace) -> LaunchOptions:
         gs_kill=parse_kill_gs(args.kill_gs) if args.kill_gs else None,
         wall_timeout_s=args.wall_timeout, ground_station=not args.no_gs,
         report=not args.no_report, zenoh_base_port=args.zenoh_base_port,
-        base_port=args.base_port, key=args.key, no_auth=args.no_auth, log_level=args.log_level,
-        quiet=args.quiet)
+        base_port=args.base_port, key=args.key, no_auth=args.no_auth, netns=args.netns,
+        mavlink_key=args.mavlink_key, mavlink_signing=args.mavlink_signing,
+        log_level=args.log_level,
+        quiet=args.quiet, commands=tuple(parse_command_at(c) for c in args.commands))
 
 
 def _cmd_launch(argv: Sequence[str]) -> int:

@@ -156,6 +156,14 @@ class RunResult:
     summary: Mapping | None = field(default=None, repr=False)
     hostile: Mapping | None = None  # the hostile peer's result (HostileResult.to_dict)
 
+    def flown_to_end(self) -> bool:
+        """Whether the mission ended by itself (arrived, failed or timed out in simulated
+        time) rather than at the campaign's wall-clock cap: only the cap depends on how fast
+        the machine is, so only a capped mission is flown again by ``--resume``."""
+        if self.summary is None:
+            return False
+        return not (self.reason or "").startswith(("hit the wall-clock cap", "no result within"))
+
     def record(self) -> dict:
         """What run.json keeps (the summary has its own file)."""
         d = asdict(self)
@@ -526,6 +534,7 @@ class FaultsOptions:
     cells: tuple[str, ...] = ()
     quick: bool = False
     render_only: bool = False
+    resume: bool = False  # keep the missions already flown to their end in the run folders
     wall_timeout_s: float = 300.0
     mavlink_base: int = 23000
     zenoh_base: int = 24000
@@ -571,6 +580,21 @@ def run_campaign(todo: Sequence[Cell], opts: FaultsOptions) -> dict[str, list[Ru
     if any(c.keyed for c in todo):
         key_file = write_key_file(root / "swarm.key")
     missions = [(c, s) for c in todo for s in opts.seed_list]
+    results: dict[str, list[RunResult]] = {c.name: [] for c in todo}
+    done = 0
+    if opts.resume:
+        kept = []
+        for c, s in missions:
+            old = load_run(c, root / c.name / f"seed{s}", wall_timeout_s=opts.wall_timeout_s)
+            if old is not None and old.seed == s and old.flown_to_end():
+                kept.append((c, s))
+                results[c.name].append(old)
+        log.info("--resume: %d of %d missions already flown to their end are kept", len(kept),
+                 len(missions))
+        total = len(missions)
+        missions = [m for m in missions if m not in kept]
+        done = total - len(missions)
+    total = done + len(missions)
     slots: queue.Queue[int] = queue.Queue()
     for k in range(PORT_SLOTS):
         slots.put(k)
@@ -592,8 +616,6 @@ def run_campaign(todo: Sequence[Cell], opts: FaultsOptions) -> dict[str, list[Ru
     log.info("%d missions (%d cells x %d seeds): %d in lockstep, %d at a time, then %d in real "
              "time, one at a time; runs in %s", len(missions), len(todo), len(opts.seed_list),
              len(lockstep), opts.jobs, len(realtime), root)
-    results: dict[str, list[RunResult]] = {c.name: [] for c in todo}
-    done = 0
     for batch, jobs in ((lockstep, opts.jobs), (realtime, 1)):
         pool = ThreadPoolExecutor(max_workers=jobs)
         try:
@@ -602,7 +624,7 @@ def run_campaign(todo: Sequence[Cell], opts: FaultsOptions) -> dict[str, list[Ru
                 r = fut.result()
                 results[r.cell].append(r)
                 done += 1
-                _progress(done, len(missions), r)
+                _progress(done, total, r)
         except KeyboardInterrupt:
             log.warning("interrupted: stopping the missions in flight")
             stop.set()
@@ -669,6 +691,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--list", action="store_true", help="list the cells and exit")
     p.add_argument("--render-only", action="store_true",
                    help="fly nothing: rebuild the documents from the run folders")
+    p.add_argument("--resume", action="store_true",
+                   help="keep the missions of the run folders that were flown to their end "
+                        "(fly the missing ones and those stopped at the wall-clock cap)")
     p.add_argument("--wall-timeout", type=float, default=300.0, help="wall seconds per mission")
     p.add_argument("--hostile-rate", type=float, default=150.0, help="hostile messages a second")
     p.add_argument("--hostile-duration", type=float, default=40.0, help="hostile seconds of sending")
@@ -685,7 +710,7 @@ def parse_options(argv: Sequence[str]) -> tuple[FaultsOptions, bool]:
     opts = FaultsOptions(
         out=Path(a.out), runs=Path(a.runs) if a.runs else None, seeds=a.seeds, jobs=a.jobs,
         cells=tuple(c.strip() for c in a.cells.split(",") if c.strip()), quick=a.quick,
-        render_only=a.render_only, wall_timeout_s=a.wall_timeout, mavlink_base=a.mavlink_base,
+        render_only=a.render_only, resume=a.resume, wall_timeout_s=a.wall_timeout, mavlink_base=a.mavlink_base,
         zenoh_base=a.zenoh_base, baseline=Path(a.baseline) if a.baseline else None,
         hostile=HostileSettings(rate_hz=a.hostile_rate, duration_s=a.hostile_duration))
     return opts, bool(a.list)

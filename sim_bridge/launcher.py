@@ -14,6 +14,11 @@ the recorder) signs and checks with it. ``--key FILE`` flies with that key inste
 flies an open swarm: no key anywhere (``$SWARM_KEY`` is not passed on), and the vehicles and the
 ground station are started with ``--insecure``.
 
+The MAVLink links between the simulated autopilots and the vehicles are signed on request:
+``--mavlink-signing`` makes a new key per vehicle (``<out>/mavlink/vehicle<i>.key``, mode
+0600) and hands it to the simulator and to that vehicle's process; ``--mavlink-key FILE``
+gives every vehicle one key (:mod:`onboard.mavlink_signing`).
+
 The library takes typed options: ``launch(LaunchOptions(scenario="tower", lockstep=True))``.
 The command line (``swarm-sim launch``, in :mod:`sim_bridge.cli`) parses argv into them;
 :meth:`LaunchOptions.to_argv` goes back, for callers that fly a mission in a child process.
@@ -40,15 +45,18 @@ from pathlib import Path
 
 import numpy as np
 
+from groundstation.commands import CommandIssuer, CommandSpec, parse_command
 from groundstation.foxglove_io import FOXGLOVE_FILE, export_recording
 from groundstation.report import render_report
 from onboard import wire
 from onboard.auth import INSECURE_FLAG, SwarmKey, write_key_file
 from onboard.errors import ConfigError
+from onboard.mavlink_signing import SigningKey, write_signing_key
 from onboard.planner.grouping import Partition, agreed_partition, group_changes
 from onboard.scenario import Scenario, load_scenario, scenario_to_dict
 from onboard.transport.bus import SwarmBus
 from onboard.transport.zenoh_transport import DEFAULT_BASE_PORT, ROLE_OFFSETS, open_transport
+from sim_bridge import netns
 from sim_bridge.referee import Referee
 from sim_bridge.simulator import Simulator
 
@@ -93,6 +101,47 @@ def parse_kill_gs(text: str) -> GsKillSpec:
     if not all(math.isfinite(v) and v >= 0 for v in (spec.t_s, spec.restart_after_s or 0.0)):
         raise ConfigError(f"--kill-gs {text!r}: expected times >= 0 s")
     return spec
+
+
+@dataclass(frozen=True)
+class CommandAt:
+    """``--cmd "SPEC@T"``: send operator command SPEC (``hold``, ``goto 40 10``...) so that the
+    vehicles fly it from simulated time ``t_s`` (the control step of ``t_s``)."""
+
+    spec: CommandSpec
+    t_s: float
+    text: str = ""
+
+
+def parse_command_at(text: str) -> CommandAt:
+    spec_text, sep, t = text.rpartition("@")
+    try:
+        if not sep:
+            raise ValueError(text)
+        t_s = float(t)
+    except ValueError as e:
+        raise ConfigError(f"--cmd {text!r}: expected COMMAND@SECONDS, e.g. hold@8 or "
+                          "'goto 40 10@25'") from e
+    if not math.isfinite(t_s) or t_s < 0:
+        raise ConfigError(f"--cmd {text!r}: expected a time >= 0 s")
+    try:
+        spec = parse_command(spec_text)
+    except ConfigError as e:
+        raise ConfigError(f"--cmd {text!r}: {e}") from e
+    return CommandAt(spec, t_s, text)
+
+
+def command_text(spec: CommandSpec) -> str:
+    """The ``--cmd`` text of ``spec`` (without its time)."""
+    words = [spec.kind]
+    if spec.goal_m is not None:
+        words += [repr(float(v)) for v in spec.goal_m]
+    if spec.formation:
+        words.append(spec.formation)
+    return " ".join(words)
+
+
+COMMAND_LEAD_S = 1.0  # a scripted command is sent this long (simulated) before its time
 
 
 _LOG_LEVELS = ("CRITICAL", "FATAL", "ERROR", "WARNING", "WARN", "INFO", "DEBUG", "NOTSET")
@@ -163,8 +212,14 @@ class LaunchOptions:
     base_port: int | None = None  # MAVLink base port
     key: str | None = None  # swarm key file for every process; None: a new one per run
     no_auth: bool = False  # fly unauthenticated: no key, the children run --insecure
+    # MAVLink 2 signing of each vehicle's autopilot link: this key file for every vehicle, or
+    # (mavlink_signing) a new key per vehicle and run, OUT/mavlink/vehicle<i>.key
+    mavlink_key: str | None = None
+    mavlink_signing: bool = False
+    netns: bool = False  # every process on its own network namespace (sim_bridge.netns)
     log_level: str = "INFO"
     quiet: bool = False  # no progress line
+    commands: tuple[CommandAt, ...] = ()  # operator commands at simulated times (--cmd)
 
     def __post_init__(self) -> None:
         if not isinstance(self.scenario, str) or not self.scenario:
@@ -203,8 +258,18 @@ class LaunchOptions:
             raise _invalid("key", self.key, "a key file name or None")
         if self.no_auth and self.key is not None:
             raise _invalid("no_auth", self.no_auth, "False when a key file is given")
+        if self.mavlink_key is not None and not isinstance(self.mavlink_key, str):
+            raise _invalid("mavlink_key", self.mavlink_key, "a MAVLink key file name or None")
+        if not isinstance(self.mavlink_signing, bool) or (self.mavlink_signing and self.mavlink_key):
+            raise _invalid("mavlink_signing", self.mavlink_signing,
+                           "True or False (False when a MAVLink key file is given)")
+        if not isinstance(self.netns, bool):
+            raise _invalid("netns", self.netns, "True or False")
         if not isinstance(self.log_level, str) or self.log_level.upper() not in _LOG_LEVELS:
             raise _invalid("log_level", self.log_level, f"one of {', '.join(_LOG_LEVELS)}")
+        if not isinstance(self.commands, tuple) or not all(isinstance(c, CommandAt)
+                                                             for c in self.commands):
+            raise _invalid("commands", self.commands, "a tuple of CommandAt")
 
     def scenario_overrides(self) -> list[str]:
         """``overrides`` and the ones ``seed`` and ``base_port`` stand for (``count`` aside)."""
@@ -254,10 +319,18 @@ class LaunchOptions:
             argv += ["--key", self.key]
         if self.no_auth:
             argv.append("--no-auth")
+        if self.mavlink_key is not None:
+            argv += ["--mavlink-key", self.mavlink_key]
+        if self.mavlink_signing:
+            argv.append("--mavlink-signing")
+        if self.netns:
+            argv.append("--netns")
         if self.log_level != d.log_level:
             argv += ["--log-level", self.log_level]
         if self.quiet:
             argv.append("--quiet")
+        for c in self.commands:
+            argv += ["--cmd", c.text or f"{command_text(c.spec)}@{float(c.t_s)!r}"]
         return argv
 
 
@@ -283,14 +356,20 @@ class Child:
     expected_exit: bool = False
     reported: bool = False
     cpu_s: float = 0.0  # user + system CPU time, last read while the process lived
+    rss_peak_kb: int = 0  # peak resident memory (VmHWM), last read while the process lived
+    cpu_at_clock_s: float | None = None  # CPU time when the simulated clock started
 
     def sample_cpu(self) -> None:
-        """Read the process's CPU time from /proc (Linux; elsewhere it stays 0)."""
+        """Read the process's CPU time and peak resident memory from /proc (Linux; elsewhere
+        they stay 0)."""
         if not self.alive():
             return
         try:
             fields = Path(f"/proc/{self.proc.pid}/stat").read_text().rsplit(")", 1)[1].split()
             self.cpu_s = (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+            for line in Path(f"/proc/{self.proc.pid}/status").read_text().splitlines():
+                if line.startswith("VmHWM:"):
+                    self.rss_peak_kb = max(self.rss_peak_kb, int(line.split()[1]))
         except (OSError, ValueError, IndexError):
             pass
 
@@ -435,6 +514,9 @@ class Launcher:
         self.timeout_s = options.timeout_s or self._default_timeout()
         self.arrival_time: float | None = None
         self.key_file: Path | None = None  # the run's swarm key file (None: --no-auth)
+        self.mavlink_key_files: dict[int, Path] = {}  # vehicle -> its MAVLink signing key file
+        self.pending_commands = sorted(options.commands, key=lambda c: c.t_s)
+        self.issuer: CommandIssuer | None = None
 
     def _default_timeout(self) -> float:
         start = np.asarray(self.scenario.vehicles.formation.center)
@@ -467,6 +549,8 @@ class Launcher:
                     "--zenoh-base-port", str(self.zenoh_base), *auth]
             if opts.lockstep:
                 argv.append("--lockstep")
+            if i in self.mavlink_key_files:
+                argv += ["--mavlink-key", str(self.mavlink_key_files[i])]
             # a repeatable run records from the first message and is answered from the first step
             argv += ["--wait-for", "recorder"] + (["--wait-for", "gs"] if opts.ground_station else [])
             out.append((f"onboard{i}", argv))
@@ -496,7 +580,7 @@ class Launcher:
         env.setdefault("OPENBLAS_NUM_THREADS", "1")
         self._env = env
         for name, argv in self._child_argv():
-            c = Child(name, argv, self.out / "logs" / f"{name}.log")
+            c = Child(name, self.net_argv(name, argv), self.out / "logs" / f"{name}.log")
             c.start(env)
             self.children.append(c)
             if name.startswith("onboard"):
@@ -569,6 +653,27 @@ class Launcher:
 
     # ------------------------------------------------------------ the run
 
+    def _mavlink_keys(self) -> dict[int, SigningKey]:
+        """Every vehicle's MAVLink signing key (``--mavlink-key``'s file for all, or with
+        ``--mavlink-signing`` a new one each in ``<out>/mavlink/``), their files in
+        ``mavlink_key_files``; empty without signing. ConfigError for an unusable file."""
+        opts = self.options
+        if opts.mavlink_key is not None:
+            self.mavlink_key_files = dict.fromkeys(range(self.n), Path(opts.mavlink_key))
+        elif opts.mavlink_signing:
+            folder = self.out / "mavlink"
+            try:
+                folder.mkdir(parents=True, exist_ok=True)
+                self.mavlink_key_files = {i: write_signing_key(folder / f"vehicle{i}.key")
+                                          for i in range(self.n)}
+            except OSError as e:
+                raise ConfigError(f"{folder}: cannot write the run's MAVLink keys: {e.strerror or e}") from e
+        keys = {i: SigningKey.from_file(p) for i, p in self.mavlink_key_files.items()}
+        if keys:
+            log.info("MAVLink signing on every vehicle's link (%s)",
+                     opts.mavlink_key or f"a key each in {self.out / 'mavlink'}")
+        return keys
+
     def _swarm_key(self) -> SwarmKey | None:
         """The run's key (``--key``'s, else a new random one in ``<out>/swarm.key``), its file in
         ``key_file``; None with ``--no-auth``. ConfigError for an unusable key file."""
@@ -586,19 +691,28 @@ class Launcher:
         return SwarmKey.from_file(self.key_file)
 
     def run(self) -> dict:
+        if self.net is None and (self.options.netns or self.scenario.radio.mode == "kernel"):
+            return netns.run_launcher(self)  # the run's namespaces around this very method
         self.out.mkdir(parents=True, exist_ok=True)
         key = self._swarm_key()
-        transport = open_transport(config_file=None, base_port=self.zenoh_base, count=self.n,
+        transport = open_transport(config_file=self.net_zenoh_config("sim"),
+                                   base_port=self.zenoh_base, count=self.n,
                                    role="sim", lossless=self.options.lockstep)
         bus = SwarmBus(transport, self.scenario.swarm_id, wire.SIM_ID, subscribe_admm=False,
                        key=key)  # the world must be signed like the rest
+        if self.pending_commands:
+            self.issuer = CommandIssuer(transport, self.scenario.swarm_id, key=key)
+            self.issuer.start()
         obs = Observer(self.n)
         bus.on(wire.Telemetry, obs.on_telemetry)
         bus.on(wire.GroupReport, obs.on_group)
         bus.start()
         self.sim = Simulator(self.scenario, lockstep=self.options.lockstep, speed=self.options.speed,
                              out_dir=self.out, world_publisher=bus.publish,
-                             vehicle_gone=bus.is_gone)
+                             vehicle_gone=lambda i: self._vehicle_gone(bus, i),
+                             vehicle_alive=self._vehicle_alive,
+                             vehicle_hosts=self.net_vehicle_hosts(),
+                             mavlink_keys=self._mavlink_keys())
         wall0 = time.monotonic()
         problems: list[str] = []
         interrupted = False
@@ -615,6 +729,8 @@ class Launcher:
             self.sim.stop()
             for step in obs.steps_pending():
                 obs.close_step(step, set(range(self.n)) - self.killed)
+            if self.issuer is not None:
+                self.issuer.close()
             bus.close()
             transport.close()
         summary = self._summary(obs, time.monotonic() - wall0, sim_wall, problems, interrupted)
@@ -634,6 +750,69 @@ class Launcher:
     _t_started_wall: float | None = None
     _last_cpu_sample: float = 0.0
 
+    # ------------------------------------------------------------ --netns (sim_bridge.netns)
+
+    net: netns.RadioNetwork | None = None  # the run's namespaces, while it flies in them
+    net_configs: dict[str, Path] = {}  # Zenoh configuration file of each host  # noqa: RUF012
+
+    def net_zenoh_config(self, host: str) -> str | None:
+        return None if self.net is None else str(self.net_configs[host])
+
+    def net_vehicle_hosts(self) -> list[str] | None:
+        if self.net is None:
+            return None
+        return [self.net.hosts[netns.vehicle_host(i)].address for i in range(self.n)]
+
+    def net_argv(self, name: str, argv: list[str]) -> list[str]:
+        """A child's command line in its own namespace, with its host's Zenoh configuration."""
+        if self.net is None:
+            return argv
+        host = netns.child_host(name)
+        if host in self.net_configs and host != "sim":
+            argv = [*argv, "--zenoh-config", str(self.net_configs[host])]
+        return self.net.wrap(host if host in self.net.hosts else "sim", argv)
+
+    def _scripted_commands(self, t_s: float, live: set[int]) -> None:
+        """``--cmd``: send each command ``COMMAND_LEAD_S`` before its time, to be flown from the
+        control step of its time (lockstep: the same step in every run); send again what some
+        vehicle has not answered yet."""
+        if self.issuer is None:
+            return
+        ts = self.scenario.planner.ts_s
+        while self.pending_commands and t_s >= self.pending_commands[0].t_s - COMMAND_LEAD_S:
+            c = self.pending_commands.pop(0)
+            step = math.ceil(c.t_s / ts - 1e-6)
+            log.info("t=%.2f s: command %s for t=%.2f s (step %d)", t_s,
+                     command_text(c.spec), c.t_s, step)
+            self.issuer.issue(c.spec, live, apply_step=step, t_s=c.t_s)
+        self.issuer.resend_due()
+
+    def _commands_done(self, live: set[int]) -> bool:
+        """Every scripted command sent, and after a ``land`` every live vehicle disarmed (on
+        the ground): the run ends at arrival only then."""
+        if self.issuer is None:
+            return True
+        if self.pending_commands:
+            return False
+        landing = any(it.command.kind == "land" for it in self.issuer.issued.values())
+        return not landing or not (self.armed_vehicles() & live)
+
+    def armed_vehicles(self) -> set[int]:
+        return {ep.cfg.vehicle_id for ep in self.sim.endpoints if ep.autopilot.armed}
+
+    def _vehicle_alive(self, i: int) -> bool:
+        """Lockstep waits for vehicle i however slow it is while its process lives (a stopped
+        or starved process included)."""
+        c = self.onboard.get(i)
+        return c is not None and c.alive()
+
+    def _vehicle_gone(self, bus: SwarmBus, i: int) -> bool:
+        """Vehicle i's process exited (known at once), else its liveliness token went."""
+        c = self.onboard.get(i)
+        if c is not None and c.proc is not None:
+            return not c.alive()
+        return bus.is_gone(i)
+
     def _cpu_summary(self, sim_s: float) -> dict:
         """CPU seconds per kind of process over the run, and the cores a real-time run needs."""
         me = resource.getrusage(resource.RUSAGE_SELF)
@@ -644,6 +823,13 @@ class Launcher:
             "launcher_and_simulator": round(me.ru_utime + me.ru_stime, 2),
             "onboard_total": round(sum(onboard), 2),
             "onboard_median": round(_percentile(onboard, 0.5), 2) if onboard else None,
+            "onboard_per_process": [round(c.cpu_s, 3) for _, c in sorted(self.onboard.items())],
+            "onboard_rss_peak_mb": [round(c.rss_peak_kb / 1024, 1)
+                                    for _, c in sorted(self.onboard.items())],
+            # CPU from the clock's start to the end of the process (the flight, start-up aside)
+            "onboard_flight_per_process": [
+                None if c.cpu_at_clock_s is None else round(c.cpu_s - c.cpu_at_clock_s, 3)
+                for _, c in sorted(self.onboard.items())],
             **{k: round(v, 2) for k, v in sorted(other.items())},
             "total": round(total, 2),
             "cores_for_realtime": round(total / sim_s, 2) if sim_s > 0 else None,
@@ -659,10 +845,14 @@ class Launcher:
             t = self.sim.time_s
             if self._t_started_wall is None and self.sim.started:
                 self._t_started_wall = time.monotonic()
+                for c in self.children:  # start-up and arming apart from the flight's CPU
+                    c.sample_cpu()
+                    c.cpu_at_clock_s = c.cpu_s
             while kills and t >= kills[0].t_s:
                 self.kill_agent(kills.pop(0).agent_id)
             self._gs_fault(t)
             live = set(range(self.n)) - self.killed
+            self._scripted_commands(t, live)
             for step in obs.steps_pending()[:-1]:
                 obs.close_step(step, live)
             arrived = obs.arrived() & live
@@ -678,7 +868,7 @@ class Launcher:
                 log.info("t=%6.1f s  groups %s  arrived %d/%d  collisions %d  wall %.0f s",
                          t, [len(g) for g in groups], len(arrived), len(live),
                          len(self.sim.referee.collisions), now - wall0)
-            if live and arrived >= live:
+            if live and arrived >= live and self._commands_done(live):
                 self.arrival_time = t
                 log.info("every live vehicle arrived at t=%.1f s", t)
                 break
@@ -741,6 +931,7 @@ class Launcher:
                 "killed": i in self.killed,
                 "fitness_deg": math.fsum(m.fitness_deg for m in msgs),
                 "control_updates": len(msgs),
+                "control_updates_total": len(obs.telemetry.get(i, [])),  # the whole run's
                 "control_update_ms": {"median": _percentile([m.update_ms for m in msgs], 0.5),
                                       "p95": _percentile([m.update_ms for m in msgs], 0.95)},
                 "prediction_ms_median": _percentile([m.prediction_ms for m in msgs], 0.5),
@@ -761,6 +952,8 @@ class Launcher:
             "by_counter": counters,
         }
         events = partition_events([p for p in parts if p[1] <= t_end + 1e-9])
+        commands = self.issuer.events() if self.issuer is not None else []
+        events = sorted(events + commands, key=lambda e: float(e["t"]))
         collisions = live_ref.to_dict()["collisions"]
         success = (t_arr is not None and set(arrived) >= live and not collisions
                    and not interrupted)
@@ -781,6 +974,8 @@ class Launcher:
             "splits": sum(1 for e in events if e["kind"] == "split"),
             "merges": sum(1 for e in events if e["kind"] == "merge"),
             "events": events,
+            "commands": commands,
+            "disarmed_at_end": sorted(set(range(self.n)) - self.armed_vehicles()),
             "formation_scale_min": None if not math.isfinite(scale_min) else scale_min,
             "control_update_ms": {"median": _percentile(update_ms, 0.5),
                                   "p95": _percentile(update_ms, 0.95),
@@ -797,6 +992,9 @@ class Launcher:
             "metrics_until_s": t_end,
             "messages": messages,
             "late_ticks": list(self.sim.late_counts),
+            # MAVLink 2 signing: messages the simulated autopilots refused, by reason
+            "mavlink_refused": {k[len("refused_"):]: v for k, v in sorted(self.sim.counters.items())
+                                if k.startswith("refused_")},
             "whole_run": {"min_separation_m": _finite_or_none(live_ref.min_separation_m),
                           "min_obstacle_clearance_m": _finite_or_none(live_ref.min_obstacle_clearance_m)},
             "problems": problems,

@@ -14,6 +14,14 @@ Raw datagrams are parsed with pymavlink's generated dialect (``common`` for PX4,
 :class:`~sim_bridge.autopilot.AutopilotModel`. Malformed bytes, unknown messages, messages for
 another system and floods are counted and dropped; nothing here raises into the caller's loop.
 
+With ``EndpointConfig.signing_key`` the vehicle signs everything it sends and refuses what is
+not correctly signed with that key, as a signing PX4 / ArduPilot does (only their short list of
+radio messages passes unsigned): a refused message is not handled, does not make its sender the
+peer, is counted ``refused_<reason>`` and logged (rate-limited). Positions: LOCAL_POSITION_NED
+is about the vehicle's own origin (``origin_ned_m`` in the world frame; GPS_GLOBAL_ORIGIN and
+HOME_POSITION tell it), GLOBAL_POSITION_INT about the world's anchor (``world_*``); see
+:mod:`sim_bridge.frames`.
+
 Telemetry is driven by the caller: :meth:`VehicleEndpoint.send_due` sends whatever is due on the
 schedule clock (simulated time while the clock runs, wall time while a lockstep simulation is
 frozen), :meth:`VehicleEndpoint.send_position` sends one LOCAL_POSITION_NED (lockstep ticks).
@@ -33,6 +41,15 @@ from typing import Any, BinaryIO
 from pymavlink.dialects.v20 import ardupilotmega as _apm
 from pymavlink.dialects.v20 import common as _common
 
+from onboard.geo import GeoPoint, geo_from_ned
+from onboard.mavlink_signing import (
+    ARDUPILOT_UNSIGNED_OK,
+    PX4_UNSIGNED_OK,
+    SignatureVerifier,
+    SigningKey,
+    packet_message_id,
+    signing_timestamp,
+)
 from sim_bridge.autopilot import (
     RESULT_ACCEPTED,
     RESULT_DENIED,
@@ -60,6 +77,7 @@ MSG_GPS_RAW_INT = 24
 MSG_ATTITUDE = 30
 MSG_LOCAL_POSITION_NED = 32
 MSG_GLOBAL_POSITION_INT = 33
+MSG_GPS_GLOBAL_ORIGIN = 49
 MSG_AUTOPILOT_VERSION = 148
 MSG_HOME_POSITION = 242
 MSG_EXTENDED_SYS_STATE = 245
@@ -99,7 +117,11 @@ _DEFAULT_RATES_HZ = {
     MSG_GLOBAL_POSITION_INT: 5.0,
     MSG_HOME_POSITION: 0.5,
     MSG_EXTENDED_SYS_STATE: 2.0,
+    MSG_GPS_GLOBAL_ORIGIN: 0.1,  # as PX4 streams it; a client asks with MAV_CMD_REQUEST_MESSAGE
 }
+# what a vehicle without a position fix (EndpointConfig.report_origin False) does not send
+_GLOBAL_MESSAGES = (MSG_GPS_RAW_INT, MSG_GLOBAL_POSITION_INT, MSG_HOME_POSITION, MSG_GPS_GLOBAL_ORIGIN)
+SIGNING_WARN_INTERVAL_S = 5.0  # a refused-signature warning per reason at most this often
 
 
 @dataclass(frozen=True)
@@ -110,6 +132,7 @@ class EndpointConfig:
     flavour: Flavour = Flavour.PX4
     remote_port: int = 14540  # where it sends until a peer writes to it
     remote_host: str = "127.0.0.1"
+    bind_host: str = "127.0.0.1"  # its socket's address ("0.0.0.0" to reach other hosts)
     offboard_timeout_s: float = 0.5
     position_rate_hz: float = 50.0
     altitude_m: float = 5.0  # held altitude above home [m]
@@ -118,6 +141,17 @@ class EndpointConfig:
     home_alt_m: float = 488.0
     max_datagrams_per_s: int = 2000  # beyond this a second's datagrams are dropped unparsed
     gcs_port: int = 0  # optional extra telemetry stream to 127.0.0.1:gcs_port (0: off)
+    # MAVLink 2 signing: sign everything sent, refuse unsigned / wrongly signed messages as a
+    # signing PX4 / ArduPilot does (None: no signing, any client is answered)
+    signing_key: SigningKey | None = None
+    # frames: home_* above is the vehicle's own origin (GPS_GLOBAL_ORIGIN, HOME_POSITION) and
+    # origin_ned_m where it lies in the world (mission) frame of the ground truth, which is
+    # anchored at world_*; LOCAL_POSITION_NED is the truth minus origin_ned_m
+    origin_ned_m: tuple[float, float] = (0.0, 0.0)
+    world_lat_deg: float = 47.397742
+    world_lon_deg: float = 8.545594
+    world_alt_m: float = 488.0
+    report_origin: bool = True  # False: no position fix (no GPS, origin, home or global position)
 
     @property
     def system_id(self) -> int:
@@ -175,9 +209,13 @@ class VehicleEndpoint:
         self._tx = dialect.MAVLink(None, srcSystem=cfg.system_id, srcComponent=1)
         self._rx = dialect.MAVLink(None, srcSystem=cfg.system_id, srcComponent=1)
         self._rx.robust_parsing = True
+        self._verifier: SignatureVerifier | None = None
+        self._signing_warned: dict[str, float] = {}
+        if cfg.signing_key is not None:
+            self._setup_signing(cfg.signing_key)
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
-        self.sock.bind(("127.0.0.1", 0))
+        self.sock.bind((cfg.bind_host, 0))
         self.sock.setblocking(False)
         self._remote: tuple[str, int] = (cfg.remote_host, cfg.remote_port)
         self._have_peer = False  # until a peer writes, send to the configured remote
@@ -188,6 +226,9 @@ class VehicleEndpoint:
         self._epoch_unix_s = time.time() if epoch_unix_s is None else epoch_unix_s
         self._intervals_s: dict[int, float] = {m: 1.0 / hz for m, hz in _DEFAULT_RATES_HZ.items()}
         self._intervals_s[MSG_LOCAL_POSITION_NED] = 1.0 / cfg.position_rate_hz
+        if not cfg.report_origin:  # no position fix: nothing global, no origin, no home
+            for m in _GLOBAL_MESSAGES:
+                del self._intervals_s[m]
         self._next_due: dict[int, float] = {m: 0.0 for m in self._intervals_s}
         self._last_heartbeat_wall = -math.inf
         self._statustext_last: dict[str, float] = {}
@@ -295,10 +336,15 @@ class VehicleEndpoint:
             return
         if rx.buf_len() > 0:
             self.counters["malformed"] += 1  # a truncated packet at the end
+        if self._verifier is not None:  # never sign below what the peer has signed
+            self._tx.signing.timestamp = max(self._tx.signing.timestamp, self._verifier.newest_timestamp + 1)
         for msg in msgs:
             mtype = msg.get_type()
             if mtype == "BAD_DATA":
-                self.counters["malformed"] += 1
+                if self._verifier is not None and "signature" in str(getattr(msg, "reason", "")):
+                    self._on_refused_signature(bytes(msg.get_msgbuf()), addr)
+                else:
+                    self.counters["malformed"] += 1
                 continue
             if mtype.startswith("UNKNOWN"):
                 self.counters["unknown"] += 1
@@ -311,6 +357,46 @@ class VehicleEndpoint:
             except Exception as e:  # a handler bug must not take the vehicle down
                 self.counters["handler_errors"] += 1
                 log.exception("vehicle %d: error handling %s: %s", self.cfg.vehicle_id, mtype, e)
+
+    # ------------------------------------------------------------ signing
+
+    def _setup_signing(self, key: SigningKey) -> None:
+        """Sign what is sent (link id 0) and refuse what is not signed with ``key``, except the
+        few messages the flavour takes unsigned (radio status and the like)."""
+        self._tx.signing.secret_key = key.secret
+        self._tx.signing.sign_outgoing = True
+        self._tx.signing.link_id = 0
+        self._tx.signing.timestamp = signing_timestamp(time.time())
+        self._rx.signing.secret_key = key.secret
+        unsigned_ok = PX4_UNSIGNED_OK if self.cfg.flavour is Flavour.PX4 else ARDUPILOT_UNSIGNED_OK
+        self._rx.signing.allow_unsigned_callback = lambda _mav, msg_id: msg_id in unsigned_ok
+        # the C library's order (signature, then timestamp) instead of pymavlink's check
+        self._verifier = SignatureVerifier(key)
+        self._rx.check_signature = self._verifier.check
+        log.info("vehicle %d: MAVLink signing required (key %s)", self.cfg.vehicle_id, key.fingerprint())
+
+    def _on_refused_signature(self, packet: bytes, addr: tuple[str, int]) -> None:
+        """Count and (rate-limited) log a message refused for its signature; it is not handled,
+        not logged to the tlog and does not make its sender the peer."""
+        assert self._verifier is not None
+        reason = self._verifier.reason_for(packet)
+        self.counters[f"refused_{reason}"] += 1
+        self.counters["signing_refused"] += 1
+        now = time.monotonic()
+        if now - self._signing_warned.get(reason, -math.inf) >= SIGNING_WARN_INTERVAL_S:
+            self._signing_warned[reason] = now
+            msg_id = packet_message_id(packet)
+            cls = self._dialect.mavlink_map.get(msg_id) if msg_id is not None else None
+            name = getattr(cls, "msgname", f"message {msg_id}")
+            log.warning("vehicle %d: signing: refused %s from %s:%d: %s (%d refused so far for this reason)",
+                        self.cfg.vehicle_id, name, addr[0], int(addr[1]), reason.replace("_", " "),
+                        self.counters[f"refused_{reason}"])
+
+    @property
+    def signing_refused(self) -> dict[str, int]:
+        """Messages refused for their signature, by reason (unsigned, bad_signature, replayed,
+        old_stream)."""
+        return {k[len("refused_"):]: v for k, v in self.counters.items() if k.startswith("refused_")}
 
     def _adopt_peer(self, addr: tuple[str, int]) -> None:
         """Answer whoever writes, but keep a live peer: switch only after it fell silent."""
@@ -522,7 +608,7 @@ class VehicleEndpoint:
         self._send(self._local_position())
 
     def _builders(self) -> dict[int, Any]:
-        return {
+        out = {
             MSG_HEARTBEAT: self._heartbeat,
             MSG_SYS_STATUS: self._sys_status,
             MSG_SYSTEM_TIME: self._system_time,
@@ -533,7 +619,12 @@ class VehicleEndpoint:
             MSG_HOME_POSITION: self._home_position,
             MSG_EXTENDED_SYS_STATE: self._extended_sys_state,
             MSG_AUTOPILOT_VERSION: self._autopilot_version,
+            MSG_GPS_GLOBAL_ORIGIN: self._gps_global_origin,
         }
+        if not self.cfg.report_origin:
+            for m in _GLOBAL_MESSAGES:
+                del out[m]
+        return out
 
     def _heartbeat(self) -> Any:
         ap = self.autopilot
@@ -548,8 +639,11 @@ class VehicleEndpoint:
 
     def _local_position(self) -> Any:
         k = self._kin
+        # about the vehicle's own origin (sim.local_frame = "per_vehicle": its spawn point)
+        north0_m, east0_m = self.cfg.origin_ned_m
         return self._tx.local_position_ned_encode(
-            self._clock.time_boot_ms, k.x_m, k.y_m, -self.cfg.altitude_m, k.vx_mps, k.vy_mps, 0.0
+            self._clock.time_boot_ms, k.x_m - north0_m, k.y_m - east0_m, -self.cfg.altitude_m,
+            k.vx_mps, k.vy_mps, 0.0
         )
 
     def _attitude(self) -> Any:
@@ -567,10 +661,16 @@ class VehicleEndpoint:
         return self._tx.sys_status_encode(_SENSORS, _SENSORS, _SENSORS, 200, 16200, 500, 100, 0, drop, 0, 0, 0, 0)
 
     def _latlon(self) -> tuple[int, int]:
-        lat0 = math.radians(self.cfg.home_lat_deg)
-        lat = self.cfg.home_lat_deg + math.degrees(self._kin.x_m / EARTH_RADIUS_M)
-        lon = self.cfg.home_lon_deg + math.degrees(self._kin.y_m / (EARTH_RADIUS_M * math.cos(lat0)))
-        return round(lat * 1e7), round(lon * 1e7)
+        # the ground truth is in the world (mission) frame, anchored at world_*
+        world = GeoPoint(self.cfg.world_lat_deg, self.cfg.world_lon_deg, self.cfg.world_alt_m)
+        lat, lon, _ = geo_from_ned(world, self._kin.x_m, self._kin.y_m).to_mavlink()
+        return lat, lon
+
+    def _gps_global_origin(self) -> Any:
+        return self._tx.gps_global_origin_encode(
+            round(self.cfg.home_lat_deg * 1e7), round(self.cfg.home_lon_deg * 1e7),
+            round(self.cfg.home_alt_m * 1000), round(self._clock.sim_s * 1e6),
+        )
 
     def _gps_raw_int(self) -> Any:
         lat, lon = self._latlon()

@@ -6,12 +6,14 @@ socket. Two clock modes:
 - real time: simulated time follows the wall clock times ``speed`` from :meth:`Simulator.start`;
   setpoints are applied as they arrive.
 - lockstep: simulated time stays frozen at 0 until every vehicle is armed in offboard (PX4) or
-  GUIDED (ArduPilot), or until ``sim.start_timeout_s`` wall seconds have passed. Then each tick
+  GUIDED (ArduPilot), or until ``sim.start_timeout_s`` wall seconds have passed and none of
+  the vehicles still missing is known to be alive (a live one is waited for). Then each tick
   of ``sim.tick_s`` it sends every vehicle one LOCAL_POSITION_NED stamped with the tick's time
   (``time_boot_ms``), waits until every *gating* vehicle (armed, in offboard/guided, not late)
-  has answered with a setpoint stamped with that time, at most ``sim.lockstep_timeout_s`` wall
-  seconds (a vehicle that misses it is counted late and stops gating until it answers a tick
-  again: any tick from the missed one on), applies the setpoints and integrates one tick in physics substeps. The result is
+  has answered with a setpoint stamped with that time (a vehicle whose process is known to be
+  alive, however long it takes; one not known alive at most ``sim.lockstep_timeout_s`` wall
+  seconds: it is then counted late and stops gating until it answers a tick
+  again: any tick from the missed one on; a gone one at once), applies the setpoints and integrates one tick in physics substeps. The result is
   deterministic: the same scenario, seed and setpoints give the same ground truth.
 
 Vehicles start at the scenario's nominal slots, each moved by up to ``vehicles.start_jitter_m``
@@ -33,16 +35,18 @@ import select
 import threading
 import time
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from onboard.mavlink_signing import SigningKey
 from onboard.scenario import Scenario
 from onboard.wire import SIM_ID, WorldMsg
 from sim_bridge import physics
 from sim_bridge.autopilot import Flavour
+from sim_bridge.frames import endpoint_frame_fields, vehicle_origins
 from sim_bridge.mavlink_endpoint import Clock, EndpointConfig, Kinematics, VehicleEndpoint
 from sim_bridge.referee import Referee, RefereeReport
 
@@ -77,10 +81,21 @@ class Simulator:
         world_publisher: Callable[[WorldMsg], None] | None = None,
         base_port: int | None = None,
         vehicle_gone: Callable[[int], bool] | None = None,
+        vehicle_alive: Callable[[int], bool] | None = None,
+        vehicle_hosts: Sequence[str] | None = None,
+        mavlink_keys: Mapping[int, SigningKey] | None = None,
     ) -> None:
         """``vehicle_gone(i)``: True once vehicle i's process is known to be gone (its Zenoh
         liveliness withdrawn); lockstep stops waiting for it at once instead of after
-        ``sim.lockstep_timeout_s``, which is kept long for live vehicles on a busy machine."""
+        ``sim.lockstep_timeout_s``, which is kept long for live vehicles on a busy machine.
+        ``vehicle_alive(i)``: True while vehicle i's process is known to be alive (the launcher's
+        child process, or its liveliness token); lockstep waits for such a vehicle however long
+        it takes (``sim.lockstep_timeout_s`` then only spaces the "still waiting" warnings), so
+        a slow, loaded or stopped-and-continued vehicle makes the run slower, never different.
+        ``vehicle_hosts[i]``: the address vehicle i's MAVLink goes to (another host or network
+        namespace; the sockets then bind every interface), default 127.0.0.1.
+        ``mavlink_keys[i]``: vehicle i signs its MAVLink and refuses unsigned or wrongly signed
+        messages (a vehicle without a key answers any client)."""
         if not (math.isfinite(speed) and speed > 0):
             raise ValueError(f"speed = {speed!r}: expected a finite factor > 0")
         self.scenario = scenario
@@ -89,6 +104,8 @@ class Simulator:
         self.out_dir = Path(out_dir) if out_dir is not None else None
         self._publisher = world_publisher
         self._gone = vehicle_gone or (lambda _i: False)
+        self._alive = vehicle_alive or (lambda _i: False)
+        self._waited_live = 0  # lockstep: ticks that waited past the timeout for a live vehicle
         sim = scenario.sim
         self.base_port = sim.base_port if base_port is None else int(base_port)
         self.n = scenario.vehicles.count
@@ -139,6 +156,8 @@ class Simulator:
         if self.out_dir is not None:
             self.out_dir.mkdir(parents=True, exist_ok=True)
         epoch = time.time()
+        origins = vehicle_origins(scenario, self._pos)  # sim.local_frame (sim_bridge.frames)
+        keys = dict(mavlink_keys or {})
         self.endpoints: list[VehicleEndpoint] = []
         try:
             for i in range(self.n):
@@ -149,10 +168,12 @@ class Simulator:
                     offboard_timeout_s=sim.offboard_timeout_s,
                     position_rate_hz=sim.position_rate_hz,
                     altitude_m=v.altitude_m,
-                    home_lat_deg=sim.home_lat_deg,
-                    home_lon_deg=sim.home_lon_deg,
-                    home_alt_m=sim.home_alt_m,
+                    **endpoint_frame_fields(scenario, origins[i]),
+                    signing_key=keys.get(i),
                     gcs_port=sim.gcs_port,  # every vehicle streams to the one GCS port
+                    # vehicle i on a host of its own (swarm-sim launch --netns): its address
+                    **({"remote_host": vehicle_hosts[i], "bind_host": "0.0.0.0"}
+                       if vehicle_hosts else {}),
                 )
                 tlog = self.out_dir / f"vehicle{i}.tlog" if self.out_dir is not None else None
                 self.endpoints.append(VehicleEndpoint(cfg, tlog, epoch_unix_s=epoch))
@@ -237,6 +258,12 @@ class Simulator:
     def referee(self) -> RefereeReport:
         with self._lock:
             return self._referee.report()
+
+    @property
+    def waited_live_ticks(self) -> int:
+        """Lockstep ticks that waited longer than ``sim.lockstep_timeout_s`` for a live vehicle."""
+        with self._lock:
+            return self._waited_live
 
     @property
     def late_counts(self) -> tuple[int, ...]:
@@ -440,7 +467,7 @@ class Simulator:
 
     def _run_lockstep(self) -> None:
         sim = self.scenario.sim
-        last_progress = time.monotonic()
+        last_progress = start_warn_wall = time.monotonic()
         # frozen phase: wall-clock telemetry at t = 0 until everyone is armed in offboard
         while not self._stop.is_set():
             wall = time.monotonic()
@@ -455,13 +482,19 @@ class Simulator:
                              self.n, wall - self._wall0)
                     self._begin_clock(wall)
                     break
-                if wall - self._wall0 > sim.start_timeout_s:
+                if wall - start_warn_wall > sim.start_timeout_s:
                     missing = [ep.cfg.vehicle_id for ep in self.endpoints
                                if not (ep.autopilot.armed and ep.autopilot.external_control)]
-                    log.warning("lockstep: start timeout %.1f s; starting without vehicle(s) %s armed in offboard",
-                                sim.start_timeout_s, missing)
-                    self._begin_clock(wall)
-                    break
+                    live = [i for i in missing if self._alive(i)]
+                    if live:  # a live vehicle still taking control (a starved one) is waited for
+                        start_warn_wall = wall
+                        log.warning("lockstep: still waiting for live vehicle(s) %s to take "
+                                    "control (%.0f s so far)", live, wall - self._wall0)
+                    else:
+                        log.warning("lockstep: start timeout %.1f s; starting without vehicle(s) "
+                                    "%s armed in offboard", sim.start_timeout_s, missing)
+                        self._begin_clock(wall)
+                        break
                 wait = max(0.0, min(ep.next_due_s() for ep in self.endpoints) - clock.sched_s)
             self._notify()
             self._poll(min(wait, 0.02))
@@ -484,7 +517,7 @@ class Simulator:
                 self._maybe_publish_world(clock)
             self._notify()
             answered: set[int] = set()
-            tick_wall = keepalive_wall = wall
+            tick_wall = keepalive_wall = warn_wall = wall
             while not self._stop.is_set():
                 with self._lock:
                     gating = [i for i, ep in enumerate(self.endpoints)
@@ -502,17 +535,28 @@ class Simulator:
                     continue
                 if not missing:
                     break
-                if now - tick_wall > sim.lockstep_timeout_s:
-                    with self._lock:
-                        for i in missing:
-                            self._late[i] = True
-                            self._late_since_ms[i] = tick_ms
-                            self._late_counts[i] += 1
-                    log.warning("lockstep: t=%.2f s: vehicle(s) %s did not answer within %.1f s; "
-                                "not waiting for them until they answer a tick again",
-                                clock.sim_s, missing, sim.lockstep_timeout_s)
-                    break
-                remaining = sim.lockstep_timeout_s - (now - tick_wall)
+                if now - warn_wall > sim.lockstep_timeout_s:
+                    live = [i for i in missing if self._alive(i)]
+                    unknown = [i for i in missing if i not in live]
+                    if unknown:  # not known to be alive: counted late, not waited for
+                        with self._lock:
+                            for i in unknown:
+                                self._late[i] = True
+                                self._late_since_ms[i] = tick_ms
+                                self._late_counts[i] += 1
+                        log.warning("lockstep: t=%.2f s: vehicle(s) %s did not answer within "
+                                    "%.1f s; not waiting for them until they answer a tick again",
+                                    clock.sim_s, unknown, sim.lockstep_timeout_s)
+                    if not live:
+                        break
+                    # a live vehicle is waited for however slow it is: only a warning now and then
+                    if warn_wall == tick_wall:
+                        self._waited_live += 1
+                    warn_wall = now
+                    log.warning("lockstep: t=%.2f s: still waiting for live vehicle(s) %s "
+                                "(%.0f s so far)", clock.sim_s, live, now - tick_wall)
+                    continue
+                remaining = sim.lockstep_timeout_s - (now - warn_wall)
                 self._handle_answers(self._poll(min(remaining, 0.25)), tick_ms, answered)
                 if time.monotonic() - keepalive_wall >= 0.2:
                     keepalive_wall = time.monotonic()

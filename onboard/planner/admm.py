@@ -95,6 +95,7 @@ class AdmmAgent:
                       max_accel_mps2=vehicles.max_accel_mps2, eta=planner.eta,
                       slack_weight=planner.slack_weight,
                       obstacle_slack_weight=planner.obstacle_slack_weight,
+                      stale_slack_weight=planner.stale_slack_weight,
                       obstacle_slots=obstacle_slots,
                       separation_slots=separation_slots,
                       escape_tilt_rad=math.radians(planner.escape_tilt_deg))
@@ -129,8 +130,11 @@ class AdmmAgent:
         self._obstacles: tuple[Obstacle, ...] = ()
         self._others: dict[int, np.ndarray] = {}
         self._age_s: dict[int, float] = {}  # age of each of _others' plans at t_s [s]
+        # separation rows: normals (S, N, 2), right-hand sides (S, N) [m], active (S,) and the
+        # age margin [m] included in each row's right-hand side (S,)
         self._sep = (np.zeros((separation_slots, self.N, 2)), np.zeros((separation_slots, self.N)),
                      np.zeros(separation_slots, dtype=bool))
+        self._sep_margin = np.zeros(separation_slots)
         self._goal_W = np.zeros(self.N)
         self._goal_m = np.zeros((self.N, 2))
         self._goal_c = 0.0
@@ -292,6 +296,7 @@ class AdmmAgent:
         self._sep_stale = False
         normals, rhs, active = self._sep
         active[:] = False
+        self._sep_margin[:] = 0.0
         if not self._others:
             return
         reach = 2.0 * self.veh.max_speed_mps * self.N * self.ts + self.vehicle_clearance_m
@@ -312,7 +317,8 @@ class AdmmAgent:
             rhs[slot] = n[:, 0] * q[:, 0] + n[:, 1] * q[:, 1] + self.vehicle_clearance_m
             age = self._age_s.get(j, 0.0)
             if age > 0.0:
-                rhs[slot] += self.stale_margin_m(age)
+                self._sep_margin[slot] = self.stale_margin_m(age)
+                rhs[slot] += self._sep_margin[slot]
             active[slot] = True
 
     def stale_margin_m(self, age_s: float) -> float:
@@ -404,7 +410,8 @@ class AdmmAgent:
         return PredictionProblem(p0=self.pos, v0=self.vel, W=W, m=m, const=const, t0_s=self.t_s,
                                  obstacles=self._obstacles,
                                  clearance_m=self.obstacle_clearance_m, sep_normals=normals,
-                                 sep_rhs=rhs, sep_active=active, destination_m=self.goal_m)
+                                 sep_rhs=rhs, sep_active=active, destination_m=self.goal_m,
+                                 sep_margin_m=self._sep_margin)
 
     def predict(self) -> AdmmX:
         """Step 1: the prediction; returns the AdmmX to send to every neighbour (step 2)."""

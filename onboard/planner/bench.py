@@ -5,7 +5,10 @@ obstacles (a corridor of two walls and a block behind it), in-process exchanges
 (:mod:`onboard.planner.harness`). Prints a table and optionally writes JSON with
 ``prediction_ms.{qp,ipopt}``, ``coordination_ms``, ``control_update_ms.{m1,m2,m5}``,
 ``control_update_ms_ipopt.m2``, ``hsignature_ms.{10,100,1000}``, ``admm_central_gap`` and the
-machine and library versions. Targets (checked here, reported, never asserted in tests): m=2
+machine and library versions. ``qp_solver_ms`` is the QP solver's own time in the m = 2 run
+(PIQP's solve as CasADi's ``conic`` times it, ``t_wall_solver``/``t_proc_solver`` of every call)
+next to ``qp_call_ms`` (the whole CasADi call, argument conversion included), and
+``prediction_over_solver`` the whole prediction's median over the solver's median. Targets (checked here, reported, never asserted in tests): m=2
 control update <= 3 ms median per agent with qp and >= 4x faster than ipopt; class key with
 1000 obstacles <= 1 ms; gap <= 2 %.
 """
@@ -13,6 +16,7 @@ control update <= 3 ms median per agent with qp and >= 4x faster than ipopt; cla
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import logging
@@ -20,7 +24,7 @@ import os
 import platform
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 
 import casadi
 import numpy as np
@@ -31,6 +35,7 @@ from onboard.planner.central import joint_cost, solve_central
 from onboard.planner.harness import Harness
 from onboard.planner.hsignature import ObstacleCache, plan_class_key
 from onboard.planner.metrics import neighbour_set
+from onboard.planner.prediction import QpLayouts, QpPredictor
 from onboard.scenario import ObstacleConfig, load_scenario
 from onboard.world import Obstacle
 
@@ -59,6 +64,69 @@ def bench_scenario(count: int = 5):
                                                             formation=dataclasses.replace(
                                                                 sc.vehicles.formation,
                                                                 radius_m=2.0)))
+
+
+class SolverTimes:
+    """Per call of a QP layout's CasADi ``conic`` Function: the solver's own wall and process
+    time (its ``stats()``) and the whole call's wall time [ms]."""
+
+    def __init__(self) -> None:
+        self.solver_wall_ms: list[float] = []
+        self.solver_proc_ms: list[float] = []
+        self.call_ms: list[float] = []
+        self.prediction_proc_ms: list[float] = []  # QpPredictor.solve, process CPU time
+        self.prediction_solver_proc_ms: list[float] = []  # the solver's share of each one
+
+
+class _TimedSolver:
+    """Stands in for a layout's ``solver`` Function: calls it and records its times."""
+
+    def __init__(self, fn, times: SolverTimes) -> None:
+        self._fn = fn
+        self._times = times
+
+    def __call__(self, *args, **kwargs):
+        t = time.perf_counter()
+        out = self._fn(*args, **kwargs)
+        self._times.call_ms.append((time.perf_counter() - t) * 1e3)
+        st = self._fn.stats()
+        self._times.solver_wall_ms.append(float(st.get("t_wall_solver", float("nan"))) * 1e3)
+        self._times.solver_proc_ms.append(float(st.get("t_proc_solver", float("nan"))) * 1e3)
+        return out
+
+    def stats(self, *args):
+        return self._fn.stats(*args)
+
+
+@contextlib.contextmanager
+def timed_solvers() -> Iterator[SolverTimes]:
+    """While open, every QP layout built or fetched records its solver calls' times (the
+    predictor's code is left as it is: only the layouts' Function is wrapped)."""
+    times = SolverTimes()
+    original = QpLayouts.get
+    original_solve = QpPredictor.solve
+
+    def get(self, **kw):
+        lay = original(self, **kw)
+        if not isinstance(lay.solver, _TimedSolver):
+            lay.solver = _TimedSolver(lay.solver, times)
+        return lay
+
+    def solve(self, *args, **kwargs):
+        before = len(times.solver_proc_ms)
+        t = time.process_time()
+        out = original_solve(self, *args, **kwargs)
+        times.prediction_proc_ms.append((time.process_time() - t) * 1e3)
+        times.prediction_solver_proc_ms.append(float(sum(times.solver_proc_ms[before:])))
+        return out
+
+    QpLayouts.get = get  # type: ignore[method-assign]
+    QpPredictor.solve = solve  # type: ignore[method-assign]
+    try:
+        yield times
+    finally:
+        QpLayouts.get = original  # type: ignore[method-assign]
+        QpPredictor.solve = original_solve  # type: ignore[method-assign]
 
 
 def _harness_timings(scenario, *, backend: str, iterations: int, steps: int):
@@ -144,19 +212,37 @@ def run(steps: int = 80, ipopt_steps: int = 25, repeats: int = 3) -> dict[str, o
                                           "obstacles": len(sc.obstacles)}}
     runs = {}
     m2_medians = []
+    m2_solver: SolverTimes | None = None
     for m in (1, 2, 5):
         for _ in range(repeats if m == 2 else 1):
             t = time.perf_counter()
-            res = _harness_timings(sc, backend="qp", iterations=m, steps=steps)
+            with timed_solvers() as times:
+                res = _harness_timings(sc, backend="qp", iterations=m, steps=steps)
             log.info("qp m=%d: %d steps in %.1f s", m, steps, time.perf_counter() - t)
             med = float(np.median(res.update_ms))
             if m == 2:
                 m2_medians.append(med)
             if m not in runs or med < float(np.median(runs[m].update_ms)):
                 runs[m] = res  # on a shared machine the least disturbed run is reported
+                if m == 2:
+                    m2_solver = times
     ip = _harness_timings(sc, backend="ipopt", iterations=2, steps=ipopt_steps)
     out["prediction_ms"] = {"qp": _stats(runs[2].prediction_ms),
                             "ipopt": _stats(ip.prediction_ms)}
+    assert m2_solver is not None
+    out["qp_solver_ms"] = {"wall": _stats(m2_solver.solver_wall_ms),
+                           "proc": _stats(m2_solver.solver_proc_ms)}
+    out["qp_call_ms"] = _stats(m2_solver.call_ms)
+    # in process CPU time (robust to other load): QpPredictor.solve and the solver inside it
+    out["qp_prediction_cpu_ms"] = {"prediction": _stats(m2_solver.prediction_proc_ms),
+                                   "solver": _stats(m2_solver.prediction_solver_proc_ms)}
+    pred_cpu = out["qp_prediction_cpu_ms"]["prediction"]["median"]
+    solver_cpu = out["qp_prediction_cpu_ms"]["solver"]["median"]
+    solver_med = out["qp_solver_ms"]["wall"]["median"]
+    out["prediction_over_solver"] = (out["prediction_ms"]["qp"]["median"] / solver_med
+                                     if solver_med > 0 else float("nan"))
+    out["predictor_solve_over_solver_cpu"] = (pred_cpu / solver_cpu if solver_cpu > 0
+                                              else float("nan"))
     out["coordination_ms"] = _stats(runs[2].coordination_ms)
     out["control_update_ms"] = {f"m{m}": _stats(r.update_ms) for m, r in runs.items()}
     out["control_update_ms_ipopt"] = {"m2": _stats(ip.update_ms)}
@@ -172,6 +258,7 @@ def run(steps: int = 80, ipopt_steps: int = 25, repeats: int = 3) -> dict[str, o
         "qp_4x_faster_than_ipopt": bool(i2 >= 4.0 * q2),
         "hsignature_1000_le_1ms": bool(out["hsignature_ms"]["1000"] <= 1.0),
         "gap_le_2pct": bool(gap["gap"] <= 0.02),
+        "prediction_le_1p5x_solver": bool(out["prediction_over_solver"] <= 1.5),
         "qp_speedup": i2 / q2 if q2 > 0 else float("nan"),
     }
     out["machine"] = _machine()
@@ -180,6 +267,10 @@ def run(steps: int = 80, ipopt_steps: int = 25, repeats: int = 3) -> dict[str, o
 
 def _table(res: dict) -> str:
     rows = [("prediction qp [ms]", res["prediction_ms"]["qp"]),
+            ("  of which QP solver (PIQP) [ms]", res["qp_solver_ms"]["wall"]),
+            ("  the whole CasADi call [ms]", res["qp_call_ms"]),
+            ("QpPredictor.solve, CPU [ms]", res["qp_prediction_cpu_ms"]["prediction"]),
+            ("  of which QP solver, CPU [ms]", res["qp_prediction_cpu_ms"]["solver"]),
             ("prediction ipopt [ms]", res["prediction_ms"]["ipopt"]),
             ("coordination [ms]", res["coordination_ms"])]
     rows += [(f"control update qp {k} [ms]", v) for k, v in res["control_update_ms"].items()]
@@ -188,6 +279,9 @@ def _table(res: dict) -> str:
     lines += [f"{name:34s} {v['median']:10.3f} {v['p95']:10.3f}" for name, v in rows]
     for n, v in res["hsignature_ms"].items():
         lines.append(f"{'class key, ' + n + ' obstacles [ms]':34s} {v:10.3f}")
+    lines.append(f"{'prediction / QP solver':34s} {res['prediction_over_solver']:10.2f}")
+    lines.append(f"{'QpPredictor.solve / solver (CPU)':34s} "
+                 f"{res['predictor_solve_over_solver_cpu']:10.2f}")
     lines.append(f"{'ADMM / central gap':34s} {res['admm_central_gap']:10.4f}")
     for k, v in res["targets"].items():
         lines.append(f"target {k}: {v}")

@@ -54,16 +54,21 @@ def joint_cost(agents: Sequence[AdmmAgent], inputs: Mapping[int, np.ndarray]) ->
             if active[o]:
                 ex = np.einsum("ki,ki->k", normals[o], p[1:]) - (offsets[o] - prob.clearance_m)
                 s_obs = np.maximum(s_obs, ex)
-        s_sep = np.zeros(pr.N)
         n_, r_, a_ = prob.sep_normals, prob.sep_rhs, prob.sep_active
+        margin = prob.margins(pr.S)
+        s_sep = np.zeros((pr.S, pr.N))  # one slack per separation row
+        s_age = np.zeros((pr.S, pr.N))  # and its age-margin part, given up first
         for j in range(pr.S):
             if a_[j]:
-                s_sep = np.maximum(s_sep, r_[j] - np.einsum("ki,ki->k", n_[j], p[1:]))
+                need = np.maximum(0.0, r_[j] - np.einsum("ki,ki->k", n_[j], p[1:]))
+                s_age[j] = np.minimum(need, margin[j])
+                s_sep[j] = need - s_age[j]
         q = p[1:] - ag.reference_m
         total += float(np.sum(pr.r_in * np.sum(u * u, axis=1)))
         total += float(np.sum(ag._goal_W * np.sum(q * q, axis=1)))
         total += pr.obstacle_slack_weight * float(np.sum(s_obs ** 2 + s_obs))
         total += pr.slack_weight * float(np.sum(s_sep ** 2 + s_sep))
+        total += pr.stale_slack_weight * float(np.sum(s_age ** 2 + s_age))
     gamma = agents[0].cfg.gamma_z
     for ag in agents:
         for j, d in ag._offsets.items():
@@ -101,9 +106,7 @@ def solve_central(agents: Sequence[AdmmAgent], *, tol: float = 1e-9,
         prob, normals, offsets, active = _rows(ag)
         u = opti.variable(N, 2)
         s_obs = opti.variable(N)
-        s_sep = opti.variable(N)
         opti.subject_to(s_obs >= 0)
-        opti.subject_to(s_sep >= 0)
         Bp, Bv = ca.DM(pr.Bp), ca.DM(pr.Bv)
         kts = ca.DM(ts * np.arange(1, N + 1))
         px = ag.pos[0] + kts * ag.vel[0] + ca.mtimes(Bp, u[:, 0])
@@ -121,14 +124,19 @@ def solve_central(agents: Sequence[AdmmAgent], *, tol: float = 1e-9,
         for j in range(pr.S):
             if prob.sep_active[j]:
                 n = prob.sep_normals[j]
-                opti.subject_to(ca.DM(n[:, 0]) * px + ca.DM(n[:, 1]) * py + s_sep
+                s_sep = opti.variable(N)  # this row's own slack
+                s_age = opti.variable(N)  # and its age-margin part
+                opti.subject_to(s_sep >= 0)
+                opti.subject_to(opti.bounded(0.0, s_age, float(prob.margins(pr.S)[j])))
+                opti.subject_to(ca.DM(n[:, 0]) * px + ca.DM(n[:, 1]) * py + s_sep + s_age
                                 >= ca.DM(prob.sep_rhs[j]))
+                obj += pr.slack_weight * ca.sum1(s_sep ** 2 + s_sep)
+                obj += pr.stale_slack_weight * ca.sum1(s_age ** 2 + s_age)
         ref = ag.reference_m
         W = ca.DM(ag._goal_W)
         obj += ca.sum1(ca.DM(pr.r_in) * (u[:, 0] ** 2 + u[:, 1] ** 2))
         obj += ca.sum1(W * ((px - ref[:, 0]) ** 2 + (py - ref[:, 1]) ** 2))
         obj += pr.obstacle_slack_weight * ca.sum1(s_obs ** 2 + s_obs)
-        obj += pr.slack_weight * ca.sum1(s_sep ** 2 + s_sep)
         U[i], P[i] = u, (px, py)
         opti.set_initial(u, ag.plan.inputs_mps2)
     done = set()

@@ -1,14 +1,27 @@
 """Prediction (Algorithm 1, step 1): one agent's trajectory optimisation, two backends.
 
-Both backends solve the same problem over the inputs u_0..u_{N-1} (and the slacks s_1..s_N):
+Both backends solve the same problem over the inputs u_0..u_{N-1} and the slacks: s_k per step
+for the obstacle rows, and per other vehicle j and step two for its separation row: t_jk for
+the clearance and r_jk (at most the row's age margin a_j) for the margin added because j's plan
+is old:
 
     minimise   eta * sum_k (k+1)^2 |u_k|^2                         (the paper's input cost)
              + sum_{k=1..N} ( W_k |p_k|^2 - 2 m_k . p_k + c_k )     (goal and ADMM terms)
-             + obstacle_slack_weight * sum_k (s_k^2 + s_k) + slack_weight * sum_k (t_k^2 + t_k)
+             + obstacle_slack_weight * sum_k (s_k^2 + s_k)
+             + slack_weight * sum_jk (t_jk^2 + t_jk) + stale_slack_weight * sum_jk (r_jk^2 + r_jk)
     subject to the double integrator from (p0, v0), |a| <= a_max and |v| <= v_max (inscribed
-    octagons), obstacle avoidance relaxed by s_k >= 0 and linearised separation from the other
-    vehicles relaxed by t_k >= 0 (the obstacle slack far stiffer: see
-    ``PlannerConfig.obstacle_slack_weight``).
+    octagons), obstacle avoidance relaxed by s_k >= 0 and linearised separation from vehicle j
+    relaxed by t_jk >= 0 and 0 <= r_jk <= a_j (the obstacle slack far stiffer, see
+    ``PlannerConfig.obstacle_slack_weight``; the age margin's cheaper, see
+    ``PlannerConfig.stale_slack_weight``).
+
+Each separation row has its own slack. With one slack per step shared by the rows of every
+vehicle, relaxing it as far as one neighbour's row needs (a stale neighbour whose clearance is
+inflated by the age of its plan) relaxed every other neighbour's row at that step by as much,
+for free: a fresh neighbour could then be approached to within the relaxation. And where a
+vehicle is squeezed between a neighbour with a fresh plan and one with an old plan, equal
+weights split the conflict evenly, into the fresh neighbour's real clearance; the cheaper age
+margin is given up first, and all of it, before the fresh row yields anything.
 
 The quadratic (W, m, c) is assembled by the ADMM agent: goal stage cost, terminal cost and the
 augmented-Lagrangian terms of z_i and every z_{j->i}. Avoidance differs between backends:
@@ -55,7 +68,8 @@ class PredictionProblem:
     vehicles; ``sep_active`` (S,) masks unused slots. ``obstacles`` has at most the
     predictor's number of obstacle slots; ``t0_s`` is the time of row 0; ``clearance_m`` is
     the required obstacle clearance (radius + margin); ``destination_m`` sets the headings of
-    the escape tilt.
+    the escape tilt. ``sep_margin_m`` (S,) is the part of each separation row's right-hand side
+    that is an age margin (``None``: none); it is relaxed by its own, cheaper, slack.
     """
 
     p0: np.ndarray
@@ -70,6 +84,13 @@ class PredictionProblem:
     sep_rhs: np.ndarray
     sep_active: np.ndarray
     destination_m: np.ndarray
+    sep_margin_m: np.ndarray | None = None
+
+    def margins(self, count: int) -> np.ndarray:
+        """The age margins [m] of the first ``count`` separation rows (zeros when unset)."""
+        if self.sep_margin_m is None:
+            return np.zeros(count)
+        return np.maximum(np.asarray(self.sep_margin_m, dtype=float)[:count], 0.0)
 
 
 class _Base:
@@ -77,7 +98,8 @@ class _Base:
                  max_accel_mps2: float, eta: float, slack_weight: float,
                  obstacle_slots: int, separation_slots: int,
                  escape_tilt_rad: float = 0.0,
-                 obstacle_slack_weight: float | None = None) -> None:
+                 obstacle_slack_weight: float | None = None,
+                 stale_slack_weight: float | None = None) -> None:
         self.N = int(horizon)
         self.ts = float(ts_s)
         self.vmax = float(max_speed_mps)
@@ -86,6 +108,8 @@ class _Base:
         self.slack_weight = float(slack_weight)
         self.obstacle_slack_weight = float(slack_weight if obstacle_slack_weight is None
                                            else obstacle_slack_weight)
+        self.stale_slack_weight = float(slack_weight if stale_slack_weight is None
+                                        else stale_slack_weight)
         self.O = int(obstacle_slots)
         self.S = int(separation_slots)
         self.tilt = float(escape_tilt_rad)
@@ -107,19 +131,22 @@ class _Base:
         vel[1:] = v0[None, :] + np.column_stack([self.Bv @ u[:, 0], self.Bv @ u[:, 1]])
         return pos, vel
 
-    def objective(self, prob: PredictionProblem, u: np.ndarray, s: np.ndarray) -> float:
+    def objective(self, prob: PredictionProblem, u: np.ndarray, s_obs: np.ndarray,
+                  s_sep: np.ndarray, s_age: np.ndarray) -> float:
         pos, _ = self.plan_from_inputs(prob.p0, prob.v0, u)
-        return self._objective_at(prob, u, pos, s)
+        return self._objective_at(prob, u, pos, s_obs, s_sep, s_age)
 
     def _objective_at(self, prob: PredictionProblem, u: np.ndarray, pos: np.ndarray,
-                      s: np.ndarray) -> float:
+                      s_obs: np.ndarray, s_sep: np.ndarray, s_age: np.ndarray) -> float:
+        """The objective at inputs ``u`` with the obstacle slacks (N,), the separation rows'
+        clearance slacks and their age-margin slacks (any shape) [m]."""
         p = pos[1:]
         val = float(np.sum(self.r_in * np.sum(u * u, axis=1)))
         val += float(np.sum(prob.W * np.sum(p * p, axis=1)) - 2.0 * np.sum(prob.m * p))
         val += prob.const
-        s_obs, s_sep = s[: self.N], s[self.N:]  # obstacle slacks, then separation slacks
         val += self.obstacle_slack_weight * float(np.sum(s_obs * s_obs + s_obs))
         val += self.slack_weight * float(np.sum(s_sep * s_sep + s_sep))
+        val += self.stale_slack_weight * float(np.sum(s_age * s_age + s_age))
         return val
 
     def hard_violation(self, prob: PredictionProblem, u: np.ndarray, vel: np.ndarray) -> float:
@@ -154,11 +181,13 @@ class _Layout:
 
     def __init__(self, *, N: int, ts: float, n_obs: int, n_sep: int, amax: float, vmax: float,
                  solver: str) -> None:
-        self.nv = 6 * N  # [u_x, u_y, p_x, p_y, s_obstacles, s_vehicles]
+        # [u_x, u_y, p_x, p_y, s_obstacles, t_(vehicle, step), r_(vehicle, step)]
+        self.nv = (5 + 2 * n_sep) * N
         U = lambda k, ax: ax * N + k  # noqa: E731
         P = lambda k, ax: 2 * N + ax * N + k  # noqa: E731
         SL = lambda k: 4 * N + k  # noqa: E731
-        SV = lambda k: 5 * N + k  # noqa: E731
+        SV = lambda j, k: (5 + j) * N + k  # noqa: E731
+        SA = lambda j, k: (5 + n_sep + j) * N + k  # noqa: E731
         rows: list[int] = []
         cols: list[int] = []
         vals: list[float] = []
@@ -217,7 +246,8 @@ class _Layout:
             for k in range(N):
                 self.sep_idx[j, k, 0] = put(r, P(k, 0), 0.0)
                 self.sep_idx[j, k, 1] = put(r, P(k, 1), 0.0)
-                put(r, SV(k), 1.0)
+                put(r, SV(j, k), 1.0)
+                put(r, SA(j, k), 1.0)
                 r += 1
         self.nr = r
         rows_a, cols_a = np.array(rows), np.array(cols)
@@ -237,7 +267,9 @@ class _Layout:
         self.uba[self.sep_row0:] = _INF
         opts: dict = {"error_on_fail": False}
         if solver == "piqp":
-            opts["piqp"] = {"max_iter": 250, "verbose": False}
+            # the slack weights (up to 1e6) scale the cost far beyond the rows: without
+            # scaling the cost too, PIQP has called a feasible problem primal infeasible
+            opts["piqp"] = {"max_iter": 250, "verbose": False, "preconditioner_scale_cost": True}
         elif solver == "osqp":
             opts["osqp"] = {"verbose": False, "eps_abs": 1e-7, "eps_rel": 1e-7,
                             "max_iter": 20000, "polish": True}
@@ -251,6 +283,17 @@ class _Layout:
 
     def copy_buffers(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         return self.vals.copy(), self.lba.copy(), self.uba.copy()
+
+
+@dataclass(frozen=True)
+class _Vectors:
+    """Per-layout vectors of the QP: variable bounds, Hessian diagonal, linear term."""
+
+    lbx: ca.DM
+    ubx: np.ndarray  # the age-margin slacks' bounds [m] change with each problem
+    hdiag: np.ndarray
+    g: np.ndarray
+    age0: int  # index of the first age-margin slack
 
 
 class QpLayouts:
@@ -286,24 +329,10 @@ class QpPredictor(_Base):
                  layouts: QpLayouts | None = None, **kw) -> None:
         super().__init__(**kw)
         self.layouts = QpLayouts() if layouts is None else layouts
-        N = self.N
         self.updates = int(hyperplane_updates)
         self.solver_name = solver
-        self.nv = 6 * N
-        lbx = np.full(self.nv, -_INF)
-        lbx[4 * N:] = 0.0
-        self._lbx = ca.DM(lbx)
-        self._ubx = ca.DM(np.full(self.nv, _INF))
-        self._hdiag = np.zeros(self.nv)
-        self._hdiag[0:N] = 2.0 * self.r_in
-        self._hdiag[N:2 * N] = 2.0 * self.r_in
-        self._hdiag[4 * N:5 * N] = 2.0 * self.obstacle_slack_weight
-        self._hdiag[5 * N:] = 2.0 * self.slack_weight
-        self._g = np.zeros(self.nv)
-        self._g[4 * N:5 * N] = self.obstacle_slack_weight
-        self._g[5 * N:] = self.slack_weight
-        self._h_cache: dict[bytes, ca.DM] = {}
-        self._buffers: dict[tuple[int, int], tuple[_Layout, tuple]] = {}
+        self._h_cache: dict[tuple[int, bytes], ca.DM] = {}
+        self._buffers: dict[tuple[int, int], tuple[_Layout, tuple, _Vectors]] = {}
         self._get(self.O, self.S)  # build the full layout now: fail early on a bad solver
 
     def _get(self, n_obs: int, n_sep: int):
@@ -311,8 +340,28 @@ class QpPredictor(_Base):
         if hit is None:
             lay = self.layouts.get(N=self.N, ts=self.ts, n_obs=n_obs, n_sep=n_sep,
                                    amax=self.amax, vmax=self.vmax, solver=self.solver_name)
-            hit = self._buffers[(n_obs, n_sep)] = (lay, lay.copy_buffers())
+            hit = self._buffers[(n_obs, n_sep)] = (lay, lay.copy_buffers(),
+                                                   self._vectors(n_sep))
         return hit
+
+    def _vectors(self, n_sep: int) -> _Vectors:
+        """Bounds, Hessian diagonal and linear term of a layout with ``n_sep`` separation
+        rows (per step)."""
+        N = self.N
+        nv = (5 + 2 * n_sep) * N
+        a0 = (5 + n_sep) * N  # first age-margin slack
+        lbx = np.full(nv, -_INF)
+        lbx[4 * N:] = 0.0  # every slack is non-negative
+        hdiag = np.zeros(nv)
+        hdiag[0:2 * N] = np.tile(2.0 * self.r_in, 2)
+        hdiag[4 * N:5 * N] = 2.0 * self.obstacle_slack_weight
+        hdiag[5 * N:a0] = 2.0 * self.slack_weight
+        hdiag[a0:] = 2.0 * self.stale_slack_weight
+        g = np.zeros(nv)
+        g[4 * N:5 * N] = self.obstacle_slack_weight
+        g[5 * N:a0] = self.slack_weight
+        g[a0:] = self.stale_slack_weight
+        return _Vectors(lbx=ca.DM(lbx), ubx=np.full(nv, _INF), hdiag=hdiag, g=g, age0=a0)
 
     def solve(self, prob: PredictionProblem, lin_pos: np.ndarray,
               warm_u: np.ndarray | None = None, *, updates: int | None = None
@@ -348,7 +397,7 @@ class QpPredictor(_Base):
         n_o = int(np.count_nonzero(active))  # used slots come first
         sep_on = prob.sep_active[: self.S]
         n_s = int(np.count_nonzero(sep_on))
-        lay, (vals, lba, uba) = self._get(n_o, n_s)
+        lay, (vals, lba, uba), vec = self._get(n_o, n_s)
         # dynamics right-hand sides (rows of p_1 and p_2 only) and the speed rows of v_1
         for ax in (0, 1):
             r0 = ax * N
@@ -364,24 +413,26 @@ class QpPredictor(_Base):
         if n_o:
             vals[lay.obs_idx] = normals[:n_o]
             uba[r0:r1] = (offsets[:n_o] - prob.clearance_m).reshape(-1)
+        ubx = vec.ubx
         if n_s:
             vals[lay.sep_idx] = prob.sep_normals[:n_s]
             lba[r1:] = prob.sep_rhs[:n_s].reshape(-1)
-        hd = self._hdiag
+            ubx[vec.age0:] = np.repeat(prob.margins(n_s), N)
+        hd = vec.hdiag
         hd[2 * N:3 * N] = 2.0 * prob.W
         hd[3 * N:4 * N] = 2.0 * prob.W
-        g = self._g
+        g = vec.g
         g[2 * N:3 * N] = -2.0 * prob.m[:, 0]
         g[3 * N:4 * N] = -2.0 * prob.m[:, 1]
         # (an interior-point solver starts from its own point: no primal warm start passed)
-        key = prob.W.tobytes()
+        key = (n_s, prob.W.tobytes())
         h_dm = self._h_cache.get(key)
         if h_dm is None:
             if len(self._h_cache) > 32:
                 self._h_cache.clear()
             h_dm = self._h_cache[key] = ca.DM(lay.h_sp, hd)
         out = lay.solver(h=h_dm, g=g, a=ca.DM(lay.a_sp, vals[lay.perm]),
-                         lba=lba, uba=uba, lbx=self._lbx, ubx=self._ubx)
+                         lba=lba, uba=uba, lbx=vec.lbx, ubx=ubx)
         stats = lay.solver.stats()
         w = np.asarray(out["x"]).reshape(-1)
         iters = int(stats.get("iter_count", 0) or 0)
@@ -389,8 +440,10 @@ class QpPredictor(_Base):
         if not np.all(np.isfinite(w)):
             return _failed(N, 0.0, SolveStatus.ERROR), iters
         u = np.column_stack([w[0:N], w[N:2 * N]])
-        s_all = np.maximum(w[4 * N:], 0.0)
-        s, sv = s_all[:N], s_all[N:]
+        s_all = np.maximum(w[4 * N:], 0.0)  # obstacle (N), clearance and age (n_s, N) each
+        s = s_all[:N]
+        sv = s_all[N:(1 + n_s) * N].reshape(n_s, N)
+        sa = s_all[(1 + n_s) * N:].reshape(n_s, N)
         pos, vel = self.plan_from_inputs(p0, v0, u)
         # our own residual check (the status alone is not trusted): rows evaluated on the
         # rollout of u, with the solver's slacks
@@ -402,8 +455,10 @@ class QpPredictor(_Base):
             viol = max(viol, float(np.max(ex[active])))
         if np.any(prob.sep_active):
             sn = prob.sep_normals
-            ex = prob.sep_rhs - (sn[..., 0] * p[None, :, 0] + sn[..., 1] * p[None, :, 1]) - sv[None]
-            viol = max(viol, float(np.max(ex[prob.sep_active])))
+            ex = prob.sep_rhs[:n_s] - (sn[:n_s, :, 0] * p[None, :, 0]
+                                       + sn[:n_s, :, 1] * p[None, :, 1]) - sv - sa
+            viol = max(viol, float(np.max(sa - prob.margins(n_s)[:, None])))
+            viol = max(viol, float(np.max(ex)))
         if stats.get("success", False):
             status = SolveStatus.CONVERGED
         elif "infeas" in status_text.lower():
@@ -412,7 +467,7 @@ class QpPredictor(_Base):
             status = SolveStatus.MAX_ITERATIONS
         else:
             status = SolveStatus.ERROR if viol > 1e-3 else SolveStatus.MAX_ITERATIONS
-        cost = self._objective_at(prob, u, pos, s_all)
+        cost = self._objective_at(prob, u, pos, s, sv, sa)
         res = PredictionResult(status=status, cost=cost, iterations=iters, solve_time_s=0.0,
                                positions_m=pos, velocities_mps=vel, inputs_mps2=u,
                                slack_max=float(np.max(s_all)), violation=viol)
@@ -427,7 +482,8 @@ class IpoptPredictor(_Base):
         N, O, S = self.N, self.O, self.S  # noqa: E741
         u = ca.SX.sym("u", N, 2)
         s = ca.SX.sym("s", N)
-        sv = ca.SX.sym("sv", N)
+        sv = ca.SX.sym("sv", S * N)  # one slack per separation row (vehicle j, step k)
+        sa = ca.SX.sym("sa", S * N)  # and its age-margin slack, bounded by the margin
         a = ca.SX.sym("a", O * N, 2)
         b = ca.SX.sym("b", O * N)
         p0 = ca.SX.sym("p0", 2)
@@ -451,6 +507,7 @@ class IpoptPredictor(_Base):
         f += ca.sum1(W * (px ** 2 + py ** 2)) - 2.0 * ca.sum1(m[:, 0] * px + m[:, 1] * py)
         f += self.obstacle_slack_weight * ca.sum1(s ** 2 + s)
         f += self.slack_weight * ca.sum1(sv ** 2 + sv)
+        f += self.stale_slack_weight * ca.sum1(sa ** 2 + sa)
         g, lbg, ubg = [], [], []
         ah, vh = self.amax * _OCT_SCALE, self.vmax * _OCT_SCALE
         for d in range(4):
@@ -478,18 +535,18 @@ class IpoptPredictor(_Base):
         for j in range(S):
             for k in range(N):
                 row = j * N + k
-                g.append(smask[j] * (sepn[row, 0] * px[k] + sepn[row, 1] * py[k] + sv[k]
-                                     - seprhs[row]))
+                g.append(smask[j] * (sepn[row, 0] * px[k] + sepn[row, 1] * py[k] + sv[row]
+                                     + sa[row] - seprhs[row]))
                 lbg.append(0.0)
                 ubg.append(_INF)
-        x = ca.vertcat(ca.vec(u), s, sv, ca.vec(a), b)
+        x = ca.vertcat(ca.vec(u), s, sv, sa, ca.vec(a), b)
         par = ca.vertcat(p0, v0, W, ca.vec(m), ca.vec(corners), omask, clear, ca.vec(sepn),
                          seprhs, smask)
         self.nx = int(x.shape[0])
         self._lbg = np.array(lbg)
         self._ubg = np.array(ubg)
         self._lbx = np.full(self.nx, -_INF)
-        self._lbx[2 * N:4 * N] = 0.0
+        self._lbx[2 * N:(3 + 2 * S) * N] = 0.0
         self._ubx = np.full(self.nx, _INF)
         opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
                 "ipopt.max_iter": int(max_iter), "ipopt.tol": float(tol),
@@ -523,9 +580,12 @@ class IpoptPredictor(_Base):
             x0 = np.zeros(self.nx)
             if warm_u is not None:
                 x0[0:2 * N] = warm_u.reshape(-1, order="F")
-            x0[4 * N:4 * N + 2 * O * N] = normals.reshape(O * N, 2).reshape(-1, order="F")
-            x0[4 * N + 2 * O * N:] = offsets.reshape(-1) - 1e-3
-            out = self._solver(x0=x0, p=par, lbx=self._lbx, ubx=self._ubx, lbg=self._lbg,
+            a0 = (3 + 2 * S) * N  # after u (2N), s (N) and the row slacks (2 S N)
+            x0[a0:a0 + 2 * O * N] = normals.reshape(O * N, 2).reshape(-1, order="F")
+            x0[a0 + 2 * O * N:] = offsets.reshape(-1) - 1e-3
+            ubx = self._ubx.copy()
+            ubx[(3 + S) * N:(3 + 2 * S) * N] = np.repeat(prob.margins(S), N)
+            out = self._solver(x0=x0, p=par, lbx=self._lbx, ubx=ubx, lbg=self._lbg,
                                ubg=self._ubg)
             stats = self._solver.stats()
         except RuntimeError as e:
@@ -536,7 +596,8 @@ class IpoptPredictor(_Base):
         if not np.all(np.isfinite(w)):
             return _failed(N, elapsed)
         u = w[0:2 * N].reshape(N, 2, order="F")
-        s = np.maximum(w[2 * N:4 * N], 0.0)
+        s_all = np.maximum(w[2 * N:(3 + 2 * S) * N], 0.0)
+        s_obs, s_sep, s_age = s_all[:N], s_all[N:(1 + S) * N], s_all[(1 + S) * N:]
         pos, vel = self.plan_from_inputs(prob.p0, prob.v0, u)
         gval = np.asarray(out["g"]).reshape(-1)
         viol = float(max(np.max(self._lbg - gval), np.max(gval - self._ubg), 0.0))
@@ -549,10 +610,10 @@ class IpoptPredictor(_Base):
             status = SolveStatus.MAX_ITERATIONS
         else:
             status = SolveStatus.ERROR if viol > 1e-3 else SolveStatus.MAX_ITERATIONS
-        return PredictionResult(status=status, cost=self.objective(prob, u, s),
+        return PredictionResult(status=status, cost=self.objective(prob, u, s_obs, s_sep, s_age),
                                 iterations=int(stats.get("iter_count", 0)),
                                 solve_time_s=elapsed, positions_m=pos, velocities_mps=vel,
-                                inputs_mps2=u, slack_max=float(np.max(s)), violation=viol)
+                                inputs_mps2=u, slack_max=float(np.max(s_all)), violation=viol)
 
 
 def _with(res: PredictionResult, **changes) -> PredictionResult:

@@ -126,6 +126,8 @@ class SwarmBus:
             "sent": 0,
             "received": 0,
             "consumed": 0,
+            "sent_bytes": 0,  # payload bytes (the key and Zenoh's framing aside)
+            "received_bytes": 0,
             "malformed": defaultdict(int),
             "rejected_auth": defaultdict(int),
             "dropped_link": defaultdict(int),
@@ -209,6 +211,7 @@ class SwarmBus:
         self.transport.publish(wire.key_for(self.swarm_id, msg), payload)
         with self._counter_lock:
             self._counters["sent"] += 1  # type: ignore[operator]
+            self._counters["sent_bytes"] += len(payload)  # type: ignore[operator]
         if self.link is not None and isinstance(msg, AgentState):
             if own and self.link.lockstep:
                 with self._pending_lock:
@@ -241,6 +244,7 @@ class SwarmBus:
             self._release_pending()
         with self._counter_lock:
             self._counters["received"] += 1  # type: ignore[operator]
+            self._counters["received_bytes"] += len(payload)  # type: ignore[operator]
         try:
             parsed = wire.parse_key(key)
             if parsed.swarm_id != self.swarm_id:
@@ -514,7 +518,7 @@ class SwarmBus:
     @property
     def counters(self) -> Counters:
         """A snapshot of the message counters as one flat dict: ``sent``, ``received``,
-        ``consumed`` and one ``<group>.<reason>`` entry per drop reason seen, for the groups
+        ``consumed``, ``sent_bytes`` and ``received_bytes`` (payloads) and one ``<group>.<reason>`` entry per drop reason seen, for the groups
         ``malformed``, ``rejected_auth`` and ``dropped_link`` (e.g. ``"dropped_link.range"``),
         and ``radio.delayed`` / ``radio.duplicated`` for what the emulated radio did to messages
         it let through. Totals are not included, so summing every key with a drop group's

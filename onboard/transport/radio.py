@@ -48,12 +48,17 @@ latency is the floor, the jitter the mean (and standard deviation) of a queueing
 never negative. Messages of one link overtake each other when their delays differ (reordering
 follows from the jitter).
 
+**Kernel mode** (``radio.mode = "kernel"``): the model applies nothing (a perfect channel,
+:func:`application_radio`); the kernel's ``tc netem`` on each vehicle's network interface
+loses, delays and duplicates packets instead, below Zenoh's transport.
+
 **Duplicates**: with ``duplicate_probability`` a copy of a message arrives as well, after
 ``delay + jitter_s * E'`` (queued anew: after the original, at the same time when jitter is 0).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import math
 import struct
@@ -156,6 +161,16 @@ def check_radio(radio: RadioConfig) -> None:
         )
 
 
+def application_radio(radio: RadioConfig) -> RadioConfig:
+    """What the application's radio applies of ``radio``: all of it in ``mode = "app"``;
+    in ``mode = "kernel"`` nothing (no loss, delay or duplicates: ``tc netem`` does them on the
+    vehicles' interfaces, :mod:`sim_bridge.netns`), the link filter still judging geometry."""
+    if getattr(radio, "mode", "app") != "kernel":
+        return radio
+    return dataclasses.replace(radio, loss_probability=0.0, latency_s=0.0, jitter_s=0.0,
+                               burst_loss_probability=0.0, duplicate_probability=0.0)
+
+
 @dataclass(frozen=True)
 class RadioVerdict:
     """What the radio does with one message on one link."""
@@ -176,6 +191,7 @@ class RadioModel:
         self, radio: RadioConfig, seed: int, *, iterations: int = DEFAULT_ITERATIONS
     ) -> None:
         check_radio(radio)
+        radio = application_radio(radio)
         if iterations < 1:
             raise ValueError(f"iterations must be >= 1, got {iterations}")
         self.radio = radio

@@ -141,3 +141,12 @@ def drive_lockstep(clients: list[VehicleClient], script: Callable[[int, int], tu
                 if after is not None:
                     after(c, i, t)
     return answered
+
+
+def arm_offboard(clients: list[VehicleClient]) -> None:
+    """Arm each client's vehicle and switch it to OFFBOARD (one setpoint first, as PX4 wants)."""
+    for c in clients:
+        assert c.wait_type("HEARTBEAT", 3.0) is not None
+        assert c.arm() == 0
+        c.setpoint(0.0, 0.0, time_boot_ms=0)
+        assert c.command(176, 1, 6, 0) == 0

@@ -12,7 +12,7 @@ import pytest
 
 from onboard.scenario import load_scenario
 from sim_bridge.simulator import Simulator
-from tests.integration.simclient import VehicleClient, drive_lockstep
+from tests.integration.simclient import VehicleClient, arm_offboard, drive_lockstep
 
 pytestmark = pytest.mark.integration
 
@@ -25,14 +25,6 @@ def _start_lockstep(port: int, count: int, overrides: tuple[str, ...] = (), out_
     return sim, clients
 
 
-def _arm_offboard(clients: list[VehicleClient]) -> None:
-    for c in clients:
-        assert c.wait_type("HEARTBEAT", 3.0) is not None
-        assert c.arm() == 0
-        c.setpoint(0.0, 0.0, time_boot_ms=0)
-        assert c.command(176, 1, 6, 0) == 0
-
-
 def _close(sim, clients) -> None:
     for c in clients:
         c.close()
@@ -43,13 +35,13 @@ def test_frozen_until_all_in_offboard_then_flies_3m_north(tmp_path):
     sim, clients = _start_lockstep(15100, 2)
     try:
         a, b = clients
-        _arm_offboard([a])
+        arm_offboard([a])
         # one of two vehicles in offboard: time stays frozen at 0, positions are stamped 0
         assert not sim.wait_until(lambda: sim.started, 0.5)
         pos = a.wait_type("LOCAL_POSITION_NED", 1.0)
         assert pos.time_boot_ms == 0 and sim.time_s == 0.0
         a.setpoint(0.0, 0.0)  # keep the stream alive while frozen
-        _arm_offboard([b])
+        arm_offboard([b])
         assert sim.wait_until(lambda: sim.started, 3.0)
         x0 = [s.pos_m[0] for s in sim.snapshot()]
         drive_lockstep(clients, lambda i, t: (1.0, 0.0) if t < 3000 else (0.0, 0.0), until_ms=3000)
@@ -67,7 +59,7 @@ def test_stream_stops_brakes_and_holds_within_1s():
     sim, clients = _start_lockstep(15110, 1, ("sim.lockstep_timeout_s=0.5",))
     try:
         (c,) = clients
-        _arm_offboard(clients)
+        arm_offboard(clients)
         assert sim.wait_until(lambda: sim.started, 3.0)
         drive_lockstep(clients, lambda i, t: (1.0, 0.0), until_ms=2000)
         # no more answers: the tick waits 0.5 s wall, the vehicle is counted late, time moves on
@@ -100,7 +92,7 @@ def _deterministic_run(port: int, seed: int, out_dir=None, chatter: bool = False
         port, 3, (f"sim.seed={seed}", "sim.disturbance_std_mps2=0.5"), out_dir=out_dir
     )
     try:
-        _arm_offboard(clients)
+        arm_offboard(clients)
         assert sim.wait_until(lambda: sim.started, 3.0)
         drive_lockstep(clients, _script, until_ms=4000, after=_chatter if chatter else None)
         assert sim.late_counts == (0, 0, 0)
@@ -132,7 +124,7 @@ def test_two_lockstep_runs_give_identical_ground_truth(tmp_path):
 def test_late_vehicle_is_counted_and_rejoins():
     sim, clients = _start_lockstep(15150, 2, ("sim.lockstep_timeout_s=1.0",))
     try:
-        _arm_offboard(clients)
+        arm_offboard(clients)
         assert sim.wait_until(lambda: sim.started, 3.0)
         # vehicle 1 misses the ticks in [1000, 1300) ms, less than the offboard timeout
         drive_lockstep(clients, lambda i, t: (0.5, 0.0), until_ms=2500,

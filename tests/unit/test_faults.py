@@ -255,3 +255,37 @@ def test_the_launcher_flag_that_kills_and_restarts_the_ground_station():
             parse_kill_gs(bad)
     with pytest.raises(ValueError, match="gs_kill="):
         LaunchOptions(gs_kill=GsKillSpec(1.0), ground_station=False)
+
+
+def test_resume_flies_only_the_missions_not_flown_to_their_end(tmp_path, monkeypatch):
+    """--resume keeps a mission that ended by itself (a success or a real failure) and flies
+    again the missing ones and those stopped at the wall-clock cap of a loaded machine."""
+    runs = tmp_path / "runs"
+    kept = {0: _run("tower-kill1", 0, _summary()),  # arrived
+            1: _run("tower-kill1", 1, _summary(success=False, collisions=1)),  # failed for real
+            2: _run("tower-kill1", 2, _summary(success=False, t=None, wall_s=301.0))}  # capped
+    assert kept[0].flown_to_end() and kept[1].flown_to_end() and not kept[2].flown_to_end()
+    for seed, r in kept.items():
+        folder = runs / "tower-kill1" / f"seed{seed}"
+        folder.mkdir(parents=True)
+        (folder / "summary.json").write_text(json.dumps(r.summary))
+        (folder / "run.json").write_text(json.dumps(r.record()))
+    flown = []
+
+    def fake_fly(cell, seed, out, **kw):
+        flown.append((cell.name, seed))
+        return _run(cell.name, seed, _summary(sep=2.0))
+
+    monkeypatch.setattr(faults, "fly", fake_fly)
+    opts = faults.FaultsOptions(out=tmp_path / "docs", runs=runs, seeds=4, jobs=1, resume=True)
+    results = faults.run_campaign(faults.select_cells(["tower-kill1"]), opts)
+    assert sorted(flown) == [("tower-kill1", 2), ("tower-kill1", 3)]
+    by_seed = {r.seed: r for r in results["tower-kill1"]}
+    assert sorted(by_seed) == [0, 1, 2, 3]
+    assert by_seed[1].reason == "1 collision(s)" and by_seed[2].reason is None
+    # without --resume every mission is flown again
+    flown.clear()
+    faults.run_campaign(faults.select_cells(["tower-kill1"]),
+                        faults.FaultsOptions(out=tmp_path / "docs", runs=runs, seeds=2, jobs=1))
+    assert sorted(flown) == [("tower-kill1", 0), ("tower-kill1", 1)]
+    assert faults.parse_options(["--resume"])[0].resume

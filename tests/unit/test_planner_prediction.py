@@ -167,3 +167,76 @@ def test_separation_rows_give_way_to_an_obstacle(backend):
     assert stiff <= x_max + 0.005  # the wall's clearance holds (within 5 mm)
     shared = solve(cfg.slack_weight)
     assert shared > x_max + 0.1  # the same weights split the conflict: into the wall's margin
+
+
+
+def _separation_problem(pred, *, normals, rhs, margins, p0, v0=(0.0, 0.0), goal=None):
+    """A problem with only separation rows n_j . p_k >= rhs_j (the same for every step k)."""
+    N = pred.N
+    n = np.repeat(np.asarray(normals, dtype=float)[:, None, :], N, axis=1)  # (S, N, 2)
+    p0 = np.asarray(p0, dtype=float)
+    goal = p0 if goal is None else np.asarray(goal, dtype=float)
+    W = np.ones(N)
+    return PredictionProblem(
+        p0=p0, v0=np.asarray(v0, dtype=float), W=W, m=W[:, None] * goal[None, :], const=0.0,
+        t0_s=0.0, obstacles=(), clearance_m=0.0, sep_normals=n,
+        sep_rhs=np.repeat(np.asarray(rhs, dtype=float)[:, None], N, axis=1),
+        sep_active=np.ones(len(rhs), dtype=bool), destination_m=goal + np.array([0.0, 10.0]),
+        sep_margin_m=None if margins is None else np.asarray(margins, dtype=float))
+
+
+def _predictor(backend, cfg, veh):
+    cls = QpPredictor if backend == "qp" else IpoptPredictor
+    return cls(horizon=cfg.horizon, ts_s=cfg.ts_s, max_speed_mps=veh.max_speed_mps,
+               max_accel_mps2=veh.max_accel_mps2, eta=cfg.eta, slack_weight=cfg.slack_weight,
+               obstacle_slack_weight=cfg.obstacle_slack_weight,
+               stale_slack_weight=cfg.stale_slack_weight, obstacle_slots=1, separation_slots=2)
+
+
+@pytest.mark.parametrize("backend", ["qp", "ipopt"])
+def test_a_stale_neighbours_margin_gives_way_before_a_fresh_neighbours_clearance(backend):
+    """Squeezed between a neighbour known from a fresh plan (on the left) and one known from an
+    old plan (on the right, the age margin on top of the clearance), the full clearances cannot
+    both hold. The stale row's age margin is given up first, so the fresh neighbour keeps its
+    full clearance; with one weight for the whole row the conflict is split evenly, into the
+    fresh neighbour's safety margin and below contact."""
+    cfg, veh = PlannerConfig(), VehiclesConfig()
+    full = 2.0 * veh.radius_m + cfg.safety_margin_m
+    contact = 2.0 * veh.radius_m
+    margin = cfg.stale_margin_max_m
+    left_m, right_m = -0.65, 0.9  # 1.55 m apart: 0.45 m short of 2 full + margin
+    assert 0.0 < 2.0 * full + margin - (right_m - left_m) <= margin
+    pred = _predictor(backend, cfg, veh)
+    # rows: p_x >= left + full (fresh), -p_x >= -(right - full - margin) (stale)
+    prob = _separation_problem(pred, normals=[[1.0, 0.0], [-1.0, 0.0]],
+                               rhs=[left_m + full, -(right_m - full - margin)],
+                               margins=[0.0, margin], p0=[left_m + full, 0.0])
+    res = pred.solve(prob, np.tile(prob.p0, (pred.N + 1, 1)))
+    assert res.ok, res.status
+    x = res.positions_m[1:, 0]
+    assert np.all(x - left_m >= full - 0.01)  # the fresh neighbour's full clearance holds
+    assert np.all(right_m - x >= contact)  # and the stale one is not touched either
+    # the same rows without the age margin known as such: the conflict splits evenly
+    flat = pred.solve(dataclasses.replace(prob, sep_margin_m=None),
+                      np.tile(prob.p0, (pred.N + 1, 1)))
+    assert flat.ok, flat.status
+    assert float(np.min(flat.positions_m[1:, 0] - left_m)) < contact - 0.05
+
+
+@pytest.mark.parametrize("backend", ["qp", "ipopt"])
+def test_one_neighbours_relaxation_is_not_another_ones(backend):
+    """Each separation row has its own slack. A vehicle flying at speed towards a neighbour
+    ahead cannot stop in time, so that row must be relaxed for a few steps; the row of a
+    neighbour to the side, towards which the goal pulls, must not be relaxed with it (with one
+    slack per step shared by the rows it would be, for free)."""
+    cfg, veh = PlannerConfig(), VehiclesConfig()
+    pred = _predictor(backend, cfg, veh)
+    # ahead: p_x <= 0.2 (the vehicle at x = 0 at 90 % of the speed limit); side: p_y >= 0
+    prob = _separation_problem(pred, normals=[[-1.0, 0.0], [0.0, 1.0]], rhs=[-0.2, 0.0],
+                               margins=None, p0=[0.0, 0.0], v0=(0.9 * veh.max_speed_mps, 0.0),
+                               goal=[0.0, -3.0])
+    res = pred.solve(prob, np.tile(prob.p0, (pred.N + 1, 1)))
+    assert res.ok, res.status
+    p = res.positions_m[1:]
+    assert float(np.max(p[:, 0])) > 0.2 + 0.05  # the row ahead had to give way
+    assert float(np.min(p[:, 1])) >= -0.005  # the side row did not

@@ -28,6 +28,7 @@ INPUTS = wire.UpdateInputs(
     reports=((2, 7), (3, 6)),
     world_t_s=2.5,
     epoch=4,
+    command_seq=17,
 )
 
 
@@ -114,6 +115,10 @@ def sample_messages() -> list[object]:
             offsets_m={1: np.array([0.5, 1.0]), 3: np.array([-1.0, 0.0])},
             apply_step=41,
         ),
+        wire.Command(sender=wire.GROUND_ID, t_s=8.0, cmd_seq=17, kind="goto", targets=(1, 4),
+                     goal_m=np.array([40.0, 10.0]), formation="line", apply_step=40),
+        wire.Command(wire.GROUND_ID, 0.0, 18, "hold"),
+        wire.CommandAck(sender=4, t_s=7.6, cmd_seq=17, accepted=False, reason="stale", step=38),
         wire.WorldMsg(
             sender=wire.SIM_ID,
             t_s=0.5,
@@ -476,7 +481,8 @@ def test_the_retired_per_receiver_dual_is_not_decoded() -> None:
         assert e.value.reason == "type"
     assert 3 not in wire.TYPES_BY_CODE
     codes = {wire.AgentState: 1, wire.AdmmX: 2, wire.GroupReport: 4, wire.Telemetry: 5,
-             wire.Assignment: 6, wire.WorldMsg: 7, wire.AdmmDuals: 8}  # explicit, never reused
+             wire.Assignment: 6, wire.WorldMsg: 7, wire.AdmmDuals: 8, wire.Command: 9,
+             wire.CommandAck: 10}  # explicit, never reused
     assert codes == wire.TYPE_CODES
     assert set(wire.TYPE_CODES) == set(wire.MESSAGE_TYPES)
 
@@ -531,13 +537,13 @@ def test_inputs_name_messages_by_reference() -> None:
     tel = dataclasses.replace(_telemetry(), inputs=INPUTS)
     signed, _tag = msgpack.unpackb(wire.encode(tel, seq=1), raw=False)
     body = msgpack.unpackb(signed, raw=False)[5]
-    alive, states, xs, duals, reports, world_t_s, epoch = body[13]
+    alive, states, xs, duals, reports, world_t_s, epoch, command_seq = body[13]
     assert alive == [1, 2, 3, 5]
     assert states == [[1, 1.4], [2, 1.4], [3, 1.2]]
     assert xs == [[1, 7, 0, 2, 7, 0, 3, 6, 1], [1, 7, 1, 3, 7, 1], []]
     assert duals == [[1, 7, 0, 3, 6, 1], [1, 7, 1], []]
     assert reports == [2, 7, 3, 6]
-    assert (world_t_s, epoch) == (2.5, 4)
+    assert (world_t_s, epoch, command_seq) == (2.5, 4, 17)
     got = wire.decode(wire.seal(signed)).msg.inputs
     assert got.states[2] == (3, 1.2) and isinstance(got.states[2][1], float)
     assert got.xs[0][2] == (3, 6, 1) and got.duals[0][1] == (3, 6, 1)  # older stand-ins

@@ -1,0 +1,78 @@
+"""swarm-bench scale: the scenario family, one size's numbers and the documents (pure parts)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from onboard.errors import ConfigError
+from onboard.scenario import load_scenario
+from sim_bridge import scale
+
+pytestmark = pytest.mark.unit
+
+
+@pytest.mark.parametrize("n", [6, 12, 24, 48])
+def test_swarm_family_loads_and_grows_with_n(tmp_path, n):
+    sc = load_scenario(str(scale.write_swarm_scenario(n, tmp_path / f"swarm-{n}.toml")))
+    assert sc.vehicles.count == n
+    assert sc.vehicles.formation.radius_m == pytest.approx(scale.formation_radius_m(n), abs=0.01)
+    start = sc.start_positions()
+    gaps = np.linalg.norm(start[:, None] - start[None], axis=2) + np.eye(n) * 1e9
+    assert gaps.min() >= 1.45  # slots about SLOT_SPACING_M apart, never crowded
+    assert sum(o.blocks_radio for o in sc.obstacles) == 2
+    # no obstacle overlaps a start or goal slot
+    for o in sc.obstacles_at_start():
+        for p in np.vstack([start, sc.goal_positions()]):
+            assert np.any(np.abs(p - o.center_m) > o.size_m / 2 + sc.vehicles.radius_m)
+
+
+def test_swarm_family_refuses_a_bad_count():
+    with pytest.raises(ConfigError):
+        scale.swarm_scenario(1)
+
+
+def _summary(n: int) -> dict:
+    return {
+        "success": True, "arrived": list(range(n)), "collisions": [],
+        "min_separation_m": 0.9, "time_to_destination_s": 20.0, "realtime_factor": 0.5,
+        "control_compute_ms": {"median": 12.0}, "late_ticks": [0] * n, "sim_s": 21.0,
+        "cpu_s": {"cores_for_realtime": 1.5,
+                  "onboard_flight_per_process": [2.0] * n,
+                  "onboard_rss_peak_mb": [120.0] * n},
+        "per_agent": {str(i): {"control_updates_total": 100} for i in range(n)},
+        "messages": {"by_counter": {"received": 50 * 100 * n, "sent": 8 * 100 * n,
+                                    "received_bytes": 40000 * 100 * n,
+                                    "sent_bytes": 6000 * 100 * n}},
+    }
+
+
+def test_size_row_per_vehicle_and_update():
+    row = scale.size_row(4, _summary(4), wall_s=60.0, planner_cpu_ms=10.0)
+    assert row["cpu_ms_per_update"] == pytest.approx(20.0)  # 2 CPU-s over 100 updates
+    assert row["cpu_over_planner_cpu"] == pytest.approx(2.0)
+    assert row["received_per_update"] == pytest.approx(50.0)
+    assert row["sent_bytes_per_update"] == pytest.approx(6000.0)
+    assert row["rss_mb_median"] == 120.0
+    assert row["success"] and row["collisions"] == 0
+
+
+def test_documents(tmp_path):
+    opts = scale.ScaleOptions(counts=(12, 24), out=tmp_path)
+    flown = {12: (_summary(12), 50.0, 10.0), 24: (_summary(24), 90.0, 11.0)}
+    result = scale.scale_result(opts, flown, command="swarm-bench scale --counts 12,24")
+    scale.write_documents(result, tmp_path)
+    md = (tmp_path / "scale.md").read_text()
+    assert "| N = 12 | N = 24 |" in md and "onboard CPU per vehicle and update" in md
+    assert json.loads((tmp_path / "scale.json").read_text())["sizes"][1]["n"] == 24
+    assert (tmp_path / "scale.png").stat().st_size > 0
+    assert result["cpu_growth"]["ratio"] == pytest.approx(1.0)
+
+
+def test_options_are_validated():
+    with pytest.raises(ConfigError):
+        scale.ScaleOptions(counts=())
+    with pytest.raises(ConfigError):
+        scale.ScaleOptions(counts=(6,), wall_timeout_s=0.0)

@@ -9,7 +9,8 @@ discrete outcome (arrivals, splits, merges, events, arrival time), the continuou
 1e-4 and the trajectories within 1 cm. Not bit for bit: LOCAL_POSITION_NED carries float32, and
 a position about another origin rounds differently (about 1e-6 m).
 
-Both flights use MAVLink ports 15960-15965 and Zenoh ports 15850-15954 (one after the other).
+The per-vehicle flight uses MAVLink ports 15960-15965 and Zenoh ports 15850-15954; the
+shared-frame one is the session's ``tower_mission_again``.
 """
 
 from __future__ import annotations
@@ -37,10 +38,10 @@ def _trajectories(m: Mission) -> dict[tuple[str, str], tuple[float, float]]:
 
 
 @pytest.fixture(scope="module")
-def flights(tmp_path_factory) -> tuple[Mission, Mission]:
-    # a long wall-clock allowance: lockstep runs slow down, never change, on a loaded machine
-    shared = fly(tmp_path_factory.mktemp("shared") / "run", "tower", "--no-report", *PORTS,
-                 timeout_s=600.0)
+def flights(tmp_path_factory, tower_mission_again) -> tuple[Mission, Mission]:
+    # the shared-frame flight is the session's plain `tower` (lockstep: the same flight on any
+    # ports); a long wall-clock allowance: lockstep runs slow down, never change, under load
+    shared = tower_mission_again
     own = fly(tmp_path_factory.mktemp("per_vehicle") / "run", "tower", "--no-report",
               "--set", "sim.local_frame=per_vehicle", "--mavlink-signing", *PORTS, timeout_s=600.0)
     return shared, own

@@ -299,9 +299,6 @@ class OnboardAgent:
             k = self._step_of(t_s)
             if k > self._step:
                 self._step = k
-                # a failsafe (or the pilot) that took the vehicle out of offboard in flight is
-                # not undone here; the others are told, and fly on without it
-                self.core.control_changed(self.autopilot.in_control)
                 self.control_update(k, t_s, p, v)
             elif t_s - self._last_state_pub >= self._state_period:
                 self._publish_state(self.core.state_message(k, t_s, p, v))

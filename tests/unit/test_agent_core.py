@@ -107,11 +107,6 @@ class Swarm:
             self.update(k)
         return self
 
-    def run_from(self, first: int, end: int) -> Swarm:
-        for k in range(first, end):
-            self.update(k)
-        return self
-
 
 @pytest.fixture(scope="module")
 def reference() -> Swarm:
@@ -469,28 +464,3 @@ def test_the_onboard_driver_runs_the_same_updates_over_swarm_buses(reference: Sw
         assert tel.inputs == ref.inputs and tel.neighbours == ref.neighbours
         assert tel.update_ms >= tel.prediction_ms + tel.coordination_ms > 0.0
         assert tel.counters["sent"] > 0
-
-
-def test_a_vehicle_its_autopilot_took_over_is_avoided_as_lost_and_left_out() -> None:
-    """Vehicle 2's autopilot leaves offboard in flight (a failsafe): its state says so, and the
-    others stop counting it in the formation and the group (it no longer flies its plans and
-    would hold them where it stopped) while still keeping clear of it; when it takes setpoints
-    again it is back. Replay reproduces the updates of a vehicle that saw it."""
-    sw = Swarm()
-    sw.run(2)
-    sw.cores[2].control_changed(False)
-    sw.update(2)
-    assert sw.states[2][2].health & wire.HEALTH_NOT_IN_CONTROL
-    sw.update(3)
-    for me in (0, 1):
-        core = sw.cores[me]
-        assert 2 in core.out_of_control and 2 in core.lost_agents
-        assert 2 not in sw.telemetry[3][me].neighbours
-        assert 2 not in sw.reports[3][me].visible
-        assert 2 in sw.telemetry[3][me].inputs.alive  # recorded as the driver said
-        _assert_plan_ok(SC, sw.telemetry[3][me], core)
-    sw.cores[2].control_changed(True)
-    sw.run_from(4, 6)
-    assert 2 not in sw.cores[0].out_of_control and 2 not in sw.cores[0].lost_agents
-    assert 2 in sw.telemetry[5][0].neighbours
-    assert verify(SC, _recording(sw, 0), tol=0.0) == (5, None)

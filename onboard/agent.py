@@ -312,8 +312,7 @@ class OnboardAgent:
         """Command ``land``, once held and slow: hand over to the autopilot's own land mode
         (PX4 AUTO.LAND, ArduPilot LAND), which descends and disarms on the ground."""
         self._land_sent = True
-        land = getattr(self.autopilot, "land", None)
-        ok = bool(land()) if land is not None else False
+        ok = bool(self.autopilot.land())
         if ok:
             log.info("agent %d: landing (autopilot land mode)", self.id)
             self.core.handed_to_land()

@@ -30,6 +30,20 @@ log = logging.getLogger(__name__)
 TAG_BYTES = 32  # HMAC-SHA256
 MIN_KEY_BYTES = 16
 MAX_KEY_FILE_BYTES = 4096
+
+
+def read_key_file(path: str | os.PathLike[str], what: str) -> bytes:
+    """The bytes of a key file (``what``: the kind of key, for the error); ConfigError naming
+    the file when it cannot be read or is larger than ``MAX_KEY_FILE_BYTES``."""
+    p = Path(path)
+    try:
+        size = p.stat().st_size
+        if size > MAX_KEY_FILE_BYTES:
+            raise ConfigError(f"{p}: {what} file has {size} bytes: expected at most "
+                              f"{MAX_KEY_FILE_BYTES}")
+        return p.read_bytes()
+    except OSError as e:
+        raise ConfigError(f"{p}: cannot read {what} file: {e.strerror or e}") from e
 INSECURE_FLAG = "--insecure"  # the flag that lets a publishing process run without a key
 
 
@@ -72,17 +86,8 @@ class SwarmKey:
     @classmethod
     def from_file(cls, path: str | os.PathLike[str]) -> SwarmKey:
         """Read a key file; raise ConfigError naming the file when it is missing or too short."""
-        p = Path(path)
-        try:
-            size = p.stat().st_size
-            if size > MAX_KEY_FILE_BYTES:
-                raise ConfigError(
-                    f"{p}: key file has {size} bytes: expected at most {MAX_KEY_FILE_BYTES}"
-                )
-            raw = p.read_bytes()
-        except OSError as e:
-            raise ConfigError(f"{p}: cannot read swarm key file: {e.strerror or e}") from e
-        return cls(_secret_from_bytes(raw, str(p)), origin=str(p))
+        raw = read_key_file(path, "swarm key")
+        return cls(_secret_from_bytes(raw, str(path)), origin=str(path))
 
     @classmethod
     def from_env(cls, var: str = "SWARM_KEY") -> SwarmKey | None:

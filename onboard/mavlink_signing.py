@@ -47,11 +47,11 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from onboard.auth import read_key_file
 from onboard.errors import ConfigError
 
 KEY_BYTES = 32
 MIN_PASSPHRASE_CHARS = 8
-MAX_KEY_FILE_BYTES = 4096
 SIGNATURE_BLOCK_BYTES = 13
 SIGNED_FLAG = 0x01  # incompat_flags bit of a signed packet
 MAGIC_V2 = 0xFD
@@ -131,16 +131,7 @@ class SigningKey:
     @classmethod
     def from_file(cls, path: str | os.PathLike[str]) -> SigningKey:
         """Read a key file; ConfigError naming the file when it is missing or unusable."""
-        p = Path(path)
-        try:
-            size = p.stat().st_size
-            if size > MAX_KEY_FILE_BYTES:
-                raise ConfigError(f"{p}: MAVLink key file has {size} bytes: expected at most "
-                                  f"{MAX_KEY_FILE_BYTES}")
-            raw = p.read_bytes()
-        except OSError as e:
-            raise ConfigError(f"{p}: cannot read MAVLink signing key file: {e.strerror or e}") from e
-        return cls.from_bytes(raw, str(p))
+        return cls.from_bytes(read_key_file(path, "MAVLink signing key"), str(path))
 
     def fingerprint(self) -> str:
         """Eight hex digits that tell keys apart in logs without revealing them."""

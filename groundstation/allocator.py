@@ -20,6 +20,7 @@ Coordinates: x north, y east [m] (local NED, altitude held).
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 from collections.abc import Mapping, Sequence
@@ -65,6 +66,39 @@ def nominal_spacing_m(scenario: Scenario) -> float:
     dist = np.hypot(diff[..., 0], diff[..., 1])
     dist[np.diag_indices(len(offsets))] = np.inf
     return float(dist.min())
+
+
+# formations an operator can name in ``goto --formation`` ("" : the scenario's own)
+FORMATIONS = ("circle", "line", "column")
+
+
+def named_formation(scenario: Scenario, name: str, travel_m: np.ndarray) -> Scenario:
+    """``scenario`` with its formation replaced by the formation ``name`` (of
+    :data:`FORMATIONS`) for every vehicle, with the scenario formation's spacing between
+    neighbouring slots (never closer than two radii plus margins): ``circle`` a circle, ``line``
+    abreast across the direction of travel ``travel_m``, ``column`` one behind the other along
+    it (the slots centred on the formation centre). ``""`` returns ``scenario`` unchanged.
+    ValueError for an unknown name."""
+    if not name:
+        return scenario
+    if name not in FORMATIONS:
+        raise ValueError(f"formation {name!r}: expected one of {', '.join(FORMATIONS)}")
+    n = scenario.vehicles.count
+    margin = scenario.planner.safety_margin_m + scenario.vehicles.radius_m
+    spacing = max(nominal_spacing_m(scenario), min_slot_spacing_m(scenario, margin))
+    d = np.asarray(travel_m, dtype=float)
+    norm = float(np.hypot(*d))
+    d = d / norm if norm > 1e-9 else np.array([1.0, 0.0])
+    if name == "circle":
+        radius = spacing / (2.0 * math.sin(math.pi / n)) if n > 1 else 0.0
+        offsets = circle_offsets(n, radius)
+    else:
+        axis = d if name == "column" else np.array([-d[1], d[0]])
+        offsets = ((np.arange(n) - (n - 1) / 2.0) * spacing)[:, None] * axis[None, :]
+    formation = dataclasses.replace(scenario.vehicles.formation,
+                                    offsets=tuple((float(x), float(y)) for x, y in offsets))
+    return dataclasses.replace(scenario, vehicles=dataclasses.replace(scenario.vehicles,
+                                                                      formation=formation))
 
 
 def min_slot_spacing_m(scenario: Scenario, margin_m: float) -> float:

@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from groundstation.allocator import FORMATIONS
 from onboard import wire
 from onboard.auth import SwarmKey
 from onboard.commands import next_cmd_seq
@@ -63,6 +64,9 @@ class CommandSpec:
             raise ConfigError(f"command goto {self.goal_m}: expected a finite goal")
         if len(self.formation) > wire.MAX_STR:
             raise ConfigError(f"formation {self.formation!r}: at most {wire.MAX_STR} characters")
+        if self.formation and (self.kind != "goto" or self.formation not in FORMATIONS):
+            raise ConfigError(f"formation {self.formation!r}: expected goto with one of "
+                              f"{', '.join(FORMATIONS)}")
 
 
 def parse_command(text: str) -> CommandSpec:

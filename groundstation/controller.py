@@ -45,7 +45,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from groundstation.allocator import allocate
+from groundstation.allocator import allocate, named_formation
 from onboard import wire
 from onboard.auth import SwarmKey
 from onboard.commands import CommandGate
@@ -370,6 +370,7 @@ class ControllerCore:
             self.goal_scenario = dataclasses.replace(
                 self.scenario, goal=dataclasses.replace(
                     self.scenario.goal, center=(float(goal[0]), float(goal[1]))))
+            self.goal_scenario = self._with_formation(self.goal_scenario, goto, goal)
             log.info("step %d: %s to %s: re-allocating every group", k, goto.kind,
                      np.round(goal, 2).tolist())
             return self._issue(k, views, mutual_components(member_views), kind=goto.kind,
@@ -381,6 +382,23 @@ class ControllerCore:
         if not confirmed:
             return []
         return self._issue(k, views, mutual_components(member_views))
+
+    def _with_formation(self, scenario: Scenario, cmd: wire.Command,
+                        goal_m: np.ndarray) -> Scenario:
+        """The formation a ``goto --formation NAME`` names (allocator.FORMATIONS), oriented by
+        the way from the swarm's centre to the new goal; the scenario's own for none or an
+        unknown name (logged). A ``return`` flies the scenario's formation."""
+        if cmd.kind != "goto" or not cmd.formation:
+            return scenario
+        here = (np.mean(list(self.latest_pos.values()), axis=0) if self.latest_pos
+                else np.asarray(scenario.vehicles.formation.center, dtype=float))
+        try:
+            out = named_formation(scenario, cmd.formation, np.asarray(goal_m, dtype=float) - here)
+        except ValueError as e:
+            log.warning("goto: %s; flying the scenario's formation", e)
+            return scenario
+        log.info("goto: formation %s", cmd.formation)
+        return out
 
     def _positions_at(self, steps: Mapping[int, int]) -> dict[int, np.ndarray] | None:
         """Each vehicle's position at the step of its view (else its latest)."""

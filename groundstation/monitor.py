@@ -519,13 +519,16 @@ def run_live(model: MonitorModel, *, rate_hz: float = 5.0, stop: threading.Event
 
 def wait_for_data(model: MonitorModel, *, expected: int, timeout_s: float,
                   stop: threading.Event | None = None) -> bool:
-    """Wait (bounded) until ``expected`` vehicles have a position and a group report (or at least
-    one vehicle when the timeout is reached). True if any vehicle was heard."""
+    """Wait (bounded) until ``expected`` vehicles, and every vehicle alive (whose liveliness
+    token may come after the swarm was found, on a busy machine), have a position and a group
+    report (or at least one vehicle when the timeout is reached). True if any vehicle was
+    heard."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline and not (stop and stop.is_set()):
         rows = model.rows()
-        full = [r for r in rows if r.pos_m is not None and r.group_id is not None]
-        if len(full) >= expected:
+        full = {r.vehicle_id for r in rows if r.pos_m is not None and r.group_id is not None}
+        live = {r.vehicle_id for r in rows if r.alive}
+        if len(full) >= expected and live <= full:
             return True
         time.sleep(0.05)
     return any(r.pos_m is not None for r in model.rows())
@@ -574,14 +577,25 @@ def discover_swarms(transport: Transport, *, timeout_s: float, settle_s: float =
         if alive and wire.is_agent_id(parsed.agent_id):
             heard.set()
 
+    def count() -> int:
+        with lock:
+            return sum(len(names) for names in tokens.values())
+
     sub = transport.subscribe_liveliness(wire.key_alive_any(swarm_id), on_alive)
     deadline = time.monotonic() + timeout_s
     try:
         while not heard.wait(0.05):
             if time.monotonic() >= deadline or (stop is not None and stop.is_set()):
                 break
-        if heard.is_set():  # the others' tokens come within moments of the first
-            time.sleep(max(0.0, min(settle_s, deadline - time.monotonic())))
+        # the others' tokens come within moments of the first (from each peer its own; later
+        # on a loaded machine): wait until none has come for ``settle_s``, within the timeout
+        quiet_until, seen = time.monotonic() + settle_s, count()
+        while heard.is_set() and time.monotonic() < min(quiet_until, deadline):
+            if stop is not None and stop.is_set():
+                break
+            time.sleep(0.05)
+            if count() != seen:
+                quiet_until, seen = time.monotonic() + settle_s, count()
     finally:
         sub.close()
     out = []

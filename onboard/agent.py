@@ -19,6 +19,14 @@ In real time all the waits of one update share a budget (:class:`WaitBudget`); i
 only the timeout against a dead peer applies. The driver measures the wall time of each phase
 and of the waits and hands them to ``finish``. Between control updates the setpoint follows
 the plan with position feedback (:func:`follow_plan`).
+
+In real time the setpoint stream does not pause while an update runs: a
+:class:`SetpointKeeper` thread takes the autopilot link for the length of the update and answers
+each position with a setpoint of the plan in force, so that an update longer than the
+autopilot's offboard timeout (PX4 ``COM_OF_LOSS_T``, 0.5 s by default; a slow first update on a
+loaded machine) never lets its watchdog take the vehicle over. The link is used by one thread at
+a time: the keeper from its start to its join, the loop otherwise. In lockstep the simulator
+waits for the setpoints instead, time does not run during an update, and no keeper is used.
 """
 
 from __future__ import annotations
@@ -40,6 +48,15 @@ from onboard.core import AgentCore, Outgoing, UpdateTimings
 from onboard.errors import AutopilotError
 from onboard.protocols import AgentBus, AutopilotLink, PositionSample
 from onboard.scenario import PlannerConfig, Scenario
+from onboard.takeoff import (
+    LANDED_ON_GROUND,
+    GroundLink,
+    LinkView,
+    Phase,
+    TakeoffSequence,
+    all_started,
+    health_of,
+)
 
 log = logging.getLogger(__name__)
 
@@ -50,6 +67,50 @@ _R = TypeVar("_R")
 
 
 # ---------------------------------------------------------------- setpoints between updates
+
+
+class SetpointKeeper:
+    """While a control update runs (real time): answer the autopilot's positions from a thread.
+
+    ``answer(pos)`` turns a position into the setpoint to send (the plan in force, with position
+    feedback). Used as a context manager around the update: the thread owns the autopilot link
+    from ``__enter__`` to ``__exit__`` (which joins it), so the link is never used by two threads
+    at once. ``sent`` counts the setpoints it sent, over all the updates it kept."""
+
+    def __init__(self, autopilot: AutopilotLink,
+                 answer: Callable[[PositionSample], np.ndarray], *,
+                 poll_s: float = 0.02) -> None:
+        self.autopilot = autopilot
+        self.answer = answer
+        self.poll_s = poll_s
+        self.sent = 0
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def __enter__(self) -> SetpointKeeper:
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._run, name="setpoint-keeper", daemon=True)
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join()
+            self._thread = None
+
+    def _run(self) -> None:
+        try:
+            while not self._stop.is_set():
+                self.autopilot.send_heartbeat_if_due()
+                pos = self.autopilot.next_position(timeout_s=self.poll_s)
+                if pos is None:
+                    continue
+                self.autopilot.send_velocity(self.answer(pos), time_boot_ms=pos.time_boot_ms)
+                self.sent += 1
+        except Exception:  # the loop takes the link back after the update and sees the fault
+            log.exception("setpoint keeper stopped")
+
 
 
 def follow_plan(
@@ -215,6 +276,9 @@ class OnboardAgent:
         self.commands: CommandChannel | None = None
         self._step_t_s = 0.0  # t_s of the latest control update
         self._land_sent = False  # command land: the autopilot was told to land
+        # real time: the setpoint stream goes on while an update runs (lockstep: not needed)
+        self.keeper: SetpointKeeper | None = (
+            None if lockstep else SetpointKeeper(autopilot, self._answer))
 
     # ------------------------------------------------------------ time
 
@@ -239,7 +303,10 @@ class OnboardAgent:
             self.commands.start()
             self._wait_ready(connect_timeout_s)
             self._connect_timeout_s = connect_timeout_s
-            self.autopilot.start_control(connect_timeout_s)
+            if self.on_ground():
+                self.ground_start()  # onboard.takeoff: wait for `takeoff`, climb, take control
+            else:
+                self.autopilot.start_control(connect_timeout_s)
         except AutopilotError as e:
             log.error("agent %d: cannot take control of the autopilot: %s", self.id, e)
             return 3
@@ -272,6 +339,89 @@ class OnboardAgent:
             sorted(map(str, set(self.wait_for) - set(self.bus.alive_all()))),
         )
 
+    # ------------------------------------------------------------ on the ground (onboard.takeoff)
+
+    def on_ground(self, timeout_s: float = 2.0) -> bool:
+        """Does the autopilot report the vehicle on the ground (EXTENDED_SYS_STATE)? Waits up
+        to ``timeout_s`` for its first report; an autopilot that gives none, or a link that
+        cannot command a takeoff, counts as in the air (control is then taken at once)."""
+        ap = self.autopilot
+        if not isinstance(ap, GroundLink):
+            return False
+        deadline = self._wall() + timeout_s
+        state = ap.status().landed_state
+        while state == 0 and self._wall() < deadline and not self.stop_event.is_set():
+            ap.send_heartbeat_if_due()
+            self.stop_event.wait(0.05)
+            state = ap.status().landed_state
+        return state == LANDED_ON_GROUND
+
+    def ground_start(self) -> None:
+        """The vehicle is on the ground: answer each position with zero velocity until a
+        ``takeoff`` command for it is due, then climb to ``vehicles.altitude_m`` through the
+        autopilot's own takeoff and take control; return at the step after the one at which
+        every vehicle taking off is ready (see :mod:`onboard.takeoff`). Raises AutopilotError
+        when the takeoff is not done within its bound."""
+        ap = self.autopilot
+        assert isinstance(ap, GroundLink)
+        alt = self.scenario.vehicles.altitude_m
+        seq = TakeoffSequence(ap.flavour, alt)
+        log.info("agent %d: on the ground; waiting for a takeoff command", self.id)
+        step, start_step = -1, None
+        while not self.stop_event.is_set():
+            ap.send_heartbeat_if_due()
+            pos = ap.next_position(timeout_s=0.5)
+            if pos is None:
+                continue
+            if pos.time_boot_ms <= 0 and self.clock == "autopilot":  # lockstep, not yet running
+                ap.send_velocity(np.zeros(2), time_boot_ms=pos.time_boot_ms)
+                continue
+            t_s = self._time_s(pos)
+            k = self._step_of(t_s)
+            if start_step is not None and k > start_step:
+                ap.send_velocity(np.zeros(2), time_boot_ms=pos.time_boot_ms)
+                log.info("agent %d: at %.1f m and in control; the mission starts at step %d",
+                         self.id, -float(pos.z_m), k)
+                return
+            st = ap.status()
+            if k > step:
+                step = k
+                command = self.commands.due(k) if self.commands is not None else None
+                if seq.phase is Phase.GROUND and command is not None and command.kind == "takeoff":
+                    log.info("agent %d: takeoff to %.1f m (command %d, step %d)", self.id, alt,
+                             command.cmd_seq, k)
+                    seq.start(t_s)
+                if self._ground_exchange(k, t_s, pos, seq.state_mode):
+                    start_step = k
+            request = seq.step(t_s, LinkView(st.armed, st.mode_name, st.in_control,
+                                             -float(pos.z_m)))  # LocalPosition.z_m: down
+            if seq.error is not None:
+                raise AutopilotError(seq.error)
+            if request is not None:  # before the setpoint: lockstep handles it at this tick
+                if request.kind == "arm":
+                    ap.request_arm()
+                elif request.kind == "takeoff":
+                    ap.request_takeoff(request.alt_m)
+                else:
+                    ap.request_mode(request.mode)
+            refusal = ap.take_refusal()
+            if refusal is not None:
+                log.warning("agent %d: %s; asking again", self.id, refusal)
+            ap.send_velocity(np.zeros(2), time_boot_ms=pos.time_boot_ms)
+
+    def _ground_exchange(self, k: int, t_s: float, pos: PositionSample, mode: str) -> bool:
+        """Before the mission, once a step: publish this vehicle's state (``mode``), collect
+        every live vehicle's state of step ``k``; True when the mission may start."""
+        p = np.asarray(pos.pos_m, dtype=float)
+        self._step, self._step_t_s = k, t_s
+        self.bus.set_own_position(p)
+        self._publish_state(wire.AgentState(
+            sender=self.id, t_s=float(t_s), pos_m=p, vel_mps=np.asarray(pos.vel_mps, dtype=float),
+            mode=mode, health=health_of(mode), step=k))
+        self.budget.start()
+        states, _ = self.bus.wait_states(k, self.bus.alive() - {self.id}, self.budget.wait_s())
+        return all_started(mode, states, k)
+
     def _loop(self) -> None:
         started = False
         while not self.stop_event.is_set():
@@ -299,7 +449,14 @@ class OnboardAgent:
             k = self._step_of(t_s)
             if k > self._step:
                 self._step = k
-                self.control_update(k, t_s, p, v)
+                # a failsafe (or the pilot) that took the vehicle out of offboard in flight is
+                # not undone here; the others are told, and fly on without it
+                self.core.control_changed(self.autopilot.in_control)
+                if self.keeper is None:
+                    self.control_update(k, t_s, p, v)
+                else:
+                    with self.keeper:
+                        self.control_update(k, t_s, p, v)
             elif t_s - self._last_state_pub >= self._state_period:
                 self._publish_state(self.core.state_message(k, t_s, p, v))
             sp = self._setpoint(t_s, p)
@@ -332,6 +489,10 @@ class OnboardAgent:
         except AutopilotError as e:  # keep answering: the simulator starts without this one
             log.error("agent %d: cannot take control again: %s", self.id, e)
 
+    def _answer(self, pos: PositionSample) -> np.ndarray:
+        """The setpoint answering ``pos`` (the keeper's, during an update)."""
+        return self._setpoint(self._time_s(pos), np.asarray(pos.pos_m, dtype=float))
+
     def _setpoint(self, t_s: float, p: np.ndarray) -> np.ndarray:
         plan = self.core.plan
         if plan is None:
@@ -360,11 +521,13 @@ class OnboardAgent:
         s = self.timings.summary()
         if s:
             log.info(
-                "agent %d: %d control updates, total ms median %.2f p95 %.2f",
+                "agent %d: %d control updates, total ms median %.2f p95 %.2f; %d setpoints "
+                "sent while an update ran",
                 self.id,
                 len(self.timings.updates),
                 s["total_ms"]["median"],
                 s["total_ms"]["p95"],
+                self.keeper.sent if self.keeper is not None else 0,
             )
 
     # ------------------------------------------------------------ one control update

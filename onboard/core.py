@@ -181,7 +181,8 @@ class _Update:
     t_s: float
     pos_m: np.ndarray
     vel_mps: np.ndarray
-    alive: set[int] = field(default_factory=set)
+    alive: set[int] = field(default_factory=set)  # alive and flying their plans
+    alive_raw: set[int] = field(default_factory=set)  # alive, as the driver said (recorded)
     states_used: tuple[tuple[int, float], ...] = ()
     obstacles: tuple[Obstacle, ...] = ()
     world_t_s: float | None = None
@@ -241,6 +242,9 @@ class AgentCore:
         self.last_velocities: dict[int, np.ndarray] = {}
         # vehicles whose process died -> (position [m], velocity [m/s], t_s) when last heard
         self.lost_agents: dict[int, tuple[np.ndarray, np.ndarray, float]] = {}
+        # vehicles whose newest state says their autopilot no longer takes setpoints: treated
+        # as lost (avoided along their stopping path, out of the formation and the group)
+        self.out_of_control: set[int] = set()
         self.hclass: tuple[tuple[int, int], ...] = ()
         self.fitness_deg = 0.0
         self.fallbacks = 0
@@ -277,6 +281,21 @@ class AgentCore:
         """The driver switched the autopilot to its land mode (command ``land``): the vehicle
         descends and disarms on the ground; it stays held where it is."""
         self.mode = "landing"
+
+    def control_changed(self, in_control: bool) -> None:
+        """The driver's view of the autopilot once the mission runs: ``in_control`` False when
+        it left offboard / guided (its failsafe, the pilot, or a land handed over). Published
+        in the state's health, so that the others stop waiting for this vehicle in the
+        formation and avoid it where it is. A land this vehicle handed over itself (command
+        ``land``) is not a loss of control: it holds where it is on the way down."""
+        lost = not in_control and self.mode != "landing"
+        if lost and not self.health & wire.HEALTH_NOT_IN_CONTROL:
+            log.warning("agent %d: the autopilot no longer takes setpoints: out of the "
+                        "formation", self.id)
+            self.health |= wire.HEALTH_NOT_IN_CONTROL
+        elif not lost and self.health & wire.HEALTH_NOT_IN_CONTROL:
+            log.warning("agent %d: the autopilot takes setpoints again", self.id)
+            self.health &= ~wire.HEALTH_NOT_IN_CONTROL
 
     def autopilot_lost(self, t_s: float) -> wire.AgentState:
         """No heartbeat of the autopilot: planning stops; returns the state to publish, stamped
@@ -334,14 +353,23 @@ class AgentCore:
         start)."""
         self._advance(_Phase.STATES, _Phase.PREDICT)
         u = self._current()
-        u.alive = set(alive) - {self.id}
-        used = [j for j in sorted(states) if j in u.alive]
+        u.alive_raw = set(alive) - {self.id}
+        used = [j for j in sorted(states) if j in u.alive_raw]
         u.states_used = tuple((j, float(states[j].t_s)) for j in used)
         for j in used:
             if states[j].t_s >= self.heard_at.get(j, -np.inf):
                 self.last_positions[j] = np.asarray(states[j].pos_m, dtype=float)
                 self.last_velocities[j] = np.asarray(states[j].vel_mps, dtype=float)
                 self.heard_at[j] = float(states[j].t_s)
+                if int(states[j].health) & wire.HEALTH_NOT_IN_CONTROL:
+                    if j not in self.out_of_control:
+                        log.warning("agent %d: vehicle %d no longer flies its plans: avoided "
+                                    "as lost", self.id, j)
+                    self.out_of_control.add(j)
+                else:
+                    self.out_of_control.discard(j)
+        # a vehicle its autopilot took over counts as gone (its process may live on)
+        u.alive = u.alive_raw - self.out_of_control
         self.heard = {j for j in u.alive if j in self.heard_at and self._recent(self.heard_at[j])}
         # vehicles whose process died: keep clear of where their autopilot takes them from where
         # they were last heard (on at their last velocity until its offboard failsafe, then
@@ -353,6 +381,10 @@ class AgentCore:
                                        self.heard_at.get(j, u.t_s))
         for j in u.alive:
             self.lost_agents.pop(j, None)
+        for j in self.out_of_control & u.alive_raw:  # still heard: avoided where it is now
+            if self._recent(self.heard_at.get(j, -np.inf)):
+                self.lost_agents[j] = (self.last_positions[j],
+                                       self.last_velocities.get(j, np.zeros(2)), self.heard_at[j])
         if self._hold_started:
             self._set_hold_offsets(u)
         if world is None:
@@ -489,7 +521,7 @@ class AgentCore:
         plan = self.plan
         assert plan is not None
         inputs = wire.UpdateInputs(
-            alive=tuple(sorted(u.alive)), states=u.states_used,
+            alive=tuple(sorted(u.alive_raw)), states=u.states_used,
             xs=tuple(u.xs_used), duals=tuple(u.duals_used), reports=u.reports_used,
             world_t_s=u.world_t_s, epoch=self.mission.epoch, command_seq=self.command_seq)
         self.updates += 1

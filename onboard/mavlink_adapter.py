@@ -622,6 +622,49 @@ class Autopilot:
             return False
         return True
 
+    # ------------------------------------------------------------ one command, no waiting
+
+    def request_arm(self) -> None:
+        """Send MAV_CMD_COMPONENT_ARM_DISARM(1) once and return; :meth:`status` shows the
+        result. For a caller that drives a sequence from the position stream itself (a lockstep
+        simulator must see each command at the tick it answers, not at a wall-clock moment)."""
+        self._require_connected("request_arm")
+        self._send_command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
+
+    def request_mode(self, mode_name: str) -> None:
+        """Send the DO_SET_MODE of ``mode_name`` (as :meth:`set_mode`) once; does not wait."""
+        self._require_connected("request_mode")
+        params, _done = self._mode_command(mode_name)
+        self._send_command(mavlink.MAV_CMD_DO_SET_MODE, *params)
+
+    def request_takeoff(self, alt_m: float) -> None:
+        """Send MAV_CMD_NAV_TAKEOFF to ``alt_m`` above home once, as :meth:`start_control`'s
+        takeoff does (PX4: param7 AMSL from home's altitude, NaN when unknown; ArduPilot:
+        relative); does not wait."""
+        self._require_connected("request_takeoff")
+        if not (math.isfinite(alt_m) and alt_m > 0):
+            raise ConfigError(f"takeoff altitude {alt_m!r}: expected an altitude > 0 m")
+        if self.flavour == "px4":
+            target = math.nan if self._home_amsl_m is None else self._home_amsl_m + alt_m
+            params = (0.0, 0.0, 0.0, math.nan, math.nan, math.nan, target)
+        else:
+            params = (0.0, 0.0, 0.0, math.nan, 0.0, 0.0, float(alt_m))
+        self._send_command(mavlink.MAV_CMD_NAV_TAKEOFF, *params)
+
+    def take_refusal(self) -> str | None:
+        """The newest refusal (a COMMAND_ACK neither accepted nor in progress) of an arm, mode
+        or takeoff request since the last call, with the autopilot's newest STATUSTEXT; None if
+        there was none."""
+        for command, what in ((mavlink.MAV_CMD_COMPONENT_ARM_DISARM, "arm"),
+                              (mavlink.MAV_CMD_DO_SET_MODE, "mode change"),
+                              (mavlink.MAV_CMD_NAV_TAKEOFF, "take off")):
+            result = self._acks.pop(command, None)
+            if result is not None and result not in (_ACK_ACCEPTED, _ACK_IN_PROGRESS):
+                said = self._statustexts[-1] if self._statustexts else ""
+                return (f"{what} refused (COMMAND_ACK {_ACK_NAMES.get(result, result)}"
+                        + (f"; it said {said!r}" if said else "") + ")")
+        return None
+
     # ------------------------------------------------------------ start_control steps
 
     def _mode_command(self, mode_name: str) -> tuple[tuple[float, ...], Callable[[], bool]]:

@@ -125,7 +125,7 @@ class PlannerConfig:
     qp_solver: str = "piqp"
     hyperplane_updates: int = 1  # QP re-linearisations per prediction
     safety_margin_m: float = 0.15  # extra clearance against corner clipping and tracking error
-    slack_weight: float = 1e4  # relaxation of a separation row (from another vehicle's plan)
+    slack_weight: float = 1e5  # relaxation of a separation row (from another vehicle's plan)
     # relaxation of an obstacle row: far stiffer than a separation row. An obstacle does not
     # move aside, while each of two vehicles keeps the full clearance from the other's plan, so
     # where the two kinds of row conflict (a vehicle squeezed between a moving obstacle and
@@ -182,6 +182,9 @@ class SimConfig:
     # "shared": every vehicle's LOCAL_POSITION_NED about one origin (sim.home_*), as one EKF
     # origin for all; "per_vehicle": each about its own spawn point, as PX4 multi-vehicle SITL
     local_frame: str = "shared"
+    # every vehicle starts on the ground, disarmed, and climbs to vehicles.altitude_m through the
+    # autopilot's own takeoff when the operator commands `takeoff` (PX4 only)
+    start_on_ground: bool = False
 
 
 @dataclass(frozen=True)
@@ -451,6 +454,8 @@ def validate(s: Scenario) -> None:
     need(0.0 < m.world_rate_hz <= 50.0, "sim.world_rate_hz", m.world_rate_hz, "a rate in (0, 50] Hz")
     need(m.local_frame in ("shared", "per_vehicle"), "sim.local_frame", m.local_frame,
          "'shared' or 'per_vehicle'")
+    need(not m.start_on_ground or m.autopilot == "px4", "sim.start_on_ground", m.start_on_ground,
+         "false with sim.autopilot = 'ardupilot' (the ground and takeoff model is PX4's)")
     w = s.world
     need(-89.0 <= w.origin_lat_deg <= 89.0, "world.origin_lat_deg", w.origin_lat_deg, "a latitude in [-89, 89]")
     need(-180.0 <= w.origin_lon_deg <= 180.0, "world.origin_lon_deg", w.origin_lon_deg,

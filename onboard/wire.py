@@ -70,6 +70,9 @@ HEALTH_NO_WORLD = 1
 HEALTH_NO_NEIGHBOURS = 2
 HEALTH_SOLVER_FALLBACK = 4
 HEALTH_AUTOPILOT_LOST = 8
+# the autopilot left the mode that takes the companion's setpoints (offboard / guided) in flight:
+# a failsafe or the pilot; the vehicle no longer flies its plans, the others avoid it as lost
+HEALTH_NOT_IN_CONTROL = 16
 
 
 @dataclass(frozen=True)

@@ -63,8 +63,14 @@ ARDUPILOT_MODES: dict[str, int] = {
 }
 _AP_BY_CODE = {code: name for name, code in ARDUPILOT_MODES.items()}
 
-TAKEOFF_DURATION_S = 1.5  # altitude is held: a takeoff is a short, fixed phase
+TAKEOFF_DURATION_S = 1.5  # a takeoff from the air (altitude already held): a short, fixed phase
 LANDING_DURATION_S = 2.0  # after which the vehicle is on the ground and disarms
+# from the ground (sim.start_on_ground): PX4's AUTO.TAKEOFF climbs at MPC_TKO_SPEED (1.5 m/s by
+# default) to the altitude of MAV_CMD_NAV_TAKEOFF (MIS_TAKEOFF_ALT, 2.5 m, without one) and
+# then loiters; an armed vehicle left idle on the ground disarms after COM_DISARM_PRFLT (10 s)
+TAKEOFF_CLIMB_MPS = 1.5
+DEFAULT_TAKEOFF_ALT_M = 2.5
+PREFLIGHT_DISARM_S = 10.0
 ARDUPILOT_VELOCITY_TIMEOUT_S = 3.0
 
 
@@ -96,9 +102,16 @@ class CommandResult:
 class AutopilotModel:
     """Arming and mode logic of one emulated autopilot."""
 
-    def __init__(self, flavour: Flavour | str, offboard_timeout_s: float = 0.5) -> None:
+    def __init__(self, flavour: Flavour | str, offboard_timeout_s: float = 0.5, *,
+                 altitude_m: float = 5.0, on_ground: bool = False) -> None:
+        """``altitude_m``: the altitude [m above home] a vehicle starting in the air holds;
+        ``on_ground``: it starts on the ground instead (altitude 0, landed, disarmed)."""
         self.flavour = Flavour(flavour)
         self.offboard_timeout_s = float(offboard_timeout_s)
+        self.alt_m = 0.0 if on_ground else float(altitude_m)  # above home [m]
+        self._takeoff_target_m = self.alt_m
+        self._mode_alt_m = self.alt_m  # the altitude when the current mode began
+        self._idle_since_s: float | None = None  # armed and idle on the ground since
         self.armed = False
         self.mode = "POSCTL" if self.flavour is Flavour.PX4 else "STABILIZE"
         self._mode_since_s = 0.0
@@ -121,13 +134,21 @@ class AutopilotModel:
 
     @property
     def landed_state(self) -> int:
-        if not self.armed:
+        """MAV_LANDED_STATE. A vehicle that starts in the air (the simulator's usual fiction of
+        a held altitude) is in the air even before it is armed; one at altitude 0 is on the
+        ground, disarmed or armed but idle."""
+        if self.on_ground:
             return LANDED_ON_GROUND
-        if self.mode in ("AUTO.TAKEOFF",):
+        if self.armed and self.mode == "AUTO.TAKEOFF":
             return LANDED_TAKEOFF
-        if self.mode in ("AUTO.LAND", "LAND"):
+        if self.armed and self.mode in ("AUTO.LAND", "LAND"):
             return LANDED_LANDING
         return LANDED_IN_AIR
+
+    @property
+    def on_ground(self) -> bool:
+        """At altitude 0 and not climbing: the vehicle does not move (armed or not)."""
+        return self.alt_m <= 0.0 and self.mode != "AUTO.TAKEOFF"
 
     def setpoint_fresh(self, t_s: float) -> bool:
         return self._setpoint_t_s is not None and t_s - self._setpoint_t_s <= self.offboard_timeout_s
@@ -183,10 +204,19 @@ class AutopilotModel:
             return self.set_mode_px4(*px4_decode_custom_mode(custom_mode), t_s)
         return self.set_mode_ardupilot(custom_mode, t_s)
 
-    def takeoff(self, t_s: float) -> CommandResult:
+    def takeoff(self, t_s: float, target_alt_m: float | None = None) -> CommandResult:
+        """``target_alt_m`` [m above home]: MAV_CMD_NAV_TAKEOFF's altitude (None or NaN: the
+        default takeoff altitude)."""
         if not self.armed:
             return CommandResult(RESULT_DENIED, "Takeoff denied: not armed")
         if self.flavour is Flavour.PX4:
+            if self.mode != "AUTO.TAKEOFF":
+                target = DEFAULT_TAKEOFF_ALT_M
+                if target_alt_m is not None and np.isfinite(target_alt_m):
+                    target = float(target_alt_m)
+                if not 0.0 < target <= 500.0:
+                    return CommandResult(RESULT_DENIED, f"Takeoff denied: altitude {target:.1f} m")
+                self._takeoff_target_m = max(target, self.alt_m)
             self._set_mode("AUTO.TAKEOFF", t_s)
         elif self.mode != "GUIDED":
             return CommandResult(RESULT_DENIED, "Takeoff denied: not in GUIDED")
@@ -214,18 +244,37 @@ class AutopilotModel:
         if self.mode == "OFFBOARD" and not self.setpoint_fresh(t_s):
             self._set_mode("AUTO.LOITER", t_s)
             notes.append("Offboard lost: setpoints stopped, holding position")
+        elif self.mode == "AUTO.TAKEOFF" and self._mode_alt_m < self._takeoff_target_m:
+            # from below the takeoff altitude: climb at the takeoff speed, then loiter
+            climbed = TAKEOFF_CLIMB_MPS * max(0.0, t_s - self._mode_since_s)
+            self.alt_m = min(self._takeoff_target_m, self._mode_alt_m + climbed)
+            if self.alt_m >= self._takeoff_target_m:
+                self._set_mode("AUTO.LOITER", t_s)
+                notes.append("Takeoff complete")
         elif self.mode == "AUTO.TAKEOFF" and t_s - self._mode_since_s >= TAKEOFF_DURATION_S:
             self._set_mode("AUTO.LOITER", t_s)
             notes.append("Takeoff complete")
-        elif (self.mode in ("AUTO.LAND", "LAND") and self.armed
-              and t_s - self._mode_since_s >= LANDING_DURATION_S):
-            self.armed = False
-            notes.append("Landed, disarmed")
+        elif self.mode in ("AUTO.LAND", "LAND") and self.armed:
+            # a descent from where the land mode began that ends on the ground, disarmed
+            share = min(1.0, max(0.0, t_s - self._mode_since_s) / LANDING_DURATION_S)
+            self.alt_m = self._mode_alt_m * (1.0 - share)
+            if t_s - self._mode_since_s >= LANDING_DURATION_S:
+                self.alt_m = 0.0
+                self.armed = False
+                notes.append("Landed, disarmed")
+        if self.armed and self.on_ground:
+            if self._idle_since_s is None:
+                self._idle_since_s = t_s
+            elif t_s - self._idle_since_s >= PREFLIGHT_DISARM_S:
+                self.armed = False
+                notes.append("Disarmed: no takeoff")
+        else:
+            self._idle_since_s = None
         return notes
 
     def intent(self, t_s: float) -> Intent:
         """The controller's behaviour at autopilot time ``t_s``."""
-        if not self.armed:
+        if not self.armed or self.on_ground:  # on the ground it does not move, armed or not
             return Intent(active=False, hold=True)
         if self.mode == "OFFBOARD" and self.setpoint_fresh(t_s):
             return Intent(active=True, hold=False, vel_sp_mps=self._setpoint)
@@ -241,6 +290,7 @@ class AutopilotModel:
         if name != self.mode:
             self.mode = name
             self._mode_since_s = t_s
+            self._mode_alt_m = self.alt_m
 
 
 def finite_pair(vx: float, vy: float) -> bool:

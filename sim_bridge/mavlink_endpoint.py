@@ -152,6 +152,7 @@ class EndpointConfig:
     world_lon_deg: float = 8.545594
     world_alt_m: float = 488.0
     report_origin: bool = True  # False: no position fix (no GPS, origin, home or global position)
+    on_ground: bool = False  # starts on the ground, disarmed, at altitude 0 (sim.start_on_ground)
 
     @property
     def system_id(self) -> int:
@@ -203,7 +204,8 @@ class VehicleEndpoint:
 
     def __init__(self, cfg: EndpointConfig, tlog_path: Path | None = None, epoch_unix_s: float | None = None) -> None:
         self.cfg = cfg
-        self.autopilot = AutopilotModel(cfg.flavour, cfg.offboard_timeout_s)
+        self.autopilot = AutopilotModel(cfg.flavour, cfg.offboard_timeout_s,
+                                        altitude_m=cfg.altitude_m, on_ground=cfg.on_ground)
         dialect: Any = _common if cfg.flavour is Flavour.PX4 else _apm
         self._dialect = dialect
         self._tx = dialect.MAVLink(None, srcSystem=cfg.system_id, srcComponent=1)
@@ -503,7 +505,9 @@ class VehicleEndpoint:
             else:
                 self._answer(msg, command, ap.set_mode_ardupilot(int(p[1]), t))
         elif command == CMD_NAV_TAKEOFF:
-            self._answer(msg, command, ap.takeoff(t))
+            # param7: PX4 an AMSL altitude (NaN: its default), ArduPilot above home
+            target = p[6] - self.cfg.home_alt_m if self.cfg.flavour is Flavour.PX4 else p[6]
+            self._answer(msg, command, ap.takeoff(t, target if math.isfinite(target) else None))
         elif command == CMD_NAV_LAND:
             self._answer(msg, command, ap.land(t))
         elif command in (CMD_REQUEST_MESSAGE, CMD_REQUEST_AUTOPILOT_CAPABILITIES, CMD_GET_HOME_POSITION):
@@ -642,7 +646,7 @@ class VehicleEndpoint:
         # about the vehicle's own origin (sim.local_frame = "per_vehicle": its spawn point)
         north0_m, east0_m = self.cfg.origin_ned_m
         return self._tx.local_position_ned_encode(
-            self._clock.time_boot_ms, k.x_m - north0_m, k.y_m - east0_m, -self.cfg.altitude_m,
+            self._clock.time_boot_ms, k.x_m - north0_m, k.y_m - east0_m, -self.autopilot.alt_m,
             k.vx_mps, k.vy_mps, 0.0
         )
 
@@ -677,18 +681,18 @@ class VehicleEndpoint:
         k = self._kin
         speed_cms = min(65534, round(100 * math.hypot(k.vx_mps, k.vy_mps)))
         cog = round(math.degrees(math.atan2(k.vy_mps, k.vx_mps)) * 100) % 36000 if speed_cms else 65535
-        alt_mm = round((self.cfg.home_alt_m + self.cfg.altitude_m) * 1000)
+        alt_mm = round((self.cfg.home_alt_m + self.autopilot.alt_m) * 1000)
         return self._tx.gps_raw_int_encode(round(self._clock.sim_s * 1e6), 3, lat, lon, alt_mm, 80, 120,
                                            speed_cms, cog, 14)
 
     def _global_position(self) -> Any:
         lat, lon = self._latlon()
         k = self._kin
-        alt_mm = round((self.cfg.home_alt_m + self.cfg.altitude_m) * 1000)
+        alt_mm = round((self.cfg.home_alt_m + self.autopilot.alt_m) * 1000)
         vx = max(-32767, min(32767, round(100 * k.vx_mps)))
         vy = max(-32767, min(32767, round(100 * k.vy_mps)))
         return self._tx.global_position_int_encode(self._clock.time_boot_ms, lat, lon, alt_mm,
-                                                   round(self.cfg.altitude_m * 1000), vx, vy, 0, 0)
+                                                   round(self.autopilot.alt_m * 1000), vx, vy, 0, 0)
 
     def _home_position(self) -> Any:
         return self._tx.home_position_encode(

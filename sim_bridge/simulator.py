@@ -149,7 +149,8 @@ class Simulator:
         self._tick_answer: dict[int, tuple[float, float]] = {}  # this tick's answers [m/s]
         self._ticks = 0
         self._counters: Counter[str] = Counter()
-        self._gt_rows: list[tuple[float, np.ndarray, np.ndarray, np.ndarray, list[bool], list[str]]] = []
+        self._gt_rows: list[tuple[float, np.ndarray, np.ndarray, np.ndarray, list[bool], list[str],
+                                  list[float]]] = []
         self._next_world_s = 0.0
         self._world_errors_logged = 0
 
@@ -168,6 +169,7 @@ class Simulator:
                     offboard_timeout_s=sim.offboard_timeout_s,
                     position_rate_hz=sim.position_rate_hz,
                     altitude_m=v.altitude_m,
+                    on_ground=sim.start_on_ground,
                     **endpoint_frame_fields(scenario, origins[i]),
                     signing_key=keys.get(i),
                     gcs_port=sim.gcs_port,  # every vehicle streams to the one GCS port
@@ -290,7 +292,8 @@ class Simulator:
             return bool(self._cond.wait_for(predicate, timeout=timeout_s))
 
     def ground_truth(self) -> dict[str, np.ndarray]:
-        """Ground truth sampled at every tick: arrays t, id, x, y, vx, vy, ax, ay, armed, mode."""
+        """Ground truth sampled at every tick: arrays t, id, x, y, vx, vy, ax, ay, armed, mode,
+        alt (altitude above home [m]; not in ``ground_truth.csv``)."""
         with self._lock:
             rows = list(self._gt_rows)
         n = self.n
@@ -306,6 +309,7 @@ class Simulator:
             "ax": acc[:, 0], "ay": acc[:, 1],
             "armed": np.array([a for r in rows for a in r[4]], dtype=bool),
             "mode": np.array([m for r in rows for m in r[5]], dtype=str),
+            "alt": np.array([a for r in rows for a in r[6]], dtype=float),
         }
 
     # ------------------------------------------------------------ loop
@@ -392,6 +396,7 @@ class Simulator:
             self._pos.copy(), self._vel.copy(), self._acc.copy(),
             [ep.autopilot.armed for ep in self.endpoints],
             [ep.autopilot.mode for ep in self.endpoints],
+            [ep.autopilot.alt_m for ep in self.endpoints],
         ))
 
     def _publish_world(self, t_s: float) -> None:
@@ -422,6 +427,12 @@ class Simulator:
             period = 1.0 / self.scenario.sim.world_rate_hz
             self._next_world_s = max(self._next_world_s + period, clock.sched_s)
             self._publish_world(clock.sim_s)
+
+    def _engaged(self, i: int) -> bool:
+        """``sim.start_on_ground``: vehicle i's companion answers positions (it has sent a
+        setpoint). Such a vehicle gates the lockstep clock on the ground, in its takeoff and after
+        its landing too, so that what it does there happens at the same tick in every run."""
+        return self.endpoints[i].counters["setpoints"] > 0
 
     def _all_in_offboard(self) -> bool:
         return all(ep.autopilot.armed and ep.autopilot.external_control for ep in self.endpoints)
@@ -482,9 +493,15 @@ class Simulator:
                              self.n, wall - self._wall0)
                     self._begin_clock(wall)
                     break
+                if self.scenario.sim.start_on_ground and all(map(self._engaged, range(self.n))):
+                    log.info("lockstep: all %d vehicle(s) on the ground answer positions after "
+                             "%.1f s; clock starts", self.n, wall - self._wall0)
+                    self._begin_clock(wall)
+                    break
                 if wall - start_warn_wall > sim.start_timeout_s:
                     missing = [ep.cfg.vehicle_id for ep in self.endpoints
-                               if not (ep.autopilot.armed and ep.autopilot.external_control)]
+                               if not (ep.autopilot.armed and ep.autopilot.external_control)
+                               and not (sim.start_on_ground and self._engaged(ep.cfg.vehicle_id))]
                     live = [i for i in missing if self._alive(i)]
                     if live:  # a live vehicle still taking control (a starved one) is waited for
                         start_warn_wall = wall
@@ -521,7 +538,8 @@ class Simulator:
             while not self._stop.is_set():
                 with self._lock:
                     gating = [i for i, ep in enumerate(self.endpoints)
-                              if ep.autopilot.armed and ep.autopilot.external_control
+                              if ((ep.autopilot.armed and ep.autopilot.external_control)
+                                  or (sim.start_on_ground and self._engaged(i)))
                               and not self._late[i] and not self._gone(i)]
                     missing = [i for i in gating if i not in answered]
                 now = time.monotonic()

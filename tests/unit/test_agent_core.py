@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 import threading
 from collections.abc import Callable, Mapping
+from types import SimpleNamespace
 from typing import TypeVar
 
 import numpy as np
@@ -104,6 +105,11 @@ class Swarm:
 
     def run(self, steps: int) -> Swarm:
         for k in range(steps):
+            self.update(k)
+        return self
+
+    def run_from(self, first: int, end: int) -> Swarm:
+        for k in range(first, end):
             self.update(k)
         return self
 
@@ -464,3 +470,124 @@ def test_the_onboard_driver_runs_the_same_updates_over_swarm_buses(reference: Sw
         assert tel.inputs == ref.inputs and tel.neighbours == ref.neighbours
         assert tel.update_ms >= tel.prediction_ms + tel.coordination_ms > 0.0
         assert tel.counters["sent"] > 0
+
+
+def test_a_vehicle_its_autopilot_took_over_is_avoided_as_lost_and_left_out() -> None:
+    """Vehicle 2's autopilot leaves offboard in flight (a failsafe): its state says so, and the
+    others stop counting it in the formation and the group (it no longer flies its plans and
+    would hold them where it stopped) while still keeping clear of it; when it takes setpoints
+    again it is back. Replay reproduces the updates of a vehicle that saw it."""
+    sw = Swarm()
+    sw.run(2)
+    sw.cores[2].control_changed(False)
+    sw.update(2)
+    assert sw.states[2][2].health & wire.HEALTH_NOT_IN_CONTROL
+    sw.update(3)
+    for me in (0, 1):
+        core = sw.cores[me]
+        assert 2 in core.out_of_control and 2 in core.lost_agents
+        assert 2 not in sw.telemetry[3][me].neighbours
+        assert 2 not in sw.reports[3][me].visible
+        assert 2 in sw.telemetry[3][me].inputs.alive  # recorded as the driver said
+        _assert_plan_ok(SC, sw.telemetry[3][me], core)
+    sw.cores[2].control_changed(True)
+    sw.run_from(4, 6)
+    assert 2 not in sw.cores[0].out_of_control and 2 not in sw.cores[0].lost_agents
+    assert 2 in sw.telemetry[5][0].neighbours
+    assert verify(SC, _recording(sw, 0), tol=0.0) == (5, None)
+
+
+def test_a_land_the_vehicle_handed_over_itself_is_not_a_loss_of_control() -> None:
+    """Command ``land`` hands the vehicle to the autopilot's land mode, which also leaves
+    offboard: that is the vehicle's own doing, so it does not tell the others it was taken
+    over (they would drop it from the formation while it descends where it holds)."""
+    core = AgentCore(0, SC)
+    core.handed_to_land()
+    core.control_changed(False)
+    assert not core.health & wire.HEALTH_NOT_IN_CONTROL
+    flying = AgentCore(1, SC)
+    flying.control_changed(False)
+    assert flying.health & wire.HEALTH_NOT_IN_CONTROL
+
+
+class _StreamingAutopilot:
+    """An autopilot whose LOCAL_POSITION_NED stream is always ready (its clock advances 20 ms a
+    position); it records which thread answered each position with a setpoint."""
+
+    lost = False
+    in_control = True
+
+    def __init__(self, pos_m: np.ndarray) -> None:
+        self.pos_m = np.asarray(pos_m, dtype=float)
+        self.t_ms = 1000
+        self.answers: list[str] = []  # the name of the thread of each setpoint
+        self.cv = threading.Condition()
+
+    def connect(self, timeout_s: float):
+        return SimpleNamespace(flavour="px4", system_id=1)
+
+    def request_rates(self, position_hz: float = 50.0) -> None:
+        pass
+
+    def start_control(self, timeout_s: float) -> None:
+        pass
+
+    def next_position(self, timeout_s: float):
+        self.t_ms += 20
+        return SimpleNamespace(time_boot_ms=self.t_ms, time_s=self.t_ms / 1e3,
+                               pos_m=self.pos_m.copy(), vel_mps=np.zeros(2))
+
+    def send_velocity(self, vel_mps: np.ndarray, *, time_boot_ms: int) -> np.ndarray:
+        assert np.all(np.isfinite(vel_mps))
+        with self.cv:
+            self.answers.append(threading.current_thread().name)
+            self.cv.notify_all()
+        return vel_mps
+
+    def send_heartbeat_if_due(self) -> None:
+        pass
+
+    def hold(self) -> bool:
+        return True
+
+    def land(self) -> bool:
+        return True
+
+
+class _BusThatWaitsForTheStream(SwarmBus):
+    """A bus whose wait for the states of a step ends only once the autopilot's stream has been
+    answered from another thread during that wait (bounded): an update that would pause the
+    setpoint stream waits out its bound instead."""
+
+    def __init__(self, *args, autopilot: _StreamingAutopilot, stop: threading.Event,
+                 updates: int, **kw) -> None:
+        super().__init__(*args, **kw)
+        self.autopilot, self.stop, self.updates = autopilot, stop, updates
+        self.kept: list[bool] = []
+
+    def wait_states(self, step, peers, timeout_s):
+        ap = self.autopilot
+        with ap.cv:
+            before = len(ap.answers)
+            self.kept.append(ap.cv.wait_for(
+                lambda: "setpoint-keeper" in ap.answers[before:], timeout=5.0))
+        if len(self.kept) >= self.updates:
+            self.stop.set()
+        return super().wait_states(step, peers, timeout_s)
+
+
+def test_in_real_time_the_setpoint_stream_goes_on_while_an_update_runs() -> None:
+    """In real time an update may take longer than the autopilot's offboard timeout (PX4 drops
+    to a failsafe after 0.5 s without a setpoint): while it runs, the keeper thread answers the
+    positions; between updates the loop does. In lockstep nothing answers during an update."""
+    sc = load_scenario("tower", count=1)
+    ap = _StreamingAutopilot(np.array(sc.start_positions()[0], dtype=float))
+    stop = threading.Event()
+    bus = _BusThatWaitsForTheStream(ReplayTransport(samples=[]), sc.swarm_id, 0,
+                                    autopilot=ap, stop=stop, updates=3)
+    agent = OnboardAgent(0, sc, autopilot=ap, bus=bus, lockstep=False, stop_event=stop)
+    assert agent.run(connect_timeout_s=0.5) == 0
+    assert bus.kept == [True, True, True]
+    assert agent.keeper is not None and agent.keeper.sent >= 3
+    assert "MainThread" in ap.answers  # between updates, the loop itself
+    assert OnboardAgent(0, sc, autopilot=ap, bus=bus, lockstep=True).keeper is None

@@ -163,7 +163,9 @@ def test_separation_rows_give_way_to_an_obstacle(backend):
         return float(np.max(res.positions_m[1:, 0]))
 
     stiff = solve(cfg.obstacle_slack_weight)
-    assert cfg.obstacle_slack_weight >= 100.0 * cfg.slack_weight
+    # with costs w (s^2 + s), a conflict of c metres goes wholly into the separation row while
+    # w_obstacle > w_separation (2 c + 1): ten times covers conflicts of up to 4.5 m
+    assert cfg.obstacle_slack_weight >= 10.0 * cfg.slack_weight
     assert stiff <= x_max + 0.005  # the wall's clearance holds (within 5 mm)
     shared = solve(cfg.slack_weight)
     assert shared > x_max + 0.1  # the same weights split the conflict: into the wall's margin

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import re
+import time
 
 import numpy as np
 import pytest
@@ -15,6 +16,7 @@ from groundstation.monitor import (
     hclass_text,
     render,
     snapshot_lines,
+    wait_for_data,
 )
 from onboard import wire
 from onboard.scenario import load_scenario
@@ -143,3 +145,21 @@ def test_small_helpers() -> None:
     assert _drops({"dropped_link.range": 2, "malformed.schema": 1, "sent": 9}) == 3
     assert _drops({"received": 10, "consumed": 7}) == 3
     assert _drops({}) == 0
+
+
+def test_the_snapshot_waits_for_every_vehicle_alive(paper) -> None:
+    """``monitor --once`` found the swarm from the first liveliness tokens (two, on a loaded
+    machine); a vehicle whose token came later is waited for too, within the bound."""
+    model = MonitorModel(paper, scenario_known=True, clock=Clock())
+    feed(model, paper, [(0, 1)], t_s=1.0, step=5)
+    for i in (0, 1, 2):
+        model.on_alive(i, True)
+    t0 = time.monotonic()
+    assert wait_for_data(model, expected=2, timeout_s=0.2)  # to the bound: 2 has no data
+    assert time.monotonic() - t0 >= 0.2
+    assert [r.vehicle_id for r in model.rows() if r.pos_m is not None] == [0, 1]
+    feed(model, paper, [(0, 1, 2)], t_s=1.2, step=6)
+    t0 = time.monotonic()
+    assert wait_for_data(model, expected=2, timeout_s=60.0)
+    assert time.monotonic() - t0 < 30.0  # at once, not at the bound
+    assert [r.vehicle_id for r in model.rows() if r.pos_m is not None] == [0, 1, 2]

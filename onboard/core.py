@@ -670,7 +670,8 @@ class AgentCore:
             return
         if c.targets and self.id not in c.targets:
             return
-        if c.apply_step >= 0 and k > c.apply_step:
+        # a takeoff was flown before the mission (onboard.takeoff): it comes here only to be noted
+        if c.apply_step >= 0 and k > c.apply_step and c.kind != "takeoff":
             log.warning("agent %d step %d: command %d (%s) arrived late (for step %d)",
                         self.id, k, c.cmd_seq, c.kind, c.apply_step)
         self.command_seq = c.cmd_seq

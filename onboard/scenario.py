@@ -125,7 +125,7 @@ class PlannerConfig:
     qp_solver: str = "piqp"
     hyperplane_updates: int = 1  # QP re-linearisations per prediction
     safety_margin_m: float = 0.15  # extra clearance against corner clipping and tracking error
-    slack_weight: float = 1e5  # relaxation of a separation row (from another vehicle's plan)
+    slack_weight: float = 1e4  # relaxation of a separation row (from another vehicle's plan)
     # relaxation of an obstacle row: far stiffer than a separation row. An obstacle does not
     # move aside, while each of two vehicles keeps the full clearance from the other's plan, so
     # where the two kinds of row conflict (a vehicle squeezed between a moving obstacle and

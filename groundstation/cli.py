@@ -38,6 +38,7 @@ from groundstation.commands import (
     CommandSpec,
     describe,
     parse_vehicles,
+    wait_for_vehicles,
 )
 from groundstation.controller import Controller, open_ground_bus
 from groundstation.foxglove_io import export_recording, recording_scenario, serve
@@ -426,11 +427,18 @@ def cmd_command(args: argparse.Namespace) -> int:
     scenario = _scenario(args)
     key = SwarmKey.load_for_publisher(args.key, insecure=args.insecure)
     transport = _open_transport(args, scenario, args.role)
-    issuer = CommandIssuer(transport, args.swarm_id or scenario.swarm_id, key=key)
+    swarm_id = args.swarm_id or scenario.swarm_id
+    issuer = CommandIssuer(transport, swarm_id, key=key)
     try:
         issuer.start()
+        t0 = time.monotonic()
+        addressed = spec.targets or tuple(range(scenario.vehicles.count))
+        # up to half the timeout to see the addressed vehicles, the rest for their answers
+        unseen = wait_for_vehicles(transport, swarm_id, addressed, args.timeout / 2)
+        if unseen:
+            log.warning("not alive on the network: vehicles %s; sending anyway", sorted(unseen))
         item = issuer.issue(spec, range(scenario.vehicles.count))
-        missing = issuer.wait_acks(item, args.timeout)
+        missing = issuer.wait_acks(item, args.timeout - (time.monotonic() - t0))
         line = describe(item, missing)
         if missing or item.refused:
             print(f"swarm-gs cmd: {line}", file=sys.stderr)

@@ -111,6 +111,33 @@ class Issued:
         return {i: a.reason for i, a in self.acks.items() if not a.accepted}
 
 
+def wait_for_vehicles(transport, swarm_id: str, ids: Iterable[int], timeout_s: float) -> set[int]:
+    """Wait (bounded) until this session sees the liveliness token of every vehicle of ``ids``,
+    so that a command sent next reaches them at its first send (a session just opened may take
+    a moment to link to its peers, longer on a loaded machine). Returns the vehicles not seen."""
+    want = {int(i) for i in ids}
+    seen: set[int] = set()
+    cv = threading.Condition()
+
+    def on_alive(key: str, alive: bool) -> None:
+        try:
+            parsed = wire.parse_key(key)
+        except DecodeError:
+            return
+        if parsed.kind == wire.KIND_ALIVE and wire.is_agent_id(parsed.agent_id):
+            with cv:
+                (seen.add if alive else seen.discard)(int(parsed.agent_id))
+                cv.notify_all()
+
+    sub = transport.subscribe_liveliness(wire.key_alive_any(swarm_id), on_alive)
+    try:
+        with cv:
+            cv.wait_for(lambda: want <= seen, timeout=max(0.0, timeout_s))
+            return want - seen
+    finally:
+        sub.close()
+
+
 class CommandIssuer:
     """Operator commands of the ground station over ``transport`` for swarm ``swarm_id``."""
 

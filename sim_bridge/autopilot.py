@@ -213,8 +213,10 @@ class AutopilotModel:
             if self.mode != "AUTO.TAKEOFF":
                 target = DEFAULT_TAKEOFF_ALT_M
                 if target_alt_m is not None and np.isfinite(target_alt_m):
-                    target = float(target_alt_m)
-                if not 0.0 < target <= 500.0:
+                    # as PX4's navigator: a request below home + MIS_TAKEOFF_ALT (a param7 of 0,
+                    # as stock clients send) is raised to that minimum, not refused
+                    target = max(float(target_alt_m), DEFAULT_TAKEOFF_ALT_M)
+                if target > 500.0:
                     return CommandResult(RESULT_DENIED, f"Takeoff denied: altitude {target:.1f} m")
                 self._takeoff_target_m = max(target, self.alt_m)
             self._set_mode("AUTO.TAKEOFF", t_s)

@@ -87,26 +87,34 @@ def test_forged_and_replayed_commands_are_refused_and_counted(tmp_path, capsys) 
     sc = load_scenario("tower", count=N)
     with vehicles((0,), SwarmKey.from_file(key_file), base=base) as chans:
         # signed under the wrong key: refused, no answer, counted
-        assert gs_main(_cli("hold", "--vehicles", "0", "--timeout", "2", key_file=forged_file,
+        assert gs_main(_cli("hold", "--vehicles", "0", "--timeout", "4", key_file=forged_file,
                             base=base)) == 1
         assert "MISSING [0]" in capsys.readouterr().err
-        assert chans[0].counters.get("rejected_auth.command_bad_tag", 0) >= 1
+        wait_until(lambda: chans[0].counters.get("rejected_auth.command_bad_tag", 0) >= 1,
+                   5.0, "the forgery refused")
         assert chans[0].due(0) is None
-        # a genuine command, captured off the network and sent again as it was
+        # a genuine command, captured as it came over the network to vehicle 0 (a tap of its
+        # own could miss it: the CLI's session may reach the vehicle before it reaches the tap,
+        # on a loaded machine) and sent again as it was by another peer
+        captured: list[bytes] = []
+        sub = chans[0].bus.transport.subscribe(wire.key_command(sc.swarm_id),
+                                               lambda _k, p: captured.append(p))
         listen, connect = mesh_endpoints(base, N, "extra2", include_services=False)
         tap = ZenohTransport.open(listen=listen, connect=connect)
-        captured: list[bytes] = []
-        sub = tap.subscribe(wire.key_command(sc.swarm_id), lambda _k, p: captured.append(p))
         try:
             assert gs_main(_cli("hold", "--vehicles", "0", "--timeout", "20", key_file=key_file,
                                 base=base)) == 0
-            wait_until(lambda: captured, 10.0, "the genuine command on the tap")
+            wait_until(lambda: captured, 10.0, "the genuine command at vehicle 0")
             assert chans[0].due(0).kind == "hold"
             assert gs_main(_cli("resume", "--vehicles", "0", "--timeout", "20",
                                 key_file=key_file, base=base)) == 0
-            tap.publish(wire.key_command(sc.swarm_id), captured[0])
-            wait_until(lambda: chans[0].counters.get("rejected_auth.command_replay", 0) >= 1,
-                       10.0, "the replay refused")
+            replayed = captured[0]
+
+            def replay_refused() -> bool:  # sent again until the tap's link is up and it lands
+                tap.publish(wire.key_command(sc.swarm_id), replayed)
+                return chans[0].counters.get("rejected_auth.command_replay", 0) >= 1
+
+            wait_until(replay_refused, 20.0, "the replay refused")
             assert chans[0].due(0).kind == "resume"  # the replayed hold changed nothing
         finally:
             sub.close()

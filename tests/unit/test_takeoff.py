@@ -81,8 +81,18 @@ def test_takeoff_from_the_ground_climbs_at_the_takeoff_speed_then_loiters() -> N
 def test_takeoff_without_an_altitude_goes_to_the_default_and_a_silly_one_is_refused() -> None:
     ap = AutopilotModel("px4", on_ground=True)
     ap.arm(True, 0.0)
-    assert ap.takeoff(0.0, -3.0).result == RESULT_DENIED
+    assert ap.takeoff(0.0, 900.0).result == RESULT_DENIED
     assert ap.takeoff(0.0, math.nan).result == RESULT_ACCEPTED
+    ap.update(30.0)
+    assert ap.alt_m == 2.5 and ap.mode == "AUTO.LOITER"
+
+
+def test_a_takeoff_below_the_minimum_altitude_is_raised_to_it() -> None:
+    """PX4 raises a takeoff altitude below home + MIS_TAKEOFF_ALT (a stock client's param7 of 0
+    AMSL is far below home) to that minimum instead of refusing it."""
+    ap = AutopilotModel("px4", on_ground=True)
+    ap.arm(True, 0.0)
+    assert ap.takeoff(0.0, -488.0).result == RESULT_ACCEPTED
     ap.update(30.0)
     assert ap.alt_m == 2.5 and ap.mode == "AUTO.LOITER"
 

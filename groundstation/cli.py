@@ -131,6 +131,9 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--tol", type=float, default=1e-6, help="destination tolerance [m]")
     rp.add_argument("--role", default="sim",
                     help="mesh role whose port the replayer listens on (default: sim)")
+    rp.add_argument("--wait-peers", type=float, default=10.0,
+                    help="wait at most this long for a first Zenoh peer before replaying, so "
+                         "that the start is not lost to nobody [s]; 0: start at once")
 
     rep = sub.add_parser("report", help="render trajectories.png of a run folder")
     rep.add_argument("run_dir", help="run folder (summary.json, ground_truth.csv, traffic.mcap)")
@@ -354,6 +357,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
     stop = _stop_on_signals()
     # a replay has no control loop to protect: a full queue delays it rather than losing samples
     transport = _open_transport(args, scenario, args.role, lossless=True)
+    if args.wait_peers > 0 and not transport.wait_for_peers(1, args.wait_peers):
+        log.warning("no Zenoh peer within %.0f s: replaying to nobody yet", args.wait_peers)
     pub = ReplayPublisher(args.file, transport, speed=args.speed)
     watcher = threading.Thread(target=lambda: (stop.wait(), pub.stop()), daemon=True)
     watcher.start()

@@ -269,7 +269,9 @@ def _find_swarm(args: argparse.Namespace, transport: ZenohTransport, scenario: S
     None after a message when none was heard)."""
     if scenario is not None:
         return scenario, args.swarm_id or scenario.swarm_id, scenario.vehicles.count, True
-    seen = discover_swarms(transport, timeout_s=args.wait, swarm_id=args.swarm_id)
+    seen = discover_swarms(transport, timeout_s=args.wait, swarm_id=args.swarm_id,
+                           peers=transport.peer_count,
+                           expect_peers=len(transport.connect_endpoints))
     try:
         swarm = choose_swarm(seen, args.swarm_id, waited_s=args.wait)
     except NothingHeard as e:

@@ -553,10 +553,15 @@ class SwarmSeen:
 
 def discover_swarms(transport: Transport, *, timeout_s: float, settle_s: float = 1.0,
                     swarm_id: str | None = None,
-                    stop: threading.Event | None = None) -> list[SwarmSeen]:
+                    stop: threading.Event | None = None,
+                    peers: Callable[[], int] | None = None, expect_peers: int = 0,
+                    peer_wait_s: float = 5.0) -> list[SwarmSeen]:
     """The swarms (or only ``swarm_id``) whose vehicles' liveliness tokens are seen within
-    ``timeout_s``: once a first vehicle is heard, ``settle_s`` more for the others. Sorted by
-    swarm id; swarms without a live vehicle are left out."""
+    ``timeout_s``: once a first vehicle is heard, until none has come for ``settle_s``. With
+    ``peers`` (the number of Zenoh peers connected now) and ``expect_peers`` (the endpoints the
+    session was told to connect to), the quiet period also waits, up to ``peer_wait_s`` from
+    the start, for that many peers: a peer whose session opens late (a loaded machine) brings
+    its swarm's tokens late. Sorted by swarm id; swarms without a live vehicle are left out."""
     tokens: dict[str, set[str]] = {}
     lock = threading.Lock()
     heard = threading.Event()
@@ -582,7 +587,18 @@ def discover_swarms(transport: Transport, *, timeout_s: float, settle_s: float =
             return sum(len(names) for names in tokens.values())
 
     sub = transport.subscribe_liveliness(wire.key_alive_any(swarm_id), on_alive)
-    deadline = time.monotonic() + timeout_s
+    start = time.monotonic()
+    deadline = start + timeout_s
+    peers_by = min(deadline, start + peer_wait_s)
+
+    def peers_pending() -> bool:
+        if peers is None or expect_peers <= 0 or time.monotonic() >= peers_by:
+            return False
+        try:
+            return peers() < expect_peers
+        except Exception:  # a transport that cannot say: do not wait for it
+            return False
+
     try:
         while not heard.wait(0.05):
             if time.monotonic() >= deadline or (stop is not None and stop.is_set()):
@@ -590,7 +606,8 @@ def discover_swarms(transport: Transport, *, timeout_s: float, settle_s: float =
         # the others' tokens come within moments of the first (from each peer its own; later
         # on a loaded machine): wait until none has come for ``settle_s``, within the timeout
         quiet_until, seen = time.monotonic() + settle_s, count()
-        while heard.is_set() and time.monotonic() < min(quiet_until, deadline):
+        while heard.is_set() and time.monotonic() < deadline and (
+                time.monotonic() < quiet_until or peers_pending()):
             if stop is not None and stop.is_set():
                 break
             time.sleep(0.05)

@@ -146,11 +146,14 @@ class ZenohTransport:
     """A Zenoh peer session behind the :class:`Transport` interface. Thread-safe."""
 
     def __init__(
-        self, session: zenoh.Session, description: str = "", *, lossless: bool = False
+        self, session: zenoh.Session, description: str = "", *, lossless: bool = False,
+        connect: Sequence[str] = (),
     ) -> None:
         self._session = session
         self.description = description
         self.lossless = bool(lossless)  # BLOCK instead of DROP under congestion (lockstep)
+        # the endpoints the session was configured to connect to (from the file or given)
+        self.connect_endpoints: tuple[str, ...] = tuple(connect)
         self._lock = threading.Lock()
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._entities: list[Closer] = []
@@ -196,7 +199,13 @@ class ZenohTransport:
         except Exception as e:
             raise ConfigError(f"zenoh: cannot open a session ({desc}): {e}") from e
         log.debug("zenoh session open: %s", desc)
-        return cls(session, desc, lossless=lossless)
+        try:
+            endpoints = json.loads(cfg.get_json("connect/endpoints") or "[]")
+        except (ValueError, TypeError, RuntimeError):  # a shape this version does not read
+            endpoints = list(connect)
+        if not isinstance(endpoints, list):
+            endpoints = list(connect)
+        return cls(session, desc, lossless=lossless, connect=[str(e) for e in endpoints])
 
     # ------------------------------------------------------------ Transport
 

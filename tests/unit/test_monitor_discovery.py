@@ -4,6 +4,7 @@ scenario a discovered swarm is drawn with."""
 from __future__ import annotations
 
 import logging
+import threading
 
 import pytest
 
@@ -38,6 +39,35 @@ def test_discovery_sees_every_swarm_and_its_vehicles() -> None:
                     SwarmSeen("tower", (0, 2, 3, 4, 5), (str(wire.GROUND_ID), "recorder"))]
     only = discover_swarms(t, timeout_s=2.0, settle_s=0.0, swarm_id="lab-2")
     assert [s.swarm_id for s in only] == ["lab-2"]
+
+
+def test_discovery_waits_for_a_peer_that_connects_late() -> None:
+    """The tower's tokens come at once; the lab's peer connects only later (a loaded machine):
+    with the connect endpoints known, discovery waits for it (bounded), and finds both."""
+    t = ReplayTransport(samples=[])
+    tokens = [t.declare_liveliness(wire.key_alive("tower", i)) for i in range(3)]
+    connected = [1]
+    late = threading.Event()
+
+    def connect_lab() -> None:
+        late.wait(0.6)  # well past the settle period
+        tokens.append(t.declare_liveliness(wire.key_alive("lab-2", 0)))
+        connected[0] = 2
+
+    th = threading.Thread(target=connect_lab)
+    th.start()
+    try:
+        seen = discover_swarms(t, timeout_s=5.0, settle_s=0.1, peers=lambda: connected[0],
+                               expect_peers=2, peer_wait_s=3.0)
+    finally:
+        th.join()
+    assert [s.swarm_id for s in seen] == ["lab-2", "tower"]
+    # without the peers to wait for, the settle period alone ends it before the lab is heard
+    t2 = ReplayTransport(samples=[])
+    kept = [t2.declare_liveliness(wire.key_alive("tower", 0))]
+    alone = discover_swarms(t2, timeout_s=5.0, settle_s=0.1, peers=lambda: 1, expect_peers=2,
+                            peer_wait_s=0.3)
+    assert [s.swarm_id for s in alone] == ["tower"] and kept
 
 
 def test_discovery_is_bounded_when_nothing_is_heard() -> None:

@@ -77,11 +77,15 @@ class SwarmKey:
 
     secret: bytes = field(repr=False)
     origin: str = "<memory>"
+    # the HMAC keyed with ``secret`` and fed nothing, copied per message (the key schedule is
+    # done once): a quarter of the cost of hmac.new per message on the development machine
+    _keyed: hmac.HMAC = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         if not isinstance(self.secret, (bytes, bytearray)) or len(self.secret) < MIN_KEY_BYTES:
             raise ConfigError(f"{self.origin}: swarm key must be at least {MIN_KEY_BYTES} bytes")
         object.__setattr__(self, "secret", bytes(self.secret))
+        object.__setattr__(self, "_keyed", hmac.new(self.secret, digestmod=hashlib.sha256))
 
     @classmethod
     def from_file(cls, path: str | os.PathLike[str]) -> SwarmKey:
@@ -136,7 +140,9 @@ class SwarmKey:
 
     def sign(self, data: bytes) -> bytes:
         """HMAC-SHA256 tag (32 bytes) of ``data``."""
-        return hmac.new(self.secret, data, hashlib.sha256).digest()
+        h = self._keyed.copy()  # never updated itself: copies are independent, thread-safe
+        h.update(data)
+        return h.digest()
 
     def verify(self, data: bytes, tag: bytes) -> bool:
         """True iff ``tag`` is the tag of ``data`` (constant-time comparison)."""

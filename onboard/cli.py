@@ -138,7 +138,10 @@ def run(args: argparse.Namespace) -> int:
     if scenario.radio.emulate and not args.no_link_filter:
         link = LinkFilter(args.id, scenario.radio, seed=scenario.sim.seed, lockstep=args.lockstep,
                           iterations=scenario.planner.admm_iterations)
-    bus = SwarmBus(transport, scenario.swarm_id, args.id, key=key, link=link)
+    # the vehicle uses no other vehicle's telemetry (it is for the ground station and the
+    # recorder): not subscribing saves decoding the largest message of every peer every step
+    bus = SwarmBus(transport, scenario.swarm_id, args.id, key=key, link=link,
+                   subscribe_telemetry=False)
     url = args.mavlink or f"udpin:0.0.0.0:{scenario.sim.base_port + args.id}"
     # a lockstep simulator starved of CPU may fall silent for seconds: that is no lost autopilot
     mavlink_key = SigningKey.from_file(args.mavlink_key) if args.mavlink_key else None

@@ -35,6 +35,7 @@ from __future__ import annotations
 import hashlib
 import math
 import re
+import sys
 from dataclasses import dataclass, field
 
 import msgpack
@@ -342,6 +343,7 @@ MAX_SEQ = 2**63 - 1
 CHECKSUM_BYTES = 8  # the keyless tag of an unsigned payload
 _CHECKSUM_PERSON = b"swarm-wire-v1"
 _INT64 = (-(2**63), 2**63 - 1)
+_LITTLE_ENDIAN = sys.byteorder == "little"  # arrays decode as views of the payload
 
 SERVICE_IDS = (GROUND_ID, SIM_ID)
 
@@ -524,9 +526,12 @@ def _enc_arr(arr: object, name: str, rows: tuple[int, int] | None) -> list:
         raise EncodeError(
             f"{name}: shape {a.shape}, expected (H, 2) with {rows[0]} <= H <= {rows[1]}"
         )
-    if not np.all(np.isfinite(a)):
+    # as in _d_arr: a finite sum proves every element finite
+    if not math.isfinite(float(np.add.reduce(a, axis=None))) and not np.isfinite(a).all():
         raise EncodeError(f"{name}: contains NaN or infinite values")
-    return [list(a.shape), np.ascontiguousarray(a, dtype="<f8").tobytes()]
+    # tobytes is C order whatever the strides; float64 is "<f8" on a little-endian machine
+    data = a.tobytes() if _LITTLE_ENDIAN else a.astype("<f8").tobytes()
+    return [list(a.shape), data]
 
 
 def _enc_int(v: object, name: str, lo: int = _INT64[0], hi: int = _INT64[1]) -> int:
@@ -884,8 +889,14 @@ def _d_arr(v: object, name: str, rows: tuple[int, int] | None) -> np.ndarray:
     count = 2 if rows is None else shape[0] * 2
     if not isinstance(data, bytes) or len(data) != 8 * count:
         raise _bad(f"{name}: expected {8 * count} bytes of float64", "shape")
-    a = np.frombuffer(data, dtype="<f8").astype(np.float64).reshape(tuple(shape))
-    if not np.all(np.isfinite(a)):
+    # a read-only view of the payload's bytes (no copy on a little-endian machine)
+    a = np.frombuffer(data, dtype="<f8")
+    if not _LITTLE_ENDIAN:
+        a = a.astype(np.float64)
+    a = a.reshape(tuple(shape))
+    # a finite sum proves every element finite (NaN and inf propagate); only a sum that is not
+    # finite (a bad element, or finite ones overflowing) needs the element-wise look
+    if not math.isfinite(float(np.add.reduce(a, axis=None))) and not np.isfinite(a).all():
         raise _bad(f"{name}: contains NaN or infinite values", "nonfinite")
     a.setflags(write=False)
     return a

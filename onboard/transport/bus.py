@@ -90,6 +90,9 @@ class SwarmBus:
         self._seq = int(time.time() * 1e6) if seq_start is None else int(seq_start)
         self._seq_lock = threading.Lock()
         self._cv = threading.Condition()
+        # the waits in progress: their predicate, or None for a caller's own (see _wake)
+        self._waiters: dict[int, Callable[[], bool] | None] = {}
+        self._waiter_ids = itertools.count()
         self._guard = ReplayGuard()
         wall_delays = link is not None and link.delays and not link.lockstep
         self._delay = DelayLine(link.latency_s) if wall_delays else None
@@ -391,7 +394,7 @@ class SwarmBus:
                     self._world = msg
             elif isinstance(msg, Assignment):
                 self._store_assignment(msg)
-            self._cv.notify_all()
+            self._wake()
         with self._counter_lock:
             self._counters["consumed"] += 1  # type: ignore[operator]
         for cb in list(self._callbacks.get(type(msg), ())):
@@ -409,7 +412,7 @@ class SwarmBus:
             k = (type(msg), msg.sender)
             if mark > self._link_dropped.get(k, (-1, -1)):
                 self._link_dropped[k] = mark
-            self._cv.notify_all()
+            self._wake()
 
     def _lost(self, cls: type, j: int, step: int, iteration: int = 0) -> bool:
         """True if ``j``'s message of this (step, iteration) will not come: the link filter
@@ -455,7 +458,7 @@ class SwarmBus:
             else:
                 self._alive.discard(ident)
                 self._gone.add(ident)  # its process went: no wait holds out for it
-            self._cv.notify_all()
+            self._wake()
         for cb in list(self._alive_callbacks):
             try:
                 cb(ident, alive)
@@ -547,18 +550,42 @@ class SwarmBus:
 
     # ------------------------------------------------------------ waits
 
-    def _wait(self, ready: Callable[[], bool], timeout_s: float) -> None:
+    def _wake(self) -> None:
+        """With ``_cv`` held, after a change a wait may be waiting for: wake the waiters if one
+        of them waits on a predicate of its own (:meth:`wait_for`) or if a bus predicate now
+        holds. The bus's predicates are evaluated here, on the thread that stored the message,
+        so that a waiter wakes once its round is complete instead of once per message."""
+        for ready in self._waiters.values():
+            try:
+                done = ready is None or ready()
+            except Exception:  # a predicate is the waiter's to judge: let it look
+                done = True
+            if done:
+                self._cv.notify_all()
+                return
+
+    def _wait(self, ready: Callable[[], bool], timeout_s: float, *, own: bool = True) -> None:
+        """Wait until ``ready()`` holds, the bus is closed or ``timeout_s`` passes. ``own``:
+        ``ready`` is one of the bus's predicates (reads bus state only, cheap), which inbound
+        threads may evaluate (see :meth:`_wake`); a caller's predicate is evaluated here only."""
         deadline = time.monotonic() + max(0.0, float(timeout_s))
-        while True:
-            self._release_pending()  # held-back messages past their own deadline
+        token = next(self._waiter_ids)
+        with self._cv:
+            self._waiters[token] = ready if own else None
+        try:
+            while True:
+                self._release_pending()  # held-back messages past their own deadline
+                with self._cv:
+                    if ready() or self._closed:
+                        return
+                    remaining = deadline - time.monotonic()
+                    if remaining <= 0.0:
+                        return
+                    # while messages are held back, look again soon: they may time out meanwhile
+                    self._cv.wait(min(remaining, 0.05) if self._pending else remaining)
+        finally:
             with self._cv:
-                if ready() or self._closed:
-                    return
-                remaining = deadline - time.monotonic()
-                if remaining <= 0.0:
-                    return
-                # while messages are held back, look again soon: they may time out meanwhile
-                self._cv.wait(min(remaining, 0.05) if self._pending else remaining)
+                self._waiters.pop(token, None)
 
     def _wait_latest(self, cls: type, table: dict, step: int, peers: Iterable[int],
                      timeout_s: float) -> tuple[dict, set[int]]:
@@ -668,7 +695,7 @@ class SwarmBus:
 
     def wait_for(self, predicate: Callable[[], bool], timeout_s: float) -> bool:
         """Wait until ``predicate()`` (evaluated on every inbound message) holds; bounded."""
-        self._wait(predicate, timeout_s)
+        self._wait(predicate, timeout_s, own=False)
         with self._cv:
             return bool(predicate())
 

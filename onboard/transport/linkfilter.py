@@ -46,6 +46,7 @@ log = logging.getLogger(__name__)
 
 DROP_REASONS = ("range", "blocked", "loss", "burst", "unknown_position")
 KEEP_STEP_POSITIONS = 32  # per vehicle, the AgentState positions of this many recent steps
+LOS_CACHE_MAX = 4096  # line-of-sight verdicts kept (the cache starts afresh when full)
 
 
 class LinkFilter:
@@ -73,6 +74,10 @@ class LinkFilter:
         self._own_pos: np.ndarray | None = None
         self._positions: dict[int, np.ndarray] = {}
         self._blockers: tuple[Obstacle, ...] = ()
+        self._static_blockers = True  # no blocker moves: a line of sight holds at any time
+        # line-of-sight verdicts by (own position, other position, t_s or None if static),
+        # for the blockers of the newest world
+        self._los: dict[tuple[bytes, bytes, float | None], bool] = {}
         # positions from AgentStates by control step: a message of step k is judged on the two
         # vehicles' positions at step k, whatever the order the messages arrived in
         self._own_steps: dict[int, np.ndarray] = {}
@@ -107,6 +112,8 @@ class LinkFilter:
     def update_world(self, world: WorldMsg) -> None:
         with self._lock:
             self._blockers = tuple(o for o in world.obstacles if o.blocks_radio)
+            self._static_blockers = all(not np.any(o.velocity_mps) for o in self._blockers)
+            self._los = {}
 
     def observe(self, sender: int, pos_m: np.ndarray) -> None:
         p = np.asarray(pos_m, dtype=float).reshape(2)
@@ -176,14 +183,25 @@ class LinkFilter:
         with self._lock:
             own = self._at(self._own_steps, step, self._own_pos)
             other = self._at(self._peer_steps.get(sender), step, self._positions.get(sender))
-            blockers = self._blockers
+            blockers, static, los = self._blockers, self._static_blockers, self._los
         if own is None or other is None:
             return "unknown_position"
         if float(np.hypot(*(other - own))) > self.radio.range_m:
             return "range"
-        if not geometry.line_of_sight(own, other, blockers, t_s):
-            return "blocked"
-        return None
+        if not blockers:
+            return None
+        # the messages of one step of a sender are judged on the same two positions: the
+        # line of sight is looked at once (per time too, when a blocker moves)
+        key = (own.tobytes(), other.tobytes(), None if static else float(t_s))
+        clear = los.get(key)
+        if clear is None:
+            clear = geometry.line_of_sight(own, other, blockers, t_s)
+            with self._lock:
+                if los is self._los:  # not a verdict on an older world
+                    if len(los) >= LOS_CACHE_MAX:
+                        los.clear()
+                    los[key] = clear
+        return None if clear else "blocked"
 
     def allows(
         self,

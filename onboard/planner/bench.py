@@ -5,12 +5,16 @@ obstacles (a corridor of two walls and a block behind it), in-process exchanges
 (:mod:`onboard.planner.harness`). Prints a table and optionally writes JSON with
 ``prediction_ms.{qp,ipopt}``, ``coordination_ms``, ``control_update_ms.{m1,m2,m5}``,
 ``control_update_ms_ipopt.m2``, ``hsignature_ms.{10,100,1000}``, ``admm_central_gap`` and the
-machine and library versions. ``qp_solver_ms`` is the QP solver's own time in the m = 2 run
-(PIQP's solve as CasADi's ``conic`` times it, ``t_wall_solver``/``t_proc_solver`` of every call)
-next to ``qp_call_ms`` (the whole CasADi call, argument conversion included), and
-``prediction_over_solver`` the whole prediction's median over the solver's median. Targets (checked here, reported, never asserted in tests): m=2
-control update <= 3 ms median per agent with qp and >= 4x faster than ipopt; class key with
-1000 obstacles <= 1 ms; gap <= 2 %.
+machine and library versions. ``prediction_ms.qp`` is the prediction phase of a control
+update (``AgentCore.predict``: the ADMM problem's assembly, ``QpPredictor.solve`` and the
+message). ``qp_prediction_wall_ms`` / ``qp_prediction_cpu_ms`` time one prediction
+(``QpPredictor.solve``: hyperplanes, the QP, the rollout and our residual check) and the QP
+solver's own time inside it (PIQP's solve as CasADi's ``conic`` times it,
+``t_wall_solver``/``t_proc_solver``); ``qp_call_ms`` is the solver call as Python sees it.
+``prediction_over_solver`` is the median over predictions of their time over the solver's time
+in them. Targets (checked here, reported, never asserted in tests): m=2 control update <= 3 ms
+median per agent with qp and >= 4x faster than ipopt; one prediction <= 1.5x its solver; class
+key with 1000 obstacles <= 1 ms; gap <= 2 %.
 """
 
 from __future__ import annotations
@@ -35,11 +39,17 @@ from onboard.planner.central import joint_cost, solve_central
 from onboard.planner.harness import Harness
 from onboard.planner.hsignature import ObstacleCache, plan_class_key
 from onboard.planner.metrics import neighbour_set
-from onboard.planner.prediction import QpLayouts, QpPredictor
+from onboard.planner.prediction import QpPredictor
 from onboard.scenario import ObstacleConfig, load_scenario
 from onboard.world import Obstacle
 
 log = logging.getLogger(__name__)
+
+
+def _median_ratio(num: Sequence[float], den: Sequence[float]) -> float:
+    """Median of num[i] / den[i] over the pairs with den[i] > 0 (NaN if none)."""
+    r = [a / b for a, b in zip(num, den, strict=True) if b > 0.0]
+    return float(np.median(r)) if r else float("nan")
 
 
 def _stats(values: Sequence[float]) -> dict[str, float]:
@@ -76,56 +86,44 @@ class SolverTimes:
         self.call_ms: list[float] = []
         self.prediction_proc_ms: list[float] = []  # QpPredictor.solve, process CPU time
         self.prediction_solver_proc_ms: list[float] = []  # the solver's share of each one
-
-
-class _TimedSolver:
-    """Stands in for a layout's ``solver`` Function: calls it and records its times."""
-
-    def __init__(self, fn, times: SolverTimes) -> None:
-        self._fn = fn
-        self._times = times
-
-    def __call__(self, *args, **kwargs):
-        t = time.perf_counter()
-        out = self._fn(*args, **kwargs)
-        self._times.call_ms.append((time.perf_counter() - t) * 1e3)
-        st = self._fn.stats()
-        self._times.solver_wall_ms.append(float(st.get("t_wall_solver", float("nan"))) * 1e3)
-        self._times.solver_proc_ms.append(float(st.get("t_proc_solver", float("nan"))) * 1e3)
-        return out
-
-    def stats(self, *args):
-        return self._fn.stats(*args)
+        self.prediction_wall_ms: list[float] = []  # QpPredictor.solve, wall time
+        self.prediction_solver_wall_ms: list[float] = []  # the solver's share of each one
 
 
 @contextlib.contextmanager
 def timed_solvers() -> Iterator[SolverTimes]:
-    """While open, every QP layout built or fetched records its solver calls' times (the
-    predictor's code is left as it is: only the layouts' Function is wrapped)."""
+    """While open, every QP predictor records its solver calls' times (the predictor's code is
+    left as it is: only its solver-call seam ``QpPredictor._evaluate`` and ``solve`` are
+    wrapped)."""
     times = SolverTimes()
-    original = QpLayouts.get
+    original_eval = QpPredictor._evaluate
     original_solve = QpPredictor.solve
 
-    def get(self, **kw):
-        lay = original(self, **kw)
-        if not isinstance(lay.solver, _TimedSolver):
-            lay.solver = _TimedSolver(lay.solver, times)
-        return lay
+    def evaluate(self, ws):
+        t = time.perf_counter()
+        st = original_eval(self, ws)
+        times.call_ms.append((time.perf_counter() - t) * 1e3)
+        times.solver_wall_ms.append(float(st.get("t_wall_solver", float("nan"))) * 1e3)
+        times.solver_proc_ms.append(float(st.get("t_proc_solver", float("nan"))) * 1e3)
+        return st
 
     def solve(self, *args, **kwargs):
         before = len(times.solver_proc_ms)
         t = time.process_time()
+        t_wall = time.perf_counter()
         out = original_solve(self, *args, **kwargs)
+        times.prediction_wall_ms.append((time.perf_counter() - t_wall) * 1e3)
         times.prediction_proc_ms.append((time.process_time() - t) * 1e3)
         times.prediction_solver_proc_ms.append(float(sum(times.solver_proc_ms[before:])))
+        times.prediction_solver_wall_ms.append(float(sum(times.solver_wall_ms[before:])))
         return out
 
-    QpLayouts.get = get  # type: ignore[method-assign]
+    QpPredictor._evaluate = evaluate  # type: ignore[method-assign]
     QpPredictor.solve = solve  # type: ignore[method-assign]
     try:
         yield times
     finally:
-        QpLayouts.get = original  # type: ignore[method-assign]
+        QpPredictor._evaluate = original_eval  # type: ignore[method-assign]
         QpPredictor.solve = original_solve  # type: ignore[method-assign]
 
 
@@ -236,13 +234,20 @@ def run(steps: int = 80, ipopt_steps: int = 25, repeats: int = 3) -> dict[str, o
     # in process CPU time (robust to other load): QpPredictor.solve and the solver inside it
     out["qp_prediction_cpu_ms"] = {"prediction": _stats(m2_solver.prediction_proc_ms),
                                    "solver": _stats(m2_solver.prediction_solver_proc_ms)}
-    pred_cpu = out["qp_prediction_cpu_ms"]["prediction"]["median"]
-    solver_cpu = out["qp_prediction_cpu_ms"]["solver"]["median"]
+    out["qp_prediction_wall_ms"] = {"prediction": _stats(m2_solver.prediction_wall_ms),
+                                    "solver": _stats(m2_solver.prediction_solver_wall_ms)}
+    # one prediction (QpPredictor.solve: hyperplanes, QP, rollout and residual check) over the
+    # solver's time inside it, prediction by prediction (both measured in the same call, so a
+    # disturbance of the machine hits both), median
+    out["prediction_over_solver"] = _median_ratio(m2_solver.prediction_wall_ms,
+                                                  m2_solver.prediction_solver_wall_ms)
+    out["predictor_solve_over_solver_cpu"] = _median_ratio(m2_solver.prediction_proc_ms,
+                                                           m2_solver.prediction_solver_proc_ms)
     solver_med = out["qp_solver_ms"]["wall"]["median"]
-    out["prediction_over_solver"] = (out["prediction_ms"]["qp"]["median"] / solver_med
-                                     if solver_med > 0 else float("nan"))
-    out["predictor_solve_over_solver_cpu"] = (pred_cpu / solver_cpu if solver_cpu > 0
-                                              else float("nan"))
+    # the whole prediction phase of a control update (AgentCore.predict: the ADMM problem's
+    # assembly and the message besides QpPredictor.solve) over the solver's median
+    out["prediction_phase_over_solver"] = (out["prediction_ms"]["qp"]["median"] / solver_med
+                                           if solver_med > 0 else float("nan"))
     out["coordination_ms"] = _stats(runs[2].coordination_ms)
     out["control_update_ms"] = {f"m{m}": _stats(r.update_ms) for m, r in runs.items()}
     out["control_update_ms_ipopt"] = {"m2": _stats(ip.update_ms)}
@@ -266,10 +271,11 @@ def run(steps: int = 80, ipopt_steps: int = 25, repeats: int = 3) -> dict[str, o
 
 
 def _table(res: dict) -> str:
-    rows = [("prediction qp [ms]", res["prediction_ms"]["qp"]),
-            ("  of which QP solver (PIQP) [ms]", res["qp_solver_ms"]["wall"]),
-            ("  the whole CasADi call [ms]", res["qp_call_ms"]),
-            ("QpPredictor.solve, CPU [ms]", res["qp_prediction_cpu_ms"]["prediction"]),
+    rows = [("prediction phase qp [ms]", res["prediction_ms"]["qp"]),
+            ("one prediction (QpPredictor) [ms]", res["qp_prediction_wall_ms"]["prediction"]),
+            ("  of which QP solver (PIQP) [ms]", res["qp_prediction_wall_ms"]["solver"]),
+            ("  the solver call [ms]", res["qp_call_ms"]),
+            ("one prediction, CPU [ms]", res["qp_prediction_cpu_ms"]["prediction"]),
             ("  of which QP solver, CPU [ms]", res["qp_prediction_cpu_ms"]["solver"]),
             ("prediction ipopt [ms]", res["prediction_ms"]["ipopt"]),
             ("coordination [ms]", res["coordination_ms"])]
@@ -279,9 +285,11 @@ def _table(res: dict) -> str:
     lines += [f"{name:34s} {v['median']:10.3f} {v['p95']:10.3f}" for name, v in rows]
     for n, v in res["hsignature_ms"].items():
         lines.append(f"{'class key, ' + n + ' obstacles [ms]':34s} {v:10.3f}")
-    lines.append(f"{'prediction / QP solver':34s} {res['prediction_over_solver']:10.2f}")
-    lines.append(f"{'QpPredictor.solve / solver (CPU)':34s} "
+    lines.append(f"{'one prediction / QP solver':34s} {res['prediction_over_solver']:10.2f}")
+    lines.append(f"{'one prediction / solver (CPU)':34s} "
                  f"{res['predictor_solve_over_solver_cpu']:10.2f}")
+    lines.append(f"{'prediction phase / solver':34s} "
+                 f"{res['prediction_phase_over_solver']:10.2f}")
     lines.append(f"{'ADMM / central gap':34s} {res['admm_central_gap']:10.4f}")
     for k, v in res["targets"].items():
         lines.append(f"target {k}: {v}")

@@ -313,28 +313,29 @@ def _planes_local(local: np.ndarray, half: np.ndarray) -> tuple[np.ndarray, np.n
     ``half`` is (2,) or one half size per point (K, 2).
     """
     half = np.broadcast_to(half, local.shape)
-    clipped = np.clip(local, -half, half)
+    clipped = np.minimum(np.maximum(local, -half), half)  # the closest point of the rectangle
     diff = clipped - local
     dist = np.hypot(diff[:, 0], diff[:, 1])
     outside = dist > 1e-12
+    if outside.all():  # the usual case: no point inside, no masks needed
+        return diff / dist[:, None], clipped
     normal = np.zeros_like(local)
     normal[outside] = diff[outside] / dist[outside, None]
     q = clipped.copy()
     # inside (or on the boundary): the face it is least deep behind
     ins = ~outside
-    if np.any(ins):
-        li = local[ins]
-        hi = half[ins]
-        depth = hi - np.abs(li)
-        axis = np.argmin(depth, axis=1)
-        rows = np.arange(li.shape[0])
-        sgn = np.where(li[rows, axis] >= 0.0, 1.0, -1.0)
-        n_in = np.zeros_like(li)
-        n_in[rows, axis] = -sgn  # from the vehicle into the obstacle
-        q_in = li.copy()
-        q_in[rows, axis] = sgn * hi[rows, axis]
-        normal[ins] = n_in
-        q[ins] = q_in
+    li = local[ins]
+    hi = half[ins]
+    depth = hi - np.abs(li)
+    axis = np.argmin(depth, axis=1)
+    rows = np.arange(li.shape[0])
+    sgn = np.where(li[rows, axis] >= 0.0, 1.0, -1.0)
+    n_in = np.zeros_like(li)
+    n_in[rows, axis] = -sgn  # from the vehicle into the obstacle
+    q_in = li.copy()
+    q_in[rows, axis] = sgn * hi[rows, axis]
+    normal[ins] = n_in
+    q[ins] = q_in
     return normal, q
 
 
@@ -374,6 +375,56 @@ def hyperplanes(
     return normals[0], offsets[0]
 
 
+def _planes_outside(lx: np.ndarray, ly: np.ndarray, half_m: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+    """:func:`_planes_local` for local points (O, K) as x and y arrays when every point is
+    outside its rectangle (None otherwise): normals and contacts (nx, ny, qx, qy), the same
+    arithmetic without the masks and copies of the general case."""
+    hx, hy = half_m[:, 0:1], half_m[:, 1:2]
+    qx = np.minimum(np.maximum(lx, -hx), hx)
+    qy = np.minimum(np.maximum(ly, -hy), hy)
+    dx, dy = qx - lx, qy - ly
+    dist = np.hypot(dx, dy)
+    if not (dist > 1e-12).all():
+        return None
+    return dx / dist, dy / dist, qx, qy
+
+
+def _tilt_head_on(nx: np.ndarray, ny: np.ndarray, qx: np.ndarray, qy: np.ndarray,
+                  half_m: np.ndarray, heading: np.ndarray, cs: np.ndarray, sn: np.ndarray,
+                  tilt_rad: float, tie_band: float) -> None:
+    """The escape tilt of :func:`hyperplanes`, in place on the local normals (nx, ny) and
+    contacts (qx, qy) (O, K) of the points on a face that head into it."""
+    o, k = np.nonzero((np.abs(nx) == 1.0) | (np.abs(ny) == 1.0))  # on a face
+    if o.size == 0:
+        return
+    h = heading.reshape(-1, 2)
+    c, s = cs[o, 0], sn[o, 0]
+    hx, hy = to_local(h[k], c, s)
+    hn = np.hypot(hx, hy)
+    scale = np.maximum(hn, 1e-12)
+    hx, hy = hx / scale, hy / scale
+    n0x, n0y = nx[o, k], ny[o, k]
+    head_on = (hn > 1e-9) & (hx * n0x + hy * n0y > 0.5)
+    if not head_on.any():
+        return
+    o, k, hx, hy = o[head_on], k[head_on], hx[head_on], hy[head_on]
+    n0x, n0y = n0x[head_on], n0y[head_on]
+    tx, ty = -n0y, n0x  # along the face
+    h_t = half_m[o, np.where(np.abs(n0x) == 1.0, 1, 0)]
+    qix, qiy = qx[o, k], qy[o, k]
+    s_t = qix * tx + qiy * ty  # contact along the face
+    side = np.where(tx * -hy + ty * hx >= 0.0, 1.0, -1.0)  # the face's way to the heading's left
+    side = np.where(np.abs(s_t) > tie_band * h_t, np.sign(s_t), side)
+    ex, ey = side * tx, side * ty  # direction of escape along the face
+    d = qix * n0x + qiy * n0y
+    c_t, s_t = np.cos(tilt_rad), np.sin(tilt_rad)
+    nx[o, k] = c_t * n0x - s_t * ex
+    ny[o, k] = c_t * n0y - s_t * ey
+    qx[o, k] = n0x * d + ex * h_t
+    qy[o, k] = n0y * d + ey * h_t
+
+
 def hyperplanes_many(
     obstacles: Sequence[Obstacle],
     times_s: np.ndarray,
@@ -382,47 +433,33 @@ def hyperplanes_many(
     heading: np.ndarray | None = None,
     tilt_rad: float = 0.0,
     tie_band: float = 0.1,
+    rects: RectArrays | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`hyperplanes` for several obstacles at once: normals (O, K, 2), offsets (O, K)."""
+    """:func:`hyperplanes` for several obstacles at once: normals (O, K, 2), offsets (O, K).
+    ``rects``: ``RectArrays.of(obstacles)`` if the caller keeps it (it is built otherwise)."""
     n_o = len(obstacles)
     times = np.asarray(times_s, dtype=float).reshape(-1)
     pts = _points(points_m)
     K = pts.shape[0]
     if n_o == 0:
         return np.zeros((0, K, 2)), np.zeros((0, K))
-    rects = RectArrays.of(obstacles)
+    if rects is None:
+        rects = RectArrays.of(obstacles)
     cs, sn = rects.cos[:, None], rects.sin[:, None]
     centres = rects.centers_over(times)  # (O, K, 2)
     lx, ly = to_local(pts[None, :, :] - centres, cs, sn)
-    local = np.stack([lx, ly], axis=-1).reshape(-1, 2)
-    half_rows = np.repeat(rects.half_m, K, axis=0)
-    normal, q = _planes_local(local, half_rows)
+    planes = _planes_outside(lx, ly, rects.half_m)
+    if planes is None:  # some point inside: the general rule
+        half_rows = np.repeat(rects.half_m, K, axis=0)
+        normal, q = _planes_local(np.stack([lx, ly], axis=-1).reshape(-1, 2), half_rows)
+        nx, ny = normal[:, 0].reshape(n_o, K), normal[:, 1].reshape(n_o, K)
+        qx, qy = q[:, 0].reshape(n_o, K), q[:, 1].reshape(n_o, K)
+    else:
+        nx, ny, qx, qy = planes
     if heading is not None and tilt_rad > 0.0:
-        hx, hy = to_local(np.asarray(heading, dtype=float).reshape(-1, 2)[None, :, :], cs, sn)
-        hl = np.stack([hx, hy], axis=-1).reshape(-1, 2)
-        hn = np.hypot(hl[:, 0], hl[:, 1])
-        hl = hl / np.maximum(hn, 1e-12)[:, None]
-        on_face = (np.abs(normal[:, 0]) == 1.0) | (np.abs(normal[:, 1]) == 1.0)
-        head_on = on_face & (hn > 1e-9) & (hl[:, 0] * normal[:, 0] + hl[:, 1] * normal[:, 1] > 0.5)
-        if np.any(head_on):
-            idx = np.nonzero(head_on)[0]
-            n0 = normal[idx]
-            tang = np.column_stack([-n0[:, 1], n0[:, 0]])  # along the face
-            along_axis = np.where(np.abs(n0[:, 0]) == 1.0, 1, 0)
-            h_t = half_rows[idx, along_axis]
-            qi = q[idx]
-            s_t = qi[:, 0] * tang[:, 0] + qi[:, 1] * tang[:, 1]  # contact along the face
-            left = np.column_stack([-hl[idx, 1], hl[idx, 0]])
-            side = np.where(tang[:, 0] * left[:, 0] + tang[:, 1] * left[:, 1] >= 0.0, 1.0, -1.0)
-            side = np.where(np.abs(s_t) > tie_band * h_t, np.sign(s_t), side)
-            esc = side[:, None] * tang  # direction of escape along the face
-            face_pt = n0 * (qi[:, 0] * n0[:, 0] + qi[:, 1] * n0[:, 1])[:, None]
-            normal[idx] = np.cos(tilt_rad) * n0 - np.sin(tilt_rad) * esc
-            q[idx] = face_pt + esc * h_t[:, None]
-    normal = normal.reshape(n_o, K, 2)
-    q = q.reshape(n_o, K, 2)
+        _tilt_head_on(nx, ny, qx, qy, rects.half_m, np.asarray(heading, dtype=float), cs, sn,
+                      tilt_rad, tie_band)
     # back to the world frame: n_w = R n, offset = n_l . q_l + n_w . centre
-    nwx, nwy = to_world(normal[..., 0], normal[..., 1], cs, sn)
-    offsets = (normal[..., 0] * q[..., 0] + normal[..., 1] * q[..., 1]
-               + nwx * centres[..., 0] + nwy * centres[..., 1])
+    nwx, nwy = to_world(nx, ny, cs, sn)
+    offsets = nx * qx + ny * qy + nwx * centres[..., 0] + nwy * centres[..., 1]
     return np.stack([nwx, nwy], axis=-1), offsets

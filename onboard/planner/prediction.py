@@ -117,6 +117,8 @@ class _Base:
         self.kts = self.ts * np.arange(1, self.N + 1)
         self.r_in = self.eta * (np.arange(1, self.N + 1) ** 2)  # input weights (N,)
         self.times_rel = self.ts * np.arange(1, self.N + 1)
+        # the obstacles of the latest prediction (by identity) and their arrays
+        self._rects: tuple[tuple[Obstacle, ...], geometry.RectArrays] | None = None
 
     # ---- helpers shared by both backends
     def free_response(self, p0: np.ndarray, v0: np.ndarray) -> np.ndarray:
@@ -160,20 +162,36 @@ class _Base:
         """Planes (O, N, 2), offsets (O, N) and the active mask (O,) from a plan (N+1, 2)."""
         return self._avoidance_planes(prob, lin_pos)
 
+    def _rects_of(self, obs: tuple[Obstacle, ...]) -> geometry.RectArrays:
+        """The arrays of the obstacles ``obs``, kept while the same obstacles come back (a
+        world changes far less often than the predictions run)."""
+        kept = self._rects
+        if kept is None or len(kept[0]) != len(obs) or any(
+                a is not b for a, b in zip(kept[0], obs, strict=True)):
+            kept = self._rects = (tuple(obs), geometry.RectArrays.of(obs))
+        return kept[1]
+
     def _avoidance_planes(self, prob: PredictionProblem, lin_pos: np.ndarray):
         normals = np.zeros((self.O, self.N, 2))
         offsets = np.zeros((self.O, self.N))
         active = np.zeros(self.O, dtype=bool)
-        obs = prob.obstacles[: self.O]
-        if obs:
-            times = prob.t0_s + self.times_rel
-            pts = lin_pos[1:]
-            heading = prob.destination_m[None, :] - pts
-            n, b = geometry.hyperplanes_many(obs, times, pts, heading=heading, tilt_rad=self.tilt)
-            normals[: len(obs)] = n
-            offsets[: len(obs)] = b
-            active[: len(obs)] = True
+        n, b = self._used_planes(prob, lin_pos)
+        normals[: len(n)] = n
+        offsets[: len(n)] = b
+        active[: len(n)] = True
         return normals, offsets, active
+
+    def _used_planes(self, prob: PredictionProblem, lin_pos: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray]:
+        """Planes (n_o, N, 2) and offsets (n_o, N) of the used obstacle slots only (the
+        first n_o <= O obstacles of the problem) from a plan (N+1, 2)."""
+        obs = prob.obstacles[: self.O]
+        if not obs:
+            return np.zeros((0, self.N, 2)), np.zeros((0, self.N))
+        pts = lin_pos[1:]
+        return geometry.hyperplanes_many(obs, prob.t0_s + self.times_rel, pts,
+                                         heading=prob.destination_m[None, :] - pts,
+                                         tilt_rad=self.tilt, rects=self._rects_of(obs))
 
 
 class _Layout:
@@ -251,10 +269,16 @@ class _Layout:
                 r += 1
         self.nr = r
         rows_a, cols_a = np.array(rows), np.array(cols)
-        self.vals = np.array(vals)
-        self.perm = np.lexsort((rows_a, cols_a))  # CasADi stores nonzeros column by column
-        self.a_sp = ca.Sparsity.triplet(self.nr, self.nv, rows_a[self.perm].tolist(),
-                                        cols_a[self.perm].tolist())
+        perm = np.lexsort((rows_a, cols_a))  # CasADi stores nonzeros column by column
+        self.a_sp = ca.Sparsity.triplet(self.nr, self.nv, rows_a[perm].tolist(),
+                                        cols_a[perm].tolist())
+        # every nonzero is kept in CasADi's (column-major) order, so that the vector is the
+        # solver's input as it is; the indices of the avoidance rows' entries follow it
+        where = np.empty_like(perm)
+        where[perm] = np.arange(perm.size)
+        self.vals = np.array(vals)[perm]
+        self.obs_idx = where[self.obs_idx]
+        self.sep_idx = where[self.sep_idx]
         self.h_sp = ca.Sparsity.diag(self.nv)
         self.lba = np.zeros(self.nr)
         self.uba = np.zeros(self.nr)
@@ -281,15 +305,57 @@ class _Layout:
         except RuntimeError as e:
             raise SolverError(f"cannot build the QP solver {solver!r}: {e}") from e
 
-    def copy_buffers(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        return self.vals.copy(), self.lba.copy(), self.uba.copy()
+
+class _Workspace:
+    """One predictor's arrays for one layout, bound to a CasADi ``FunctionBuffer`` of its
+    solver: the QP's inputs are written into these arrays in place and the solver reads them
+    (and writes its solution into ``x``) with no conversion or allocation per call.
+
+    Inputs: ``a`` the constraint matrix's nonzeros (column-major), ``lba``/``uba`` row
+    bounds, ``h`` the Hessian's diagonal, ``g`` the linear term, ``lbx``/``ubx`` variable
+    bounds; the primal and dual starts are left unbound (zero). The buffer's statistics add
+    up over its calls, so a call's own solver time is the difference (:meth:`evaluate`).
+    """
+
+    def __init__(self, lay: _Layout, vec: _Vectors) -> None:
+        self.layout = lay
+        self.a = lay.vals.copy()
+        self.lba = lay.lba.copy()
+        self.uba = lay.uba.copy()
+        self.h = vec.hdiag.copy()
+        self.g = vec.g.copy()
+        self.lbx = vec.lbx.copy()
+        self.ubx = vec.ubx.copy()
+        self.age0 = vec.age0
+        self.x = np.full(lay.nv, np.nan)  # no solution yet
+        self._fb, self._run = lay.solver.buffer()
+        names = lay.solver.name_in()
+        for name in ("h", "g", "a", "lba", "uba", "lbx", "ubx"):
+            self._fb.set_arg(names.index(name), memoryview(getattr(self, name)))
+        self._fb.set_res(lay.solver.name_out().index("x"), memoryview(self.x))
+        self._wall_s = 0.0
+        self._proc_s = 0.0
+
+    def evaluate(self) -> dict:
+        """Solve with the inputs as they are now; the solution is in ``x``. Returns the
+        solver's statistics of this call: ``success``, ``return_status``, ``iter_count``, and
+        ``t_wall_solver``/``t_proc_solver`` [s] of this call alone."""
+        self.x[:] = np.nan  # a call that fails before writing leaves no stale solution
+        self._run()
+        st = self._fb.stats()
+        wall = float(st.get("t_wall_solver", 0.0))
+        proc = float(st.get("t_proc_solver", 0.0))
+        st["t_wall_solver"], self._wall_s = wall - self._wall_s, wall
+        st["t_proc_solver"], self._proc_s = proc - self._proc_s, proc
+        st["ret"] = int(self._fb.ret())
+        return st
 
 
 @dataclass(frozen=True)
 class _Vectors:
     """Per-layout vectors of the QP: variable bounds, Hessian diagonal, linear term."""
 
-    lbx: ca.DM
+    lbx: np.ndarray
     ubx: np.ndarray  # the age-margin slacks' bounds [m] change with each problem
     hdiag: np.ndarray
     g: np.ndarray
@@ -331,18 +397,20 @@ class QpPredictor(_Base):
         self.layouts = QpLayouts() if layouts is None else layouts
         self.updates = int(hyperplane_updates)
         self.solver_name = solver
-        self._h_cache: dict[tuple[int, bytes], ca.DM] = {}
-        self._buffers: dict[tuple[int, int], tuple[_Layout, tuple, _Vectors]] = {}
+        self._spaces: dict[tuple[int, int], _Workspace] = {}
         self._get(self.O, self.S)  # build the full layout now: fail early on a bad solver
 
-    def _get(self, n_obs: int, n_sep: int):
-        hit = self._buffers.get((n_obs, n_sep))
-        if hit is None:
+    def _get(self, n_obs: int, n_sep: int) -> _Workspace:
+        ws = self._spaces.get((n_obs, n_sep))
+        if ws is None:
             lay = self.layouts.get(N=self.N, ts=self.ts, n_obs=n_obs, n_sep=n_sep,
                                    amax=self.amax, vmax=self.vmax, solver=self.solver_name)
-            hit = self._buffers[(n_obs, n_sep)] = (lay, lay.copy_buffers(),
-                                                   self._vectors(n_sep))
-        return hit
+            ws = self._spaces[(n_obs, n_sep)] = _Workspace(lay, self._vectors(n_sep))
+        return ws
+
+    def _evaluate(self, ws: _Workspace) -> dict:
+        """One solver call on ``ws`` (the seam where ``swarm-bench planner`` times it)."""
+        return ws.evaluate()
 
     def _vectors(self, n_sep: int) -> _Vectors:
         """Bounds, Hessian diagonal and linear term of a layout with ``n_sep`` separation
@@ -361,7 +429,7 @@ class QpPredictor(_Base):
         g[4 * N:5 * N] = self.obstacle_slack_weight
         g[5 * N:a0] = self.slack_weight
         g[a0:] = self.stale_slack_weight
-        return _Vectors(lbx=ca.DM(lbx), ubx=np.full(nv, _INF), hdiag=hdiag, g=g, age0=a0)
+        return _Vectors(lbx=lbx, ubx=np.full(nv, _INF), hdiag=hdiag, g=g, age0=a0)
 
     def solve(self, prob: PredictionProblem, lin_pos: np.ndarray,
               warm_u: np.ndarray | None = None, *, updates: int | None = None
@@ -372,14 +440,15 @@ class QpPredictor(_Base):
         result: PredictionResult | None = None
         iters = 0
         lin = lin_pos
-        for _ in range(self.updates if updates is None else max(1, int(updates))):
+        count = self.updates if updates is None else max(1, int(updates))
+        for n in range(count):
             try:
                 result, it = self._solve_once(prob, lin, warm_u)
             except RuntimeError as e:  # CasADi call failures surface as RuntimeError
                 log.warning("QP solver raised: %s", e)
                 result, it = None, 0
             iters += it
-            if result is None or not result.ok:
+            if n == count - 1 or result is None or not result.ok:
                 break
             lin = result.positions_m
             warm_u = result.inputs_mps2
@@ -393,11 +462,11 @@ class QpPredictor(_Base):
         N = self.N
         ts = self.ts
         p0, v0 = prob.p0, prob.v0
-        normals, offsets, active = self.avoidance_planes(prob, lin_pos)
-        n_o = int(np.count_nonzero(active))  # used slots come first
-        sep_on = prob.sep_active[: self.S]
-        n_s = int(np.count_nonzero(sep_on))
-        lay, (vals, lba, uba), vec = self._get(n_o, n_s)
+        normals, offsets = self._used_planes(prob, lin_pos)
+        n_o = len(normals)  # the used slots come first
+        n_s = int(np.count_nonzero(prob.sep_active[: self.S]))
+        ws = self._get(n_o, n_s)
+        lay, lba, uba = ws.layout, ws.lba, ws.uba
         # dynamics right-hand sides (rows of p_1 and p_2 only) and the speed rows of v_1
         for ax in (0, 1):
             r0 = ax * N
@@ -411,33 +480,22 @@ class QpPredictor(_Base):
             uba[rv + d * N] = vh + shift
         r0, r1 = lay.obs_row0, lay.sep_row0
         if n_o:
-            vals[lay.obs_idx] = normals[:n_o]
-            uba[r0:r1] = (offsets[:n_o] - prob.clearance_m).reshape(-1)
-        ubx = vec.ubx
+            ws.a[lay.obs_idx] = normals
+            uba[r0:r1] = (offsets - prob.clearance_m).reshape(-1)
         if n_s:
-            vals[lay.sep_idx] = prob.sep_normals[:n_s]
+            ws.a[lay.sep_idx] = prob.sep_normals[:n_s]
             lba[r1:] = prob.sep_rhs[:n_s].reshape(-1)
-            ubx[vec.age0:] = np.repeat(prob.margins(n_s), N)
-        hd = vec.hdiag
-        hd[2 * N:3 * N] = 2.0 * prob.W
-        hd[3 * N:4 * N] = 2.0 * prob.W
-        g = vec.g
+            ws.ubx[ws.age0:] = np.repeat(prob.margins(n_s), N)
+        hd, g = ws.h, ws.g
+        hd[2 * N:3 * N] = hd[3 * N:4 * N] = 2.0 * prob.W
         g[2 * N:3 * N] = -2.0 * prob.m[:, 0]
         g[3 * N:4 * N] = -2.0 * prob.m[:, 1]
         # (an interior-point solver starts from its own point: no primal warm start passed)
-        key = (n_s, prob.W.tobytes())
-        h_dm = self._h_cache.get(key)
-        if h_dm is None:
-            if len(self._h_cache) > 32:
-                self._h_cache.clear()
-            h_dm = self._h_cache[key] = ca.DM(lay.h_sp, hd)
-        out = lay.solver(h=h_dm, g=g, a=ca.DM(lay.a_sp, vals[lay.perm]),
-                         lba=lba, uba=uba, lbx=vec.lbx, ubx=ubx)
-        stats = lay.solver.stats()
-        w = np.asarray(out["x"]).reshape(-1)
+        stats = self._evaluate(ws)
+        w = ws.x
         iters = int(stats.get("iter_count", 0) or 0)
         status_text = str(stats.get("return_status", ""))
-        if not np.all(np.isfinite(w)):
+        if not np.isfinite(w).all():
             return _failed(N, 0.0, SolveStatus.ERROR), iters
         u = np.column_stack([w[0:N], w[N:2 * N]])
         s_all = np.maximum(w[4 * N:], 0.0)  # obstacle (N), clearance and age (n_s, N) each
@@ -449,16 +507,15 @@ class QpPredictor(_Base):
         # rollout of u, with the solver's slacks
         viol = self.hard_violation(prob, u, vel)
         p = pos[1:]
-        if np.any(active):
-            ex = (normals[..., 0] * p[None, :, 0] + normals[..., 1] * p[None, :, 1] - s[None, :]
+        px, py = p[:, 0], p[:, 1]
+        if n_o:
+            ex = (normals[..., 0] * px + normals[..., 1] * py - s
                   - (offsets - prob.clearance_m))
-            viol = max(viol, float(np.max(ex[active])))
-        if np.any(prob.sep_active):
-            sn = prob.sep_normals
-            ex = prob.sep_rhs[:n_s] - (sn[:n_s, :, 0] * p[None, :, 0]
-                                       + sn[:n_s, :, 1] * p[None, :, 1]) - sv - sa
-            viol = max(viol, float(np.max(sa - prob.margins(n_s)[:, None])))
-            viol = max(viol, float(np.max(ex)))
+            viol = max(viol, float(ex.max()))
+        if n_s:
+            sn = prob.sep_normals[:n_s]
+            ex = prob.sep_rhs[:n_s] - (sn[..., 0] * px + sn[..., 1] * py) - sv - sa
+            viol = max(viol, float((sa - prob.margins(n_s)[:, None]).max()), float(ex.max()))
         if stats.get("success", False):
             status = SolveStatus.CONVERGED
         elif "infeas" in status_text.lower():
@@ -470,7 +527,7 @@ class QpPredictor(_Base):
         cost = self._objective_at(prob, u, pos, s, sv, sa)
         res = PredictionResult(status=status, cost=cost, iterations=iters, solve_time_s=0.0,
                                positions_m=pos, velocities_mps=vel, inputs_mps2=u,
-                               slack_max=float(np.max(s_all)), violation=viol)
+                               slack_max=float(s_all.max()), violation=viol)
         return res, iters
 
 

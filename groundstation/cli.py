@@ -263,12 +263,13 @@ def _live_scenario(args: argparse.Namespace) -> Scenario | None:
 
 
 def _find_swarm(args: argparse.Namespace, transport: ZenohTransport, scenario: Scenario | None,
-                command: str) -> tuple[Scenario, str, int, bool] | None:
-    """``(scenario, swarm id, vehicles expected, scenario known)`` of the swarm to watch: the
+                command: str) -> tuple[Scenario, str, tuple[int, ...], bool] | None:
+    """``(scenario, swarm id, vehicle ids expected, scenario known)`` of the swarm to watch: the
     given scenario's, else the one heard on the network (``--swarm-id`` picks among several;
     None after a message when none was heard)."""
     if scenario is not None:
-        return scenario, args.swarm_id or scenario.swarm_id, scenario.vehicles.count, True
+        return (scenario, args.swarm_id or scenario.swarm_id,
+                tuple(range(scenario.vehicles.count)), True)
     seen = discover_swarms(transport, timeout_s=args.wait, swarm_id=args.swarm_id,
                            peers=transport.peer_count,
                            expect_peers=len(transport.connect_endpoints))
@@ -278,7 +279,7 @@ def _find_swarm(args: argparse.Namespace, transport: ZenohTransport, scenario: S
         print(f"swarm-gs {command}: {e}", file=sys.stderr)
         return None
     found, known = scenario_for_swarm(swarm)
-    return found, swarm.swarm_id, len(swarm.vehicles), known
+    return found, swarm.swarm_id, swarm.vehicles, known
 
 
 def _monitor(args: argparse.Namespace, transport: ZenohTransport, scenario: Scenario | None,
@@ -294,7 +295,8 @@ def _monitor(args: argparse.Namespace, transport: ZenohTransport, scenario: Scen
     bus.start()
     try:
         if args.once:
-            if not wait_for_data(model, expected=expected, timeout_s=args.wait):
+            if not wait_for_data(model, expected=len(expected), vehicles=expected,
+                                 timeout_s=args.wait):
                 print(f"swarm-gs monitor: no vehicle of swarm {bus.swarm_id} heard within "
                       f"{args.wait:g} s", file=sys.stderr)
                 return 1
@@ -303,7 +305,7 @@ def _monitor(args: argparse.Namespace, transport: ZenohTransport, scenario: Scen
         signal.signal(signal.SIGTERM, lambda *_: stop.set())
         issuer = CommandIssuer(transport, swarm_id, key=key)
         issuer.start()
-        keys = CommandKeys(issuer, lambda: range(expected))
+        keys = CommandKeys(issuer, lambda: expected)
         try:
             return run_live(model, rate_hz=args.rate, stop=stop, commands=keys)
         finally:

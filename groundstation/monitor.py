@@ -146,6 +146,11 @@ class MonitorModel:
                 self._epoch = m.epoch
                 self._event(m.t_s, f"epoch {m.epoch} assigned")
 
+    def liveliness(self) -> tuple[bool, set[int]]:
+        """(whether any vehicle's liveliness token was heard, the vehicles alive now)."""
+        with self._lock:
+            return bool(self.ever_alive), set(self.alive)
+
     def on_alive(self, ident: object, alive: bool) -> None:
         if not wire.is_agent_id(ident):
             return
@@ -518,17 +523,21 @@ def run_live(model: MonitorModel, *, rate_hz: float = 5.0, stop: threading.Event
 
 
 def wait_for_data(model: MonitorModel, *, expected: int, timeout_s: float,
-                  stop: threading.Event | None = None) -> bool:
-    """Wait (bounded) until ``expected`` vehicles, and every vehicle alive (whose liveliness
-    token may come after the swarm was found, on a busy machine), have a position and a group
-    report (or at least one vehicle when the timeout is reached). True if any vehicle was
-    heard."""
+                  stop: threading.Event | None = None,
+                  vehicles: Iterable[int] = ()) -> bool:
+    """Wait (bounded) until ``expected`` vehicles, the ``vehicles`` named (those discovery
+    found) and every vehicle alive have a position and a group report (or at least one vehicle
+    when the timeout is reached). Vehicles alive are known once the model has heard the
+    liveliness tokens itself: discovery may have found the swarm from its first tokens on a busy
+    machine, so the snapshot also waits (bounded) for the model's own view of who is alive.
+    True if any vehicle was heard."""
+    want = {int(i) for i in vehicles}
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline and not (stop and stop.is_set()):
         rows = model.rows()
         full = {r.vehicle_id for r in rows if r.pos_m is not None and r.group_id is not None}
-        live = {r.vehicle_id for r in rows if r.alive}
-        if len(full) >= expected and live <= full:
+        heard_alive, live = model.liveliness()
+        if len(full) >= expected and want <= full and heard_alive and live <= full:
             return True
         time.sleep(0.05)
     return any(r.pos_m is not None for r in model.rows())

@@ -163,3 +163,23 @@ def test_the_snapshot_waits_for_every_vehicle_alive(paper) -> None:
     assert wait_for_data(model, expected=2, timeout_s=60.0)
     assert time.monotonic() - t0 < 30.0  # at once, not at the bound
     assert [r.vehicle_id for r in model.rows() if r.pos_m is not None] == [0, 1, 2]
+
+
+def test_the_snapshot_waits_for_its_own_view_of_who_is_alive(paper) -> None:
+    """Discovery found three vehicles of six (the first tokens on a loaded machine) and those
+    three have data: the snapshot still waits until the model has heard the liveliness tokens
+    itself, and then for the vehicles those name."""
+    model = MonitorModel(paper, scenario_known=True, clock=Clock())
+    feed(model, paper, [(3, 4, 5)], t_s=1.0, step=5)
+    t0 = time.monotonic()
+    assert wait_for_data(model, expected=3, vehicles=(3, 4, 5), timeout_s=0.2)  # to the bound
+    assert time.monotonic() - t0 >= 0.2
+    for i in range(6):
+        model.on_alive(i, True)
+    t0 = time.monotonic()
+    assert wait_for_data(model, expected=3, vehicles=(3, 4, 5), timeout_s=0.2)  # 0-2: no data
+    assert time.monotonic() - t0 >= 0.2
+    feed(model, paper, [(0, 1, 2, 3, 4, 5)], t_s=1.2, step=6)
+    t0 = time.monotonic()
+    assert wait_for_data(model, expected=3, vehicles=(3, 4, 5), timeout_s=60.0)
+    assert time.monotonic() - t0 < 30.0  # at once, not at the bound

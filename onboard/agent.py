@@ -522,12 +522,15 @@ class OnboardAgent:
         if s:
             log.info(
                 "agent %d: %d control updates, total ms median %.2f p95 %.2f; %d setpoints "
-                "sent while an update ran",
+                "sent while an update ran; the longest pause of the setpoint stream %d ms "
+                "(%d long ones)",
                 self.id,
                 len(self.timings.updates),
                 s["total_ms"]["median"],
                 s["total_ms"]["p95"],
                 self.keeper.sent if self.keeper is not None else 0,
+                self.autopilot.counters.get("setpoint_gap_max_ms", 0),
+                self.autopilot.counters.get("setpoint_gaps_long", 0),
             )
 
     # ------------------------------------------------------------ one control update

@@ -27,7 +27,7 @@ from onboard.agent import OnboardAgent
 from onboard.auth import INSECURE_FLAG, SwarmKey
 from onboard.errors import ConfigError
 from onboard.geo import GeoPoint
-from onboard.mavlink_adapter import Autopilot
+from onboard.mavlink_adapter import SETPOINT_GAP_WARN_S, Autopilot
 from onboard.mavlink_signing import SigningKey
 from onboard.replay import replay_main
 from onboard.scenario import load_scenario
@@ -150,6 +150,8 @@ def run(args: argparse.Namespace) -> int:
     autopilot = Autopilot(url, target_system=args.id + 1,
                           max_speed_mps=scenario.vehicles.max_speed_mps,
                           heartbeat_timeout_s=LOCKSTEP_HEARTBEAT_TIMEOUT_S if args.lockstep else 3.0,
+                          # in lockstep time stands still between setpoints: no pause is long
+                          setpoint_gap_warn_s=None if args.lockstep else SETPOINT_GAP_WARN_S,
                           signing_key=mavlink_key,
                           mission_origin=GeoPoint(w.origin_lat_deg, w.origin_lon_deg, w.origin_alt_m))
     stop = threading.Event()

@@ -178,6 +178,11 @@ def default_url(vehicle_id: int, base_port: int = DEFAULT_BASE_PORT) -> str:
 # ---------------------------------------------------------------- value types
 
 
+# a pause of the setpoint stream longer than this is counted and logged: the simulator's offboard
+# failsafe takes over after 0.5 s by default, PX4's COM_OF_LOSS_T after 1 s
+SETPOINT_GAP_WARN_S = 0.3
+
+
 @dataclass(frozen=True)
 class LocalPosition:
     """One LOCAL_POSITION_NED sample.
@@ -359,6 +364,7 @@ class Autopilot:
         signing_key: SigningKey | None = None,
         signing_link_id: int = 1,
         mission_origin: GeoPoint | None = None,
+        setpoint_gap_warn_s: float | None = SETPOINT_GAP_WARN_S,
     ) -> None:
         parse_url(url)  # refuse a bad URL before anything else
         if not (_is_real(max_speed_mps) and math.isfinite(max_speed_mps) and max_speed_mps > 0):
@@ -371,6 +377,9 @@ class Autopilot:
         self.max_speed_mps = float(max_speed_mps)
         self.heartbeat_timeout_s = float(heartbeat_timeout_s)
         self._clock = clock
+        # a pause of the setpoint stream longer than this is counted and logged (None: never;
+        # in lockstep the wall time between setpoints means nothing to the autopilot)
+        self.setpoint_gap_warn_s = setpoint_gap_warn_s
         self._target_system: int | None = None if target_system is None else int(target_system)
         self._target_component = 1
         self._info: AutopilotInfo | None = None
@@ -454,6 +463,10 @@ class Autopilot:
             "before_connect": 0,
             "setpoints_sent": 0,
             "setpoints_sanitized": 0,
+            # the setpoint stream's pauses (wall time between two setpoints): the longest, and
+            # how many were longer than SETPOINT_GAP_WARN_S (an offboard failsafe's territory)
+            "setpoint_gap_max_ms": 0,
+            "setpoint_gaps_long": 0,
             "commands_sent": 0,
             "send_errors": 0,
             "control_retries": 0,  # take-control attempts repeated (the mode was lost meanwhile)
@@ -895,7 +908,18 @@ class Autopilot:
             log.debug("setpoint send failed: %s", e)
             return
         self.counters["setpoints_sent"] += 1
-        self._last_setpoint_wall = self._clock()
+        now = self._clock()
+        if self._last_setpoint_wall is not None:
+            gap_s = now - self._last_setpoint_wall
+            gap_ms = round(gap_s * 1e3)
+            if gap_ms > self.counters["setpoint_gap_max_ms"]:
+                self.counters["setpoint_gap_max_ms"] = gap_ms
+            warn_s = self.setpoint_gap_warn_s
+            if warn_s is not None and gap_s > warn_s:
+                self.counters["setpoint_gaps_long"] += 1
+                log.warning("the setpoint stream paused for %d ms (over %.1f s: an offboard "
+                            "failsafe may take over)", gap_ms, warn_s)
+        self._last_setpoint_wall = now
 
     def _send_command(self, command: int, *params: float, confirmation: int = 0) -> None:
         p = [*params, *([0.0] * (7 - len(params)))]

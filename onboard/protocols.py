@@ -116,3 +116,9 @@ class AutopilotLink(Protocol):
     def land(self) -> bool:
         """The autopilot's own land mode (PX4 AUTO.LAND, ArduPilot LAND); True if confirmed."""
         ...
+
+    @property
+    def counters(self) -> Mapping[str, int]:
+        """The link's counters: messages, setpoints, and the setpoint stream's pauses
+        (``setpoint_gap_max_ms``, ``setpoint_gaps_long``)."""
+        ...

@@ -518,6 +518,7 @@ class _StreamingAutopilot:
     in_control = True
 
     def __init__(self, pos_m: np.ndarray) -> None:
+        self.counters = {"setpoint_gap_max_ms": 0, "setpoint_gaps_long": 0}
         self.pos_m = np.asarray(pos_m, dtype=float)
         self.t_ms = 1000
         self.answers: list[str] = []  # the name of the thread of each setpoint

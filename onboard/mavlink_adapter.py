@@ -181,6 +181,7 @@ def default_url(vehicle_id: int, base_port: int = DEFAULT_BASE_PORT) -> str:
 # a pause of the setpoint stream longer than this is counted and logged: the simulator's offboard
 # failsafe takes over after 0.5 s by default, PX4's COM_OF_LOSS_T after 1 s
 SETPOINT_GAP_WARN_S = 0.3
+GAP_LOG_PERIOD_S = 10.0  # long pauses are logged at most once per this wall time, with a count
 
 
 @dataclass(frozen=True)
@@ -380,6 +381,8 @@ class Autopilot:
         # a pause of the setpoint stream longer than this is counted and logged (None: never;
         # in lockstep the wall time between setpoints means nothing to the autopilot)
         self.setpoint_gap_warn_s = setpoint_gap_warn_s
+        self._gap_logged_at: float | None = None  # the last pause logged (at most one per period)
+        self._gaps_unreported = 0
         self._target_system: int | None = None if target_system is None else int(target_system)
         self._target_component = 1
         self._info: AutopilotInfo | None = None
@@ -917,8 +920,13 @@ class Autopilot:
             warn_s = self.setpoint_gap_warn_s
             if warn_s is not None and gap_s > warn_s:
                 self.counters["setpoint_gaps_long"] += 1
-                log.warning("the setpoint stream paused for %d ms (over %.1f s: an offboard "
-                            "failsafe may take over)", gap_ms, warn_s)
+                self._gaps_unreported += 1
+                if self._gap_logged_at is None or now - self._gap_logged_at >= GAP_LOG_PERIOD_S:
+                    more = self._gaps_unreported - 1
+                    log.warning("the setpoint stream paused for %d ms (over %.1f s: an offboard "
+                                "failsafe may take over)%s", gap_ms, warn_s,
+                                f"; {more} more such pauses since the last report" if more else "")
+                    self._gap_logged_at, self._gaps_unreported = now, 0
         self._last_setpoint_wall = now
 
     def _send_command(self, command: int, *params: float, confirmation: int = 0) -> None:

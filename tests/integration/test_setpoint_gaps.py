@@ -48,3 +48,19 @@ def test_in_lockstep_a_pause_is_counted_but_not_called_long(caplog) -> None:
     assert ap.counters["setpoint_gap_max_ms"] == 5000
     assert ap.counters["setpoint_gaps_long"] == 0
     assert not [r for r in caplog.records if "paused" in r.getMessage()]
+
+
+def test_a_starved_stream_is_reported_once_per_period_with_a_count(caplog) -> None:
+    now = [0.0]
+    ap = Autopilot("udpout:127.0.0.1:9", max_speed_mps=2.0, clock=lambda: now[0])
+    try:
+        with caplog.at_level(logging.WARNING, logger="onboard.mavlink_adapter"):
+            for _ in range(30):  # a pause of 0.5 s every 0.5 s for 15 s
+                ap.send_velocity(np.zeros(2), time_boot_ms=0)
+                now[0] += 0.5
+    finally:
+        ap.close()
+    assert ap.counters["setpoint_gaps_long"] == 29
+    logged = [r.getMessage() for r in caplog.records if "paused" in r.getMessage()]
+    assert len(logged) == 2  # at 0.5 s, and 10 s later with the count of those in between
+    assert logged[1].endswith("; 19 more such pauses since the last report")

@@ -418,9 +418,9 @@ def _tilt_head_on(nx: np.ndarray, ny: np.ndarray, qx: np.ndarray, qy: np.ndarray
     side = np.where(np.abs(s_t) > tie_band * h_t, np.sign(s_t), side)
     ex, ey = side * tx, side * ty  # direction of escape along the face
     d = qix * n0x + qiy * n0y
-    c_t, s_t = np.cos(tilt_rad), np.sin(tilt_rad)
-    nx[o, k] = c_t * n0x - s_t * ex
-    ny[o, k] = c_t * n0y - s_t * ey
+    cos_t, sin_t = np.cos(tilt_rad), np.sin(tilt_rad)
+    nx[o, k] = cos_t * n0x - sin_t * ex
+    ny[o, k] = cos_t * n0y - sin_t * ey
     qx[o, k] = n0x * d + ex * h_t
     qy[o, k] = n0y * d + ey * h_t
 

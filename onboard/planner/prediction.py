@@ -347,7 +347,6 @@ class _Workspace:
         proc = float(st.get("t_proc_solver", 0.0))
         st["t_wall_solver"], self._wall_s = wall - self._wall_s, wall
         st["t_proc_solver"], self._proc_s = proc - self._proc_s, proc
-        st["ret"] = int(self._fb.ret())
         return st
 
 
@@ -482,10 +481,11 @@ class QpPredictor(_Base):
         if n_o:
             ws.a[lay.obs_idx] = normals
             uba[r0:r1] = (offsets - prob.clearance_m).reshape(-1)
+        margins = prob.margins(n_s)  # the separation rows' age margins [m]
         if n_s:
             ws.a[lay.sep_idx] = prob.sep_normals[:n_s]
             lba[r1:] = prob.sep_rhs[:n_s].reshape(-1)
-            ws.ubx[ws.age0:] = np.repeat(prob.margins(n_s), N)
+            ws.ubx[ws.age0:] = np.repeat(margins, N)
         hd, g = ws.h, ws.g
         hd[2 * N:3 * N] = hd[3 * N:4 * N] = 2.0 * prob.W
         g[2 * N:3 * N] = -2.0 * prob.m[:, 0]
@@ -515,7 +515,7 @@ class QpPredictor(_Base):
         if n_s:
             sn = prob.sep_normals[:n_s]
             ex = prob.sep_rhs[:n_s] - (sn[..., 0] * px + sn[..., 1] * py) - sv - sa
-            viol = max(viol, float((sa - prob.margins(n_s)[:, None]).max()), float(ex.max()))
+            viol = max(viol, float((sa - margins[:, None]).max()), float(ex.max()))
         if stats.get("success", False):
             status = SolveStatus.CONVERGED
         elif "infeas" in status_text.lower():

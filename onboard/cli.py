@@ -131,9 +131,10 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--id {args.id}: expected a vehicle id in [0, {n - 1}] for "
                           f"scenario {scenario.name!r} with {n} vehicles")
     key = SwarmKey.load_for_publisher(args.key, insecure=args.insecure)
-    # lockstep: a busy machine may slow the run down, never drop a message (see zenoh_transport)
+    # lockstep: a busy machine may slow the run down, never drop a message (see zenoh_transport);
+    # the vehicle uses none of its own messages: its session does not deliver them to itself
     transport = open_transport(config_file=args.zenoh_config, base_port=args.zenoh_base_port,
-                               count=n, role=args.id, lossless=args.lockstep)
+                               count=n, role=args.id, lossless=args.lockstep, hear_own=False)
     link = None
     if scenario.radio.emulate and not args.no_link_filter:
         link = LinkFilter(args.id, scenario.radio, seed=scenario.sim.seed, lockstep=args.lockstep,

@@ -268,6 +268,67 @@ def key_difference(a: Sequence[tuple[int, int]], b: Sequence[tuple[int, int]]) -
     return {k: v for k, v in out.items() if v != 0}
 
 
+#: up to this many obstacles a triangle's winding is computed on Python floats (a loop of three
+#: segments round one or two towers costs tens of numpy calls on arrays of a few numbers)
+SCALAR_MAX = 8
+
+
+class _ScalarRects:
+    """The obstacles' points, reaches and ids of a :class:`ClassRelation` as Python floats."""
+
+    __slots__ = ("items",)
+
+    def __init__(self, items: tuple[tuple[float, float, float, int], ...]) -> None:
+        self.items = items  # (x_m, y_m, reach_m, obstacle_id) per obstacle
+
+    @classmethod
+    def of(cls, xi: np.ndarray, reach: np.ndarray, ids: np.ndarray) -> _ScalarRects:
+        return cls(tuple((float(x), float(y), float(r), int(k))
+                         for (x, y), r, k in zip(xi, reach, ids, strict=True)))
+
+
+def _triangle_key(rects: _ScalarRects, p0, p1, p2, margin_m: float, axis_m) -> dict[int, int]:
+    """:func:`_winding_key` of the closed loop p0 -> p1 -> p2 -> p0 with every segment virtual,
+    on Python floats: the same rules (bounding-box pruning, the margin's side rule for a
+    segment passing within ``margin_m`` of a point, rounding of the swept angle), the same
+    keys (``tests/unit/test_hsignature_fast.py`` compares them on random loops)."""
+    xs = (float(p0[0]), float(p1[0]), float(p2[0]))
+    ys = (float(p0[1]), float(p1[1]), float(p2[1]))
+    lo_x, hi_x = min(xs) - margin_m, max(xs) + margin_m
+    lo_y, hi_y = min(ys) - margin_m, max(ys) + margin_m
+    ax0, ax1 = float(axis_m[0]), float(axis_m[1])
+    left0, left1 = -ax1, ax0
+    segs = []
+    for s in range(3):
+        a0, a1 = xs[s], ys[s]
+        d0, d1 = xs[(s + 1) % 3] - a0, ys[(s + 1) % 3] - a1
+        dd = d0 * d0 + d1 * d1
+        segs.append((a0, a1, xs[(s + 1) % 3], ys[(s + 1) % 3], d0, d1, dd,
+                     (d0 * left1 - d1 * left0) >= 0.0))
+    out: dict[int, int] = {}
+    for x, y, r, oid in rects.items:
+        if not (x + r >= lo_x and y + r >= lo_y and x - r <= hi_x and y - r <= hi_y):
+            continue
+        total = 0.0
+        for a0, a1, b0, b1, d0, d1, dd, xi_right in segs:
+            ra0, ra1 = a0 - x, a1 - y
+            rb0, rb1 = b0 - x, b1 - y
+            phi = math.atan2(ra0 * rb1 - ra1 * rb0, ra0 * rb0 + ra1 * rb1)
+            if dd >= 1e-24:
+                u = min(max(((x - a0) * d0 + (y - a1) * d1) / dd, 0.0), 1.0)
+                e0, e1 = a0 + u * d0 - x, a1 + u * d1 - y
+                if math.sqrt(e0 * e0 + e1 * e1) <= margin_m:
+                    if xi_right and phi > 0.0:
+                        phi -= TWO_PI
+                    elif not xi_right and phi < 0.0:
+                        phi += TWO_PI
+            total += phi
+        w = round(total / TWO_PI)
+        if w:
+            out[oid] = int(w)
+    return out
+
+
 class ClassRelation:
     """Whether two agents' plans are in one homology class, from their keys and positions.
 
@@ -294,13 +355,18 @@ class ClassRelation:
         self.margin = float(margin_m)
         self._cache = cache
         self._rects: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # xi, reach, ids
+        self._scalar: _ScalarRects | None = None
 
     def triangle(self, pos_i, pos_j) -> dict[int, int]:
+        """Winding numbers {obstacle_id: w} (non-zero only) of p_j -> goal -> p_i -> p_j."""
         if not self.obstacles:
             return {}
         if self._rects is None:
             rects = _rects(self.obstacles, self._cache)
             self._rects = (rects.centers_at(self.t_s), rects.radius_m, rects.ids)
+            self._scalar = _ScalarRects.of(*self._rects) if len(rects) <= SCALAR_MAX else None
+        if self._scalar is not None:
+            return _triangle_key(self._scalar, pos_j, self.goal, pos_i, self.margin, self.axis)
         path = np.vstack([np.reshape(pos_j, (1, 2)), self.goal[None, :], np.reshape(pos_i, (1, 2))])
         return dict(_winding_key(path, *self._rects, None, self.margin, self.axis))
 

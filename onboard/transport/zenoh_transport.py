@@ -20,6 +20,12 @@ sender rather than dropping a sample that a vehicle or the recorder would otherw
 of such a recording could not reproduce the flight). Simulated time waits for the vehicles, so
 the delay changes nothing but the wall time.
 
+A session hears its own publications by default (Zenoh delivers a ``put`` to the session's
+own matching subscribers). A vehicle's process never uses its own messages, so it opens its
+session with ``hear_own=False``: subscribers take remote samples only and publishers send to
+remote subscribers only, which saves decoding, authenticating and filtering some seven own
+messages per control update (in the publishing thread, inside ``put``).
+
 Port plan on one machine (:func:`mesh_endpoints`, default base 7447): agent i listens on
 base + i, the ground station on base + 100, the simulator on base + 101, the recorder on
 base + 102, the monitor on base + 103, further tools on base + 104 + k. Every process connects
@@ -105,6 +111,11 @@ def default_config(
     cfg = zenoh.Config()
     cfg.insert_json5("mode", '"peer"')
     cfg.insert_json5("scouting/multicast/enabled", "false")
+    # no shared-memory transport: every payload here is a small bytes object, never a Zenoh SHM
+    # buffer, yet each session made a 16 MB segment in /dev/shm and mapped every local peer's,
+    # so a vehicle's resident memory grew by 16 MB per process on the machine (326 MB each at
+    # 12 vehicles, 563 MB at 24), and a killed process left its segment behind in /dev/shm
+    cfg.insert_json5("transport/shared_memory/enabled", "false")
     cfg.insert_json5("transport/link/tx/lease", str(int(lease_ms)))
     # keep-alives: 4 per lease (Zenoh's default ratio), so a dead peer is seen within the lease
     cfg.insert_json5("transport/link/tx/keep_alive", "4")
@@ -147,9 +158,11 @@ class ZenohTransport:
 
     def __init__(
         self, session: zenoh.Session, description: str = "", *, lossless: bool = False,
-        connect: Sequence[str] = (),
+        connect: Sequence[str] = (), hear_own: bool = True,
     ) -> None:
         self._session = session
+        # False: this session's subscribers take no sample of its own publishers
+        self.hear_own = bool(hear_own)
         self.description = description
         self.lossless = bool(lossless)  # BLOCK instead of DROP under congestion (lockstep)
         # the endpoints the session was configured to connect to (from the file or given)
@@ -169,8 +182,11 @@ class ZenohTransport:
         connect: Sequence[str] = (),
         lease_ms: int | None = None,
         lossless: bool = False,
+        hear_own: bool = True,
     ) -> ZenohTransport:
         """Open a peer session (see the module docstring); ConfigError if it cannot be opened.
+
+        ``hear_own`` False: the session's subscribers do not receive its own publications.
 
         ``lossless`` makes every publisher block instead of dropping when a transmit queue is
         full: for lockstep simulation, where a run must not depend on the machine's load.
@@ -205,7 +221,8 @@ class ZenohTransport:
             endpoints = list(connect)
         if not isinstance(endpoints, list):
             endpoints = list(connect)
-        return cls(session, desc, lossless=lossless, connect=[str(e) for e in endpoints])
+        return cls(session, desc, lossless=lossless, connect=[str(e) for e in endpoints],
+                   hear_own=hear_own)
 
     # ------------------------------------------------------------ Transport
 
@@ -219,7 +236,7 @@ class ZenohTransport:
                     pub = self._publishers.get(key)
                     if pub is None:
                         pub = self._session.declare_publisher(
-                            key, **_qos(key, lossless=self.lossless))
+                            key, **_qos(key, lossless=self.lossless), **self._destination())
                         self._publishers[key] = pub
             pub.put(payload)
         except Exception as e:  # closed session, bad key: count and log, never raise into loops
@@ -235,8 +252,14 @@ class ZenohTransport:
             except Exception:
                 log.exception("subscriber callback for %s raised", key_expr)
 
-        sub = self._session.declare_subscriber(key_expr, on_sample)
+        sub = self._session.declare_subscriber(key_expr, on_sample, **self._origin())
         return self._track(sub.undeclare)
+
+    def _origin(self) -> dict:
+        return {} if self.hear_own else {"allowed_origin": zenoh.Locality.REMOTE}
+
+    def _destination(self) -> dict:
+        return {} if self.hear_own else {"allowed_destination": zenoh.Locality.REMOTE}
 
     def declare_liveliness(self, key: str) -> Token:
         tok = self._session.liveliness().declare_token(key)
@@ -311,6 +334,7 @@ def open_transport(
     connect: Sequence[str] = (),
     lease_ms: int | None = None,
     lossless: bool = False,
+    hear_own: bool = True,
 ) -> ZenohTransport:
     """Open a peer session the way every tool does: from a Zenoh configuration file, or else on
     the one-machine port plan (:func:`mesh_endpoints` of ``role`` in a swarm of ``count``
@@ -318,14 +342,14 @@ def open_transport(
 
     Explicit ``listen``/``connect`` endpoints are applied on top of the file, and without a file
     replace the plan's; with ``base_port`` None there is no plan (only the explicit endpoints).
-    ``lease_ms`` and ``lossless`` as in :meth:`ZenohTransport.open`. ConfigError if the role,
+    ``lease_ms``, ``lossless`` and ``hear_own`` as in :meth:`ZenohTransport.open`. ConfigError if the role,
     the ports or the file are not usable or the session cannot be opened.
     """
     if not config_file and base_port is not None:
         plan_listen, plan_connect = mesh_endpoints(base_port, count, role)
         listen, connect = listen or plan_listen, connect or plan_connect
     return ZenohTransport.open(config_file=config_file, listen=listen, connect=connect,
-                               lease_ms=lease_ms, lossless=lossless)
+                               lease_ms=lease_ms, lossless=lossless, hear_own=hear_own)
 
 
 def _quiet(fn: Callable[[], object]) -> None:

@@ -5,6 +5,8 @@ judge the same two step positions), and no wait runs into its deadline."""
 from __future__ import annotations
 
 import threading
+import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -94,3 +96,39 @@ def test_tower_exchange_is_symmetric_and_never_waits_out() -> None:
             b.close()
         for t in transports:
             t.close()
+
+
+def test_a_vehicle_session_does_not_hear_itself_and_makes_no_shared_memory(tmp_path) -> None:
+    """``hear_own=False`` (what a vehicle opens): its subscribers take the other peer's samples
+    and none of its own, and the other peer still hears it; neither session (default
+    configuration) maps a shared-memory segment."""
+    base = 17910
+    own = ZenohTransport.open(listen=[endpoint(base)], hear_own=False)
+    other = ZenohTransport.open(listen=[endpoint(base + 1)], connect=[endpoint(base)])
+    got_own: list[str] = []
+    got_other: list[str] = []
+    done = threading.Event()
+    try:
+        own.subscribe("hear/**", lambda k, _p: got_own.append(k))
+
+        def on_other(k: str, _p: bytes) -> None:
+            got_other.append(k)
+            if "own" in k:
+                done.set()
+
+        other.subscribe("hear/**", on_other)
+        assert own.wait_for_peers(1, 10.0) and other.wait_for_peers(1, 10.0)
+        # both routes are declared once each side hears the other's samples
+        deadline = time.monotonic() + 10.0
+        while time.monotonic() < deadline and not (got_own and done.is_set()):
+            other.publish("hear/other", b"x")
+            own.publish("hear/own", b"y")
+            done.wait(0.05)
+        assert done.is_set() and "hear/other" in got_own
+        assert "hear/own" not in got_own  # its own samples never reach its subscribers
+        maps = Path("/proc/self/maps")
+        if maps.exists():
+            assert ".zenoh" not in maps.read_text()
+    finally:
+        own.close()
+        other.close()

@@ -422,8 +422,24 @@ def _parse_id(chunk: str, key_expr: str) -> int:
     return int(chunk)
 
 
+#: keys parsed before (a swarm's few hundred keys recur on every message); bounded
+_PARSED: dict[str, ParsedKey] = {}
+_PARSED_MAX = 4096
+
+
 def parse_key(key_expr: str) -> ParsedKey:
     """Split a concrete key of ``swarm/<swarm-id>/...``; DecodeError(reason="key") otherwise."""
+    hit = _PARSED.get(key_expr) if type(key_expr) is str else None
+    if hit is not None:
+        return hit
+    parsed = _parse_key(key_expr)
+    if len(_PARSED) >= _PARSED_MAX:
+        _PARSED.clear()
+    _PARSED[key_expr] = parsed
+    return parsed
+
+
+def _parse_key(key_expr: str) -> ParsedKey:
     if not isinstance(key_expr, str) or len(key_expr) > 256:
         raise DecodeError("key is not a string of at most 256 characters", reason="key")
     parts = key_expr.split("/")
@@ -961,7 +977,23 @@ def _d_inputs(v: object) -> UpdateInputs:
     )
 
 
-def _decode_body(cls: type, sender: int, t_s: float, body: object) -> object:
+def _check_arr(v: object, name: str, rows: tuple[int, int]) -> int:
+    """The rows of an (H, 2) ``[shape, bytes]`` array checked for shape and size only (no array
+    made, no finiteness check): for the parts of a message the receiver will not use."""
+    shape_l, data = _d_list(v, name, 2)
+    shape = _d_list(shape_l, f"{name} shape", max_len=2)
+    if (len(shape) != 2 or shape[1] != 2 or isinstance(shape[0], bool)
+            or not isinstance(shape[0], int) or not rows[0] <= shape[0] <= rows[1]):
+        raise _bad(
+            f"{name}: shape {shape}, expected [H, 2] with {rows[0]} <= H <= {rows[1]}", "shape"
+        )
+    if not isinstance(data, bytes) or len(data) != 16 * shape[0]:
+        raise _bad(f"{name}: expected {16 * shape[0]} bytes of float64", "shape")
+    return shape[0]
+
+
+def _decode_body(cls: type, sender: int, t_s: float, body: object,
+                 receiver: int | None = None) -> object:
     H = (1, MAX_HORIZON)
     H0 = (0, MAX_HORIZON)
     name = cls.__name__
@@ -994,17 +1026,23 @@ def _decode_body(cls: type, sender: int, t_s: float, body: object) -> object:
         step = _d_int(b[0], "step", 0)
         iteration = _d_int(b[1], "iteration", 0, 2**31 - 1)
         duals = []
+        receivers = set()
         for e in _d_list(b[2], "duals"):
             f = _d_list(e, "duals entry", 3)
+            r = _d_int(f[0], "receiver", 0, MAX_AGENTS - 1)
+            if r in receivers:
+                raise _bad("duals: two entries for one receiver", "schema")
+            receivers.add(r)
+            if receiver is not None and r != receiver:  # another vehicle's: shapes only
+                if _check_arr(f[1], "z_m", H) != _check_arr(f[2], "lam", H):
+                    raise _bad("z_m and lam shapes differ", "shape")
+                continue
             z = _d_arr(f[1], "z_m", H)
             lam = _d_arr(f[2], "lam", H)
             if z.shape != lam.shape:
                 raise _bad(f"z_m shape {z.shape} and lam shape {lam.shape} differ", "shape")
-            duals.append(AdmmDual(sender=sender, receiver=_d_int(f[0], "receiver", 0,
-                                                                  MAX_AGENTS - 1),
-                                  t_s=t_s, step=step, iteration=iteration, z_m=z, lam=lam))
-        if len({d.receiver for d in duals}) != len(duals):
-            raise _bad("duals: two entries for one receiver", "schema")
+            duals.append(AdmmDual(sender=sender, receiver=r, t_s=t_s, step=step,
+                                  iteration=iteration, z_m=z, lam=lam))
         return AdmmDuals(sender=sender, t_s=t_s, step=step, iteration=iteration,
                          duals=tuple(duals))
     if cls is GroupReport:
@@ -1154,15 +1192,21 @@ def peek_header(payload: bytes) -> tuple[int, int, int, float] | None:
         return None
 
 
-def decode(payload: bytes, *, key: SwarmKey | None = None) -> Decoded:
+def decode(payload: bytes, *, key: SwarmKey | None = None, receiver: int | None = None
+           ) -> Decoded:
     """Validate and decode one payload; raise only DecodeError (see ``reason``).
 
     With ``key`` the HMAC tag must be present and correct (reasons ``"unsigned"``,
     ``"bad_tag"``); without a key a checksum must match (reason ``"checksum"``), an HMAC tag is
     not checked and ``authenticated`` is False (see the module docstring).
+
+    ``receiver`` (a vehicle's id): an :class:`AdmmDuals` keeps only the entry addressed to it;
+    the other entries are checked for their receiver, shape and size but not decoded (nor
+    checked finite), as a vehicle uses its own entry only (a bundle carries two arrays per
+    neighbour of its sender).
     """
     try:
-        return _decode(payload, key)
+        return _decode(payload, key, receiver)
     except DecodeError:
         raise
     except Exception as e:  # a validation path missed above; still only DecodeError escapes
@@ -1172,7 +1216,7 @@ def decode(payload: bytes, *, key: SwarmKey | None = None) -> Decoded:
 _TAG_SIZES = (TAG_BYTES, CHECKSUM_BYTES)
 
 
-def _decode(payload: bytes, key: SwarmKey | None) -> Decoded:
+def _decode(payload: bytes, key: SwarmKey | None, receiver: int | None = None) -> Decoded:
     if not isinstance(payload, (bytes, bytearray, memoryview)):
         raise _bad(f"payload is {type(payload).__name__}, expected bytes", "type")
     payload = bytes(payload)
@@ -1206,5 +1250,5 @@ def _decode(payload: bytes, key: SwarmKey | None) -> Decoded:
     _check_sender_kind(cls, sender, DecodeError)
     seq = _d_int(seq, "seq", 0, MAX_SEQ)
     t_s = _d_float(t_s, "t_s")
-    msg = _decode_body(cls, sender, t_s, body)
+    msg = _decode_body(cls, sender, t_s, body, receiver)
     return Decoded(msg=msg, seq=seq, sender=sender, t_s=t_s, authenticated=authenticated)

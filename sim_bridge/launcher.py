@@ -442,9 +442,18 @@ class Observer:
         with self.lock:
             return sorted(self._reports)
 
-    def arrived(self) -> set[int]:
+    def arrived(self, until_s: float | None = None) -> set[int]:
+        """Vehicles whose latest telemetry (up to ``until_s`` of simulated time, if given)
+        says arrived."""
         with self.lock:
-            return {i for i, t in self.last_telemetry.items() if t.arrived}
+            if until_s is None:
+                return {i for i, t in self.last_telemetry.items() if t.arrived}
+            out = set()
+            for i, msgs in self.telemetry.items():
+                upto = [m for m in msgs if m.t_s <= until_s + 1e-9]
+                if upto and max(upto, key=lambda m: m.t_s).arrived:
+                    out.add(i)
+            return out
 
     def arrival_time(self, live: set[int]) -> float | None:
         """The first control-update time at which every vehicle of ``live`` reported itself
@@ -898,7 +907,10 @@ class Launcher:
         # without an arrival: up to the simulated timeout (the clock runs on a little until the
         # processes stop, by an amount that depends on the wall clock)
         t_end = t_arr if t_arr is not None else min(sim_s, float(self.timeout_s))
-        arrived = sorted(obs.arrived() & live)
+        # at the end of the judged flight: a vehicle that reported arrived and then, stopped
+        # after the arrival, reported holding is still one that arrived (48 vehicles: the last
+        # one's holding report came in after the launcher had seen every vehicle arrived)
+        arrived = sorted(obs.arrived(t_end) & live)
         gt = self.sim.ground_truth()
         ticks = np.unique(gt["t"])
         ticks = ticks[ticks <= t_end + 1e-9]

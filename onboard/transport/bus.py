@@ -87,6 +87,9 @@ class SwarmBus:
         self.link = link
         self.subscribe_admm = subscribe_admm
         self.subscribe_telemetry = subscribe_telemetry
+        # a vehicle decodes only its own entry of each AdmmDuals bundle (wire.decode receiver);
+        # the ground tools keep every entry
+        self._receiver = self.self_id if wire.is_agent_id(self.self_id) else None
         self._seq = int(time.time() * 1e6) if seq_start is None else int(seq_start)
         self._seq_lock = threading.Lock()
         self._cv = threading.Condition()
@@ -252,7 +255,7 @@ class SwarmBus:
             parsed = wire.parse_key(key)
             if parsed.swarm_id != self.swarm_id:
                 raise DecodeError(f"key {key!r} is of another swarm", reason="key")
-            dec = wire.decode(payload, key=self.key)
+            dec = wire.decode(payload, key=self.key, receiver=self._receiver)
         except DecodeError as e:
             if e.reason in wire.AUTH_REASONS:
                 self._count("rejected_auth", e.reason)

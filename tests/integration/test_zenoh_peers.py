@@ -175,13 +175,14 @@ def test_in_process_buses_first_message_and_explicit_endpoints() -> None:
                 bus_b.publish(wire.AgentState(1, 0.0, np.ones(2), np.zeros(2), "init", step=0))
                 echoed = not bus_a.wait_states(0, {1}, 0.5)[1]
         assert echoed
-        # one duals bundle for all: b takes the entry addressed to it, and none is for 3
+        # one duals bundle for all: b (a vehicle) decodes and keeps only the entry addressed
+        # to it, and none is for 3
         bus_a.publish(wire.AdmmDuals(0, 0.0, 1, 0, (
             wire.AdmmDual(0, 5, 0.0, 1, 0, np.zeros((2, 2)), np.zeros((2, 2))),
             wire.AdmmDual(0, 1, 0.0, 1, 0, np.ones((2, 2)), np.ones((2, 2))),
         )))
         got, missed = bus_b.wait_admm_duals(1, 0, {0}, 2.0)
-        assert not missed and set(got) == {0} and len(got[0].duals) == 2
+        assert not missed and set(got) == {0} and [d.receiver for d in got[0].duals] == [1]
         mine = got[0].for_receiver(1)
         assert mine is not None and mine.sender == 0 and np.array_equal(mine.z_m, np.ones((2, 2)))
         assert got[0].for_receiver(3) is None

@@ -134,6 +134,12 @@ def test_arrival_time_is_when_the_last_vehicle_reports_arrival():
         obs.on_telemetry(tel(1, t, a1))
     assert obs.arrival_time({0, 1}) == pytest.approx(0.8)
     assert obs.arrival_time({0}) == pytest.approx(0.4)
+    # stopped after the arrival, vehicle 1 reports holding: at the arrival time both arrived
+    obs.on_telemetry(tel(1, 1.2, False))
+    assert obs.arrived() == {0}
+    assert obs.arrived(until_s=0.8) == {0, 1}
+    assert obs.arrived(until_s=0.6) == {1}
+    assert obs.arrived(until_s=0.1) == set()
 
 
 def test_formation_scale_of_a_shrunk_circle():

@@ -264,9 +264,22 @@ def test_parse_key_parts() -> None:
     ],
 )
 def test_parse_key_refuses(key: str) -> None:
-    with pytest.raises(DecodeError) as e:
-        wire.parse_key(key)
-    assert e.value.reason == "key"
+    for _ in range(2):  # and again: a refused key is never remembered as parsed
+        with pytest.raises(DecodeError) as e:
+            wire.parse_key(key)
+        assert e.value.reason == "key"
+
+
+def test_parsed_keys_are_remembered_within_a_bound() -> None:
+    key = "swarm/s/agent/7/state"
+    first = wire.parse_key(key)
+    assert wire.parse_key(key) is first  # parsed once
+    for i in range(wire._PARSED_MAX + 10):  # a flood of distinct keys stays bounded
+        wire.parse_key(f"swarm/f{i}/world/obstacles")
+    assert len(wire._PARSED) <= wire._PARSED_MAX
+    assert wire.parse_key(key) == wire.ParsedKey("s", wire.KIND_STATE, 7)
+    with pytest.raises(DecodeError):
+        wire.parse_key(123)  # type: ignore[arg-type]
 
 
 def test_key_mismatch_is_detected() -> None:
@@ -462,11 +475,39 @@ def _lam_of_4_rows(h: list) -> None:
     ids=["duplicate receiver", "z/lam shapes", "short entry", "receiver range", "entries",
          "body", "retired code"],
 )
-def test_decode_refuses_bad_admm_duals(mutate, reason: str) -> None:
+@pytest.mark.parametrize("receiver", [None, 0, 4, 9])
+def test_decode_refuses_bad_admm_duals(mutate, reason: str, receiver: int | None) -> None:
+    """Also when decoded for one receiver: the other entries are checked for shape and size."""
     payload = wire.encode(_bundle(_entry(4), _entry(0)), seq=1)
     with pytest.raises(DecodeError) as e:
-        wire.decode(_repack(payload, mutate))
+        wire.decode(_repack(payload, mutate), receiver=receiver)
     assert e.value.reason == reason
+
+
+def test_a_vehicle_decodes_only_its_own_entry_of_a_duals_bundle() -> None:
+    msg = _bundle(_entry(4), _entry(0), _entry(7))
+    payload = wire.encode(msg, seq=3, key=KEY)
+    full = wire.decode(payload, key=KEY).msg
+    for j in (4, 0, 7):
+        mine = wire.decode(payload, key=KEY, receiver=j).msg
+        assert [d.receiver for d in mine.duals] == [j]
+        assert_same(mine.for_receiver(j), full.for_receiver(j))
+        assert (mine.sender, mine.t_s, mine.step, mine.iteration) == (1, 0.4, 2, 1)
+    assert wire.decode(payload, key=KEY, receiver=3).msg.duals == ()  # none is for 3
+
+    def nan_in(entry: int):
+        def mutate(h: list) -> None:
+            h[5][2][entry][1] = [[3, 2], np.full((3, 2), np.nan).astype("<f8").tobytes()]
+        return mutate
+
+    # a non-finite entry is refused by the vehicle it is for, and by a full decode; the
+    # others, which do not use it, take the bundle
+    bad = _repack(wire.encode(_bundle(_entry(4), _entry(0)), seq=1), nan_in(1))  # 0's entry
+    for receiver in (None, 0):
+        with pytest.raises(DecodeError) as e:
+            wire.decode(bad, receiver=receiver)
+        assert e.value.reason == "nonfinite"
+    assert [d.receiver for d in wire.decode(bad, receiver=4).msg.duals] == [4]
 
 
 def test_the_retired_per_receiver_dual_is_not_decoded() -> None:

@@ -396,10 +396,14 @@ def zenoh_peer_config(address: str, *, lease_ms: int = 1000, port: int = ZENOH_P
             "gossip": {"enabled": True, "multihop": False,
                        "autoconnect": {"peer": ["router", "peer"]}},
         },
-        "transport": {"link": {"tx": {
-            "lease": int(lease_ms), "keep_alive": 4,
-            "queue": {"congestion_control": {"drop": {"wait_before_drop": 20000}}},
-        }}},
+        "transport": {
+            # hosts share no memory (the namespaces do share one /dev/shm): as zenoh_transport.default_config
+            "shared_memory": {"enabled": False},
+            "link": {"tx": {
+                "lease": int(lease_ms), "keep_alive": 4,
+                "queue": {"congestion_control": {"drop": {"wait_before_drop": 20000}}},
+            }},
+        },
     }
     return "// written by swarm-sim launch --netns\n" + json.dumps(cfg, indent=2) + "\n"
 

@@ -46,6 +46,7 @@ def test_zenoh_config_has_no_endpoints_of_others():
     assert cfg["listen"]["endpoints"] == ["tcp/10.1.2.11:7447"]
     assert cfg["scouting"]["multicast"]["enabled"] and cfg["scouting"]["multicast"]["interface"] == "radio0"
     assert cfg["transport"]["link"]["tx"]["lease"] == 20000
+    assert cfg["transport"]["shared_memory"]["enabled"] is False
 
 
 def test_netem_from_radio_and_commands():

@@ -885,8 +885,9 @@ def _d_ids(v: object, name: str) -> tuple[int, ...]:
     return tuple(_d_int(i, name, 0, MAX_AGENTS - 1) for i in _d_list(v, name))
 
 
-def _d_arr(v: object, name: str, rows: tuple[int, int] | None) -> np.ndarray:
-    """A read-only float64 array from ``[shape, bytes]``; checked before any allocation."""
+def _arr_parts(v: object, name: str, rows: tuple[int, int] | None) -> tuple[tuple, bytes]:
+    """(shape, bytes) of a ``[shape, bytes]`` array, checked for shape and size: (2,) when
+    ``rows`` is None, else (H, 2) with H in ``rows``."""
     shape_l, data = _d_list(v, name, 2)
     shape = _d_list(shape_l, f"{name} shape", max_len=2)
     if rows is None:
@@ -905,11 +906,17 @@ def _d_arr(v: object, name: str, rows: tuple[int, int] | None) -> np.ndarray:
     count = 2 if rows is None else shape[0] * 2
     if not isinstance(data, bytes) or len(data) != 8 * count:
         raise _bad(f"{name}: expected {8 * count} bytes of float64", "shape")
+    return tuple(shape), data
+
+
+def _d_arr(v: object, name: str, rows: tuple[int, int] | None) -> np.ndarray:
+    """A read-only float64 array from ``[shape, bytes]``; checked before any allocation."""
+    shape, data = _arr_parts(v, name, rows)
     # a read-only view of the payload's bytes (no copy on a little-endian machine)
     a = np.frombuffer(data, dtype="<f8")
     if not _LITTLE_ENDIAN:
         a = a.astype(np.float64)
-    a = a.reshape(tuple(shape))
+    a = a.reshape(shape)
     # a finite sum proves every element finite (NaN and inf propagate); only a sum that is not
     # finite (a bad element, or finite ones overflowing) needs the element-wise look
     if not math.isfinite(float(np.add.reduce(a, axis=None))) and not np.isfinite(a).all():
@@ -977,21 +984,6 @@ def _d_inputs(v: object) -> UpdateInputs:
     )
 
 
-def _check_arr(v: object, name: str, rows: tuple[int, int]) -> int:
-    """The rows of an (H, 2) ``[shape, bytes]`` array checked for shape and size only (no array
-    made, no finiteness check): for the parts of a message the receiver will not use."""
-    shape_l, data = _d_list(v, name, 2)
-    shape = _d_list(shape_l, f"{name} shape", max_len=2)
-    if (len(shape) != 2 or shape[1] != 2 or isinstance(shape[0], bool)
-            or not isinstance(shape[0], int) or not rows[0] <= shape[0] <= rows[1]):
-        raise _bad(
-            f"{name}: shape {shape}, expected [H, 2] with {rows[0]} <= H <= {rows[1]}", "shape"
-        )
-    if not isinstance(data, bytes) or len(data) != 16 * shape[0]:
-        raise _bad(f"{name}: expected {16 * shape[0]} bytes of float64", "shape")
-    return shape[0]
-
-
 def _decode_body(cls: type, sender: int, t_s: float, body: object,
                  receiver: int | None = None) -> object:
     H = (1, MAX_HORIZON)
@@ -1034,8 +1026,9 @@ def _decode_body(cls: type, sender: int, t_s: float, body: object,
                 raise _bad("duals: two entries for one receiver", "schema")
             receivers.add(r)
             if receiver is not None and r != receiver:  # another vehicle's: shapes only
-                if _check_arr(f[1], "z_m", H) != _check_arr(f[2], "lam", H):
-                    raise _bad("z_m and lam shapes differ", "shape")
+                z_shape, lam_shape = _arr_parts(f[1], "z_m", H)[0], _arr_parts(f[2], "lam", H)[0]
+                if z_shape != lam_shape:
+                    raise _bad(f"z_m shape {z_shape} and lam shape {lam_shape} differ", "shape")
                 continue
             z = _d_arr(f[1], "z_m", H)
             lam = _d_arr(f[2], "lam", H)

@@ -397,7 +397,8 @@ def zenoh_peer_config(address: str, *, lease_ms: int = 1000, port: int = ZENOH_P
                        "autoconnect": {"peer": ["router", "peer"]}},
         },
         "transport": {
-            # hosts share no memory (the namespaces do share one /dev/shm): as zenoh_transport.default_config
+            # hosts share no memory (the namespaces do share one /dev/shm), as in
+            # zenoh_transport.default_config
             "shared_memory": {"enabled": False},
             "link": {"tx": {
                 "lease": int(lease_ms), "keep_alive": 4,

@@ -273,18 +273,13 @@ def key_difference(a: Sequence[tuple[int, int]], b: Sequence[tuple[int, int]]) -
 SCALAR_MAX = 8
 
 
-class _ScalarRects:
-    """The obstacles' points, reaches and ids of a :class:`ClassRelation` as Python floats."""
+_ScalarRects = tuple[tuple[float, float, float, int], ...]  # (x_m, y_m, reach_m, id) each
 
-    __slots__ = ("items",)
 
-    def __init__(self, items: tuple[tuple[float, float, float, int], ...]) -> None:
-        self.items = items  # (x_m, y_m, reach_m, obstacle_id) per obstacle
-
-    @classmethod
-    def of(cls, xi: np.ndarray, reach: np.ndarray, ids: np.ndarray) -> _ScalarRects:
-        return cls(tuple((float(x), float(y), float(r), int(k))
-                         for (x, y), r, k in zip(xi, reach, ids, strict=True)))
+def _scalar_rects(xi: np.ndarray, reach: np.ndarray, ids: np.ndarray) -> _ScalarRects:
+    """A :class:`ClassRelation`'s obstacle points, reaches and ids as Python numbers."""
+    return tuple((float(x), float(y), float(r), int(k))
+                 for (x, y), r, k in zip(xi, reach, ids, strict=True))
 
 
 def _triangle_key(rects: _ScalarRects, p0, p1, p2, margin_m: float, axis_m) -> dict[int, int]:
@@ -300,13 +295,11 @@ def _triangle_key(rects: _ScalarRects, p0, p1, p2, margin_m: float, axis_m) -> d
     left0, left1 = -ax1, ax0
     segs = []
     for s in range(3):
-        a0, a1 = xs[s], ys[s]
-        d0, d1 = xs[(s + 1) % 3] - a0, ys[(s + 1) % 3] - a1
-        dd = d0 * d0 + d1 * d1
-        segs.append((a0, a1, xs[(s + 1) % 3], ys[(s + 1) % 3], d0, d1, dd,
-                     (d0 * left1 - d1 * left0) >= 0.0))
+        a0, a1, b0, b1 = xs[s], ys[s], xs[(s + 1) % 3], ys[(s + 1) % 3]
+        d0, d1 = b0 - a0, b1 - a1
+        segs.append((a0, a1, b0, b1, d0, d1, d0 * d0 + d1 * d1, (d0 * left1 - d1 * left0) >= 0.0))
     out: dict[int, int] = {}
-    for x, y, r, oid in rects.items:
+    for x, y, r, oid in rects:
         if not (x + r >= lo_x and y + r >= lo_y and x - r <= hi_x and y - r <= hi_y):
             continue
         total = 0.0
@@ -364,7 +357,7 @@ class ClassRelation:
         if self._rects is None:
             rects = _rects(self.obstacles, self._cache)
             self._rects = (rects.centers_at(self.t_s), rects.radius_m, rects.ids)
-            self._scalar = _ScalarRects.of(*self._rects) if len(rects) <= SCALAR_MAX else None
+            self._scalar = _scalar_rects(*self._rects) if len(rects) <= SCALAR_MAX else None
         if self._scalar is not None:
             return _triangle_key(self._scalar, pos_j, self.goal, pos_i, self.margin, self.axis)
         path = np.vstack([np.reshape(pos_j, (1, 2)), self.goal[None, :], np.reshape(pos_i, (1, 2))])

@@ -342,8 +342,8 @@ def open_transport(
 
     Explicit ``listen``/``connect`` endpoints are applied on top of the file, and without a file
     replace the plan's; with ``base_port`` None there is no plan (only the explicit endpoints).
-    ``lease_ms``, ``lossless`` and ``hear_own`` as in :meth:`ZenohTransport.open`. ConfigError if the role,
-    the ports or the file are not usable or the session cannot be opened.
+    ``lease_ms``, ``lossless`` and ``hear_own`` as in :meth:`ZenohTransport.open`. ConfigError
+    if the role, the ports or the file are not usable or the session cannot be opened.
     """
     if not config_file and base_port is not None:
         plan_listen, plan_connect = mesh_endpoints(base_port, count, role)

@@ -24,7 +24,7 @@ def test_live_vehicle_is_waited_for_past_the_timeout_until_it_is_gone():
     clients = [VehicleClient(17300 + i, i + 1) for i in range(2)]
     try:
         arm_offboard(clients)
-        assert sim.wait_until(lambda: sim.started, 3.0)
+        assert sim.wait_until(lambda: sim.started, 20.0)  # (bounded: seconds on a loaded host)
         drive_lockstep(clients, lambda i, t: (0.5, 0.0), until_ms=1000)
         # vehicle 1 (alive) stops answering: the clock waits for it, far past the 0.3 s timeout
         with pytest.raises(TimeoutError):

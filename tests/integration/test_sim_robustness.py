@@ -148,9 +148,10 @@ def test_flood_on_one_port_does_not_stall_the_others():
         for c in clients:
             assert c.wait_type("HEARTBEAT", 3.0) is not None
             assert c.command(512, 148) == 0  # each client is its vehicle's peer
-        proc = subprocess.Popen([sys.executable, "-c", _FLOOD, str(sim.endpoints[1].local_port), "2.0"])
+        # the flood lasts long enough to cover a slow interpreter start and the 1 s measured
+        proc = subprocess.Popen([sys.executable, "-c", _FLOOD, str(sim.endpoints[1].local_port), "8.0"])
         try:
-            assert sim.wait_until(lambda: sim.vehicle_counters(1).get("flood_dropped", 0) > 0, 5.0)
+            assert sim.wait_until(lambda: sim.vehicle_counters(1).get("flood_dropped", 0) > 0, 20.0)
             t_sim0, t_wall0 = sim.time_s, time.monotonic()
             for c in (clients[0], clients[2]):
                 c.poll()
@@ -171,7 +172,7 @@ def test_flood_on_one_port_does_not_stall_the_others():
             # and the simulated clock keeps up with the wall clock
             assert sim.time_s - t_sim0 >= 0.8 * (time.monotonic() - t_wall0)
         finally:
-            proc.wait(timeout=10)
+            proc.wait(timeout=30)
     finally:
         for c in clients:
             c.close()

@@ -158,6 +158,7 @@ _ACK_NAMES = {
 }
 _ACK_ACCEPTED = 0
 _ACK_TEMPORARILY_REJECTED = 1
+_ACK_DENIED = 2
 _ACK_IN_PROGRESS = 5
 
 _UINT32_MAX = 2**32 - 1
@@ -702,17 +703,22 @@ class Autopilot:
             return (one, float(number)), lambda: self._custom_mode == number
         raise AutopilotError(f"set_mode: unknown autopilot flavour, cannot name mode {mode_name!r}")
 
-    def _set_mode_until(self, mode_name: str, deadline: float) -> None:
+    def _set_mode_until(self, mode_name: str, deadline: float, *,
+                        retry_denied: bool = False) -> None:
         params, done = self._mode_command(mode_name)
-        self._command_until(f"switch to {mode_name}", mavlink.MAV_CMD_DO_SET_MODE, params, done, deadline)
+        self._command_until(f"switch to {mode_name}", mavlink.MAV_CMD_DO_SET_MODE, params, done,
+                            deadline, retry_denied=retry_denied)
 
     def _control_and_arm(self, mode_name: str, deadline: float) -> None:
         """Switch to ``mode_name`` and arm, both holding at the end. Should the autopilot leave
         the mode meanwhile (an offboard watchdog fires when this process is starved of CPU and
         its setpoint stream stalls for a moment: seen on a heavily loaded machine), ask again
-        until ``deadline`` instead of waiting for it to come back by itself."""
+        until ``deadline`` instead of waiting for it to come back by itself. A switch the
+        autopilot denies is asked for again until ``deadline`` too: PX4 denies OFFBOARD while
+        the setpoint stream has paused (the same starved moment, before the switch), and the
+        stream goes on meanwhile."""
         while True:
-            self._set_mode_until(mode_name, deadline)
+            self._set_mode_until(mode_name, deadline, retry_denied=True)
             self._arm(deadline)
             if self._in_control():
                 return
@@ -988,10 +994,13 @@ class Autopilot:
         deadline: float,
         *,
         accept_on_ack: bool = False,
+        retry_denied: bool = False,
     ) -> None:
         """Send ``command`` (resent every second with a rising confirmation) until ``done()``
         holds on a HEARTBEAT received after the first send (or, with ``accept_on_ack``, until
-        it is ACCEPTED). Raises AutopilotError on a refusing COMMAND_ACK or at ``deadline``."""
+        it is ACCEPTED). Raises AutopilotError on a refusing COMMAND_ACK or at ``deadline``;
+        with ``retry_denied`` a DENIED one is counted (``control_retries``), logged and the
+        command sent again at the next resend, until ``deadline`` (then the refusal is raised)."""
         self._acks.pop(command, None)
         hb_at_send = self._hb_count
         self._texts_since = len(self._statustexts)
@@ -1007,7 +1016,10 @@ class Autopilot:
             result = self._acks.pop(command, None)
             if result is not None:
                 last_result = result
-                if result not in (_ACK_ACCEPTED, _ACK_IN_PROGRESS, _ACK_TEMPORARILY_REJECTED):
+                if retry_denied and result == _ACK_DENIED:
+                    self.counters["control_retries"] += 1
+                    log.warning("%s denied (it said %r); asking again", what, self._fresh_texts())
+                elif result not in (_ACK_ACCEPTED, _ACK_IN_PROGRESS, _ACK_TEMPORARILY_REJECTED):
                     raise AutopilotError(self._refusal(what, result))
                 if accept_on_ack and result == _ACK_ACCEPTED:
                     return
@@ -1019,7 +1031,7 @@ class Autopilot:
                 )
             remaining = deadline - self._clock()
             if remaining <= 0:
-                if last_result == _ACK_TEMPORARILY_REJECTED:
+                if last_result in (_ACK_TEMPORARILY_REJECTED, _ACK_DENIED):
                     raise AutopilotError(self._refusal(what, last_result))
                 ack = "no COMMAND_ACK" if last_result is None else f"ACK {_ACK_NAMES.get(last_result, last_result)}"
                 raise AutopilotError(

@@ -207,6 +207,52 @@ def test_start_control_asks_again_when_the_autopilot_leaves_the_mode_while_armin
     assert ap.counters["control_retries"] == 1
 
 
+def test_start_control_asks_again_when_offboard_is_denied_for_want_of_setpoints(rig):
+    """PX4 denies OFFBOARD while the companion's setpoint stream has paused (a starved process on
+    a loaded machine, before the switch): taking control asks again, with the stream going on,
+    instead of giving up on the first refusal."""
+    r = rig("px4")
+    model = r.sim.endpoints[0].autopilot
+    set_mode, denied = model.set_mode_px4, []
+
+    def deny_offboard_once(main, sub, t_s):
+        if (main, sub) == (6, 0) and not denied:
+            denied.append(t_s)
+            model._setpoint_t_s = None  # as if the stream had stopped
+        return set_mode(main, sub, t_s)
+
+    model.set_mode_px4 = deny_offboard_once
+    ap = r.ap
+    ap.connect(5.0)
+    ap.request_rates(50.0)
+    ap.start_control(timeout_s=10.0, prestream_s=0.3)
+    st = ap.status()
+    assert len(denied) == 1
+    assert st.armed and st.in_control and st.mode_name == "OFFBOARD"
+    assert ap.counters["control_retries"] == 1
+
+
+def test_start_control_gives_up_on_a_denied_offboard_at_its_deadline(rig):
+    """A switch the autopilot keeps denying ends at the deadline, with the refusal named."""
+    r = rig("px4")
+    model = r.sim.endpoints[0].autopilot
+    set_mode = model.set_mode_px4
+
+    def never_offboard(main, sub, t_s):
+        if (main, sub) == (6, 0):
+            model._setpoint_t_s = None
+        return set_mode(main, sub, t_s)
+
+    model.set_mode_px4 = never_offboard
+    ap = r.ap
+    ap.connect(5.0)
+    ap.request_rates(50.0)
+    with pytest.raises(AutopilotError, match=r"DENIED.*no setpoints"):
+        ap.start_control(timeout_s=2.5, prestream_s=0.3)
+    assert ap.counters["control_retries"] >= 2
+    assert not ap.status().in_control
+
+
 @pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
 def test_setpoints_are_sanitised_before_they_leave(rig, flavour):
     r = rig(flavour)

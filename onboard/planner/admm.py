@@ -43,6 +43,46 @@ DEFAULT_OBSTACLE_SLOTS = 3
 DEFAULT_SEPARATION_SLOTS = 4
 
 
+# where two plans are nearer than the clearance, a normal that turns by less than this from the
+# step before (45 degrees) is still taken from the plans: the other is passed by, not through
+_NEAR_TURN_COS = math.sqrt(0.5)
+
+
+def separation_normals(diff_m: np.ndarray, dist_m: np.ndarray, clearance_m: float,
+                       fallback: np.ndarray) -> np.ndarray:
+    """Unit normals (N, 2) of the separation rows from another vehicle at steps 1..N.
+
+    ``diff_m`` (H, 2) is my linearisation plan minus the other's plan [m] at steps 0..N (step 0:
+    my measured position), ``dist_m`` (H,) its length. Each row keeps me on my side of the
+    plane through the other's plan point with this normal, ``clearance_m`` out. The normal is
+    the direction from the other's plan point to mine, but it must not flip across the other:
+    two plans that pass through each other (a crossing bought with slack in an earlier
+    iteration) would give the later steps normals pointing the other way, and the rows would
+    then pull each vehicle on through the other instead of back. So it is followed from step 0
+    (the sides as they are now), step by step: a step's own direction is taken when the plans
+    are at least the clearance apart and it turns by less than 90 degrees from the step before,
+    or when they are nearer and it turns by less than 45 degrees; otherwise the normal of the
+    step before is kept. (``fallback``: the normal where two points coincide at step 0.)
+    """
+    safe = np.maximum(dist_m, 1e-6)[:, None]
+    unit = diff_m / safe
+    own = unit[1:]
+    prev = unit[:-1]
+    # the common case: no step turns by 45 degrees or more from the step before
+    if dist_m[0] > 1e-6 and np.all(np.sum(own * prev, axis=1) >= _NEAR_TURN_COS) and np.all(
+            dist_m[1:] > 1e-6):
+        return own.copy()
+    out = np.empty_like(own)
+    n_prev = unit[0] if dist_m[0] > 1e-6 else np.asarray(fallback, dtype=float)
+    for k in range(own.shape[0]):
+        d = float(dist_m[k + 1])
+        turn = float(own[k] @ n_prev)
+        if d > 1e-6 and (turn >= _NEAR_TURN_COS or (d >= clearance_m and turn > 0.0)):
+            n_prev = own[k]
+        out[k] = n_prev
+    return out
+
+
 def _shift_rows(arr: np.ndarray, s: int, *, extrapolate: bool) -> np.ndarray:
     """Drop the first ``s`` rows and fill the tail linearly (or by repeating the last row)."""
     H = arr.shape[0]
@@ -309,10 +349,8 @@ class AdmmAgent:
         for slot, k in enumerate(order[: normals.shape[0]]):
             j = ids[k]
             q = plans[k, 1:]
-            dk = dist[k, 1:]
             fallback = np.array([1.0, 0.0]) if self.agent_id < j else np.array([-1.0, 0.0])
-            n = np.where(dk[:, None] > 1e-6, diff[k, 1:] / np.maximum(dk, 1e-6)[:, None],
-                         fallback)
+            n = separation_normals(diff[k], dist[k], self.vehicle_clearance_m, fallback)
             normals[slot] = n
             rhs[slot] = n[:, 0] * q[:, 0] + n[:, 1] * q[:, 1] + self.vehicle_clearance_m
             age = self._age_s.get(j, 0.0)

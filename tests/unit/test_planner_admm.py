@@ -5,7 +5,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from onboard.planner.admm import AdmmAgent
+from onboard.planner.admm import AdmmAgent, separation_normals
 from onboard.planner.central import formation_violation, joint_cost, solve_central
 from onboard.planner.metrics import neighbour_set
 from onboard.scenario import load_scenario
@@ -166,3 +166,62 @@ def test_rejects_non_finite_state():
         a.begin_step(0, 0.0, [np.nan, 0.0], [0.0, 0.0], (), {})
     with pytest.raises(ValueError, match="backend"):
         AdmmAgent(0, sc.planner, sc.vehicles, backend="nope")
+
+
+def _normals_of(mine, other, clearance=0.75):
+    diff = np.asarray(mine, dtype=float) - np.asarray(other, dtype=float)
+    return separation_normals(diff, np.hypot(diff[:, 0], diff[:, 1]), clearance,
+                              np.array([1.0, 0.0]))
+
+
+def test_separation_normals_do_not_flip_where_the_plans_pass_through_each_other():
+    """Two plans that cross (head on, 1 m/step closing, through each other at step 2) keep the
+    sides of step 0 at every step: the rows push each vehicle back, not on through the other."""
+    k = np.arange(6)[:, None]
+    mine = np.hstack([0.5 * k, 0.1 * k])  # east, drifting north
+    other = np.hstack([2.0 - 0.5 * k, np.zeros_like(k, dtype=float)])  # west
+    n = _normals_of(mine, other)
+    assert n.shape == (5, 2)
+    assert np.all(n[:, 0] < -0.9), n  # I stay west of the other throughout
+    # the naive normals (the direction between the plan points) flip from step 3 on
+    diff = mine - other
+    naive = diff[1:] / np.hypot(diff[1:, 0], diff[1:, 1])[:, None]
+    assert np.all(naive[2:, 0] > 0.0)
+
+
+def test_separation_normals_follow_a_plan_that_goes_round_the_other():
+    """Passing by at the clearance or more, the normal turns with the plans (20 degrees a step)."""
+    ang = np.radians(20.0) * np.arange(8)
+    mine = np.column_stack([np.cos(ang), np.sin(ang)])
+    other = np.zeros((8, 2))
+    n = _normals_of(mine, other)
+    np.testing.assert_allclose(n, mine[1:], atol=1e-12)
+
+
+def test_separation_normals_pick_up_the_plans_again_after_a_close_pass_on_the_same_side():
+    """Nearer than the clearance but turning gently, the plans' own directions are kept; a step
+    where the points coincide keeps the step before's normal instead of a fixed fallback."""
+    mine = np.array([[0.0, 1.0], [0.0, 0.6], [0.1, 0.5], [0.0, 0.0], [0.0, 0.9]])
+    other = np.zeros((5, 2))
+    n = _normals_of(mine, other)
+    np.testing.assert_allclose(n[0], [0.0, 1.0])
+    np.testing.assert_allclose(n[1], np.array([0.1, 0.5]) / np.hypot(0.1, 0.5))
+    np.testing.assert_allclose(n[2], n[1])  # coincident points: held
+    np.testing.assert_allclose(n[3], [0.0, 1.0])
+
+
+def test_an_agent_plans_back_to_its_side_of_a_plan_that_crossed_it():
+    """A neighbour's plan that runs through this vehicle's own warm plan: the separation rows
+    keep the vehicle on the side where it is now at every step (cold start, hold plan)."""
+    sc = load_scenario("empty", count=2)
+    agent = AdmmAgent(0, sc.planner, sc.vehicles)
+    agent.set_goal([10.0, 0.0])
+    H = agent.N + 1
+    t = np.arange(H)[:, None] * agent.ts
+    other = np.hstack([3.0 - 1.5 * t, np.zeros_like(t)])  # straight through where I hover
+    agent.begin_step(0, 0.0, [0.0, 0.0], [0.0, 0.0], (), {1: other})
+    plan = agent.predict()
+    pos = np.asarray(plan.positions_m)
+    # the other comes from the east: at every step I am west of it, or have stepped aside
+    gap = np.hypot(*(pos - other).T)
+    assert np.all(gap[1:] >= agent.vehicle_clearance_m - 0.2), gap

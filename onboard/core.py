@@ -187,6 +187,8 @@ class _Update:
     obstacles: tuple[Obstacle, ...] = ()
     world_t_s: float | None = None
     proposal: tuple[int, ...] = ()
+    # whom this step's later x and every duals bundle are sent to (empty: every vehicle)
+    recipients: tuple[int, ...] = ()
     iteration: int = 0
     iterations: int = 0
     expect: frozenset[int] = frozenset()
@@ -259,6 +261,9 @@ class AgentCore:
         # while held: j -> (own hold point - j's), the formation the vehicles brake into
         self.hold_offsets: dict[int, np.ndarray] = {}
         self._hold_started = False  # a hold began at this update: its offsets are still due
+        # this vehicle's neighbour proposals of the last keep_neighbour_steps + 1 steps: another
+        # vehicle may decide the pair from any x of that window (see _recipients)
+        self._proposals: dict[int, tuple[int, ...]] = {}
         self._phase = _Phase.IDLE
         self._u: _Update | None = None
 
@@ -408,6 +413,9 @@ class AgentCore:
         for j in self.lost_agents:
             others[j] = self._lost_path(j, u.t_s)
         u.proposal = self._propose_neighbours(u.pos_m, set(self.group_members))
+        self._proposals[u.step] = u.proposal
+        for k in [k for k in self._proposals if k < u.step - self.cfg.keep_neighbour_steps]:
+            del self._proposals[k]
         self.planner.begin_step(u.step, u.t_s, u.pos_m, u.vel_mps, u.obstacles, others, ages)
         first = self.updates == 0
         u.iterations = self.cfg.admm_iterations + (self.cfg.init_iterations if first else 0)
@@ -420,7 +428,8 @@ class AgentCore:
         x = self.planner.predict()
         msg = wire.AdmmX(sender=self.id, t_s=x.t_s, step=x.step, iteration=x.iteration,
                          positions_m=x.positions_m, proposed_neighbours=u.proposal,
-                         group_id=self.group_id)
+                         group_id=self.group_id,
+                         recipients=u.recipients if u.iteration > 0 else ())
         peers = self.heard if u.iteration == 0 else set(self.neighbours)
         u.expect = frozenset(peers - {self.id})
         return Outgoing((msg,), u.expect)
@@ -440,11 +449,13 @@ class AgentCore:
                 self.plan_times[j] = (float(m.t_s), int(m.iteration))
         if u.iteration == 0:
             self._set_neighbours(u.proposal, got)
+            u.recipients = self._recipients(u, got)
         self.planner.receive_x({j: m for j, m in got.items() if j in self.neighbours})
         duals = self.planner.coordinate()
         u.expect = frozenset(self.neighbours)
         bundle = wire.AdmmDuals(sender=self.id, t_s=u.t_s, step=u.step, iteration=u.iteration,
-                                duals=tuple(duals[j] for j in sorted(duals)))
+                                duals=tuple(duals[j] for j in sorted(duals)),
+                                recipients=u.recipients)
         return Outgoing((bundle,), u.expect)
 
     def duals_arrived(self, duals: Mapping[int, wire.AdmmDuals]) -> None:
@@ -626,6 +637,23 @@ class AgentCore:
         nbrs = {j for j, m in xs.items() if j in mine or self.id in set(m.proposed_neighbours)}
         self.neighbours = tuple(sorted(nbrs))
         self.planner.set_neighbours({j: self._offset(j) for j in self.neighbours})
+
+    def _recipients(self, u: _Update, xs: Mapping[int, wire.AdmmX]) -> tuple[int, ...]:
+        """Whom this step's later x and its duals go to: every vehicle that may count this
+        one as its neighbour. Vehicle j decides the pair from this vehicle's proposal in the x
+        it uses (this step's, or an older one within ``keep_neighbour_steps``) and from its
+        own proposal. So j is left out only when its x of this step came (its proposal known)
+        and does not propose this vehicle, and no proposal of this vehicle in the window
+        names j; every other vehicle of the swarm, heard or not, is a recipient. A vehicle
+        that counts this one as its neighbour therefore always gets its messages (and a wait
+        for them ends), while in a swarm that hears itself well each vehicle gets the later
+        x and the duals of its neighbours only (``wire.vehicle_admm_keys``)."""
+        named = set().union(*map(set, self._proposals.values()))
+        left_out = {j for j, m in xs.items()
+                    if m.step == u.step and self.id not in m.proposed_neighbours
+                    and j not in named}
+        everyone = set(range(self.scenario.vehicles.count)) | set(self.last_positions) | set(xs)
+        return wire.fit_recipients(self.id, everyone - left_out)
 
     def _offset(self, j: int) -> np.ndarray:
         if self.held and j in self.hold_offsets:

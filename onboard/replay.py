@@ -268,6 +268,11 @@ class _Judge:
 
 
 def _difference(k: int, msg: object, ref: object, tol: float) -> Difference | None:
+    if (isinstance(msg, (wire.AdmmX, wire.AdmmDuals)) and type(ref) is type(msg)
+            and ref.recipients and tuple(msg.recipients) != tuple(ref.recipients)):
+        # (a recording made before messages were addressed has none to compare)
+        return Difference(k, f"{wire.KIND_OF_TYPE[type(msg)]} iteration {msg.iteration}",
+                          f"sent to {list(msg.recipients)}, recorded to {list(ref.recipients)}")
     if isinstance(msg, wire.AdmmX) and isinstance(ref, wire.AdmmX):
         ok, err = _close(msg.positions_m, ref.positions_m, tol)
         if not ok:

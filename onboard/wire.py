@@ -25,14 +25,23 @@ A body is a msgpack array of the message's fields in a fixed order (sender and t
 the envelope). A field added later, with a default, is appended at the end and the decoder also
 accepts the shorter body of an older sender (AdmmX neighbour proposal and group, Telemetry
 members, the inputs of the update and the members of its assignment, and of the inputs the
-operator command flown). Operator commands (:class:`Command` on ``gs/cmd``, answered by
+operator command flown, the recipients of AdmmX and AdmmDuals). Operator commands (:class:`Command` on ``gs/cmd``, answered by
 :class:`CommandAck` on ``agent/<i>/cmd_ack``) are judged by :mod:`onboard.commands`. ``encode`` refuses (EncodeError) anything ``decode`` would refuse: nothing non-finite
 or mis-shaped is ever sent.
+
+Addressed messages. The x of the later ADMM iterations and the duals bundles name their
+``recipients`` (the vehicles that may count the sender as a neighbour, chosen by
+:class:`onboard.core.AgentCore`) in the key, as a chunk ``_3_7_12_`` after ``/to/``, and,
+signed, in the body; an empty list (the plain key) is every vehicle. A vehicle subscribes to
+the plain keys and to the keys that name it (:func:`vehicle_admm_keys`, with Zenoh's in-chunk
+wildcard ``$*``), so Zenoh hands an addressed message to its recipients only; ground tools
+take every key (:func:`sub_keys`). The key must agree with the body (:func:`key_matches_message`).
 """
 
 from __future__ import annotations
 
 import hashlib
+import itertools
 import math
 import re
 import sys
@@ -78,7 +87,9 @@ HEALTH_NOT_IN_CONTROL = 16
 
 @dataclass(frozen=True)
 class AdmmX:
-    """``agent/<i>/admm/x``: i -> neighbours; planned positions x_i over the horizon (H, 2)."""
+    """``agent/<i>/admm/x[/to/_<j>_<k>_]``: planned positions x_i over the horizon (H, 2); at
+    iteration 0 to every vehicle (the neighbour relation is settled from it), later to the
+    vehicles that may count i as a neighbour (``recipients``)."""
 
     sender: int
     t_s: float
@@ -89,6 +100,8 @@ class AdmmX:
     # the neighbour relation symmetric: j in N_i iff j proposes i or i proposes j
     proposed_neighbours: tuple[int, ...] = ()
     group_id: int = -1  # the group it flies in
+    # the vehicles it is addressed to (sorted; empty: every vehicle), see :func:`key_for`
+    recipients: tuple[int, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -107,13 +120,15 @@ class AdmmDual:
 
 @dataclass(frozen=True)
 class AdmmDuals:
-    """``agent/<i>/admm/duals``: i -> all; one per vehicle and ADMM iteration, carrying the
-    :class:`AdmmDual` for every vehicle i counts as its neighbour (possibly none).
+    """``agent/<i>/admm/duals[/to/_<j>_<k>_]``: one per vehicle and ADMM iteration, carrying
+    the :class:`AdmmDual` for every vehicle i counts as its neighbour (possibly none).
 
-    Broadcast, so that a vehicle waiting for i's duals learns that i has none for it: the two
-    may disagree about being neighbours when one of them lost the other's x, and a wait must
-    end as soon as every message that can come has come. Every entry has i's ``sender``,
-    ``t_s``, ``step`` and ``iteration``.
+    Sent to every vehicle that may count i as its neighbour (``recipients``, chosen by the
+    sender's :class:`~onboard.core.AgentCore`), not only to those i counts: the two may
+    disagree about being neighbours when one of them lost the other's x, and a vehicle waiting
+    for i's duals learns from the bundle that i has none for it (a wait ends as soon as every
+    message that can come has come). Every entry has i's ``sender``, ``t_s``, ``step`` and
+    ``iteration``.
     """
 
     sender: int
@@ -121,6 +136,9 @@ class AdmmDuals:
     step: int
     iteration: int
     duals: tuple[AdmmDual, ...] = ()
+    # the vehicles it is addressed to (sorted, every entry's receiver among them; empty: every
+    # vehicle), see :func:`key_for`
+    recipients: tuple[int, ...] = ()
 
     def for_receiver(self, j: int) -> AdmmDual | None:
         """The entry addressed to ``j``, if any."""
@@ -288,12 +306,19 @@ def key_state(swarm_id: str, i: int) -> str:
     return f"swarm/{swarm_id}/agent/{i}/state"
 
 
-def key_admm_x(swarm_id: str, i: int) -> str:
-    return f"swarm/{swarm_id}/agent/{i}/admm/x"
+def _to_chunk(recipients: tuple[int, ...]) -> str:
+    """The recipients chunk of an addressed key: ``_3_7_12_`` (ids in order)."""
+    return "_" + "_".join(str(int(r)) for r in recipients) + "_"
 
 
-def key_admm_duals(swarm_id: str, i: int) -> str:
-    return f"swarm/{swarm_id}/agent/{i}/admm/duals"
+def key_admm_x(swarm_id: str, i: int, recipients: tuple[int, ...] = ()) -> str:
+    base = f"swarm/{swarm_id}/agent/{i}/admm/x"
+    return f"{base}/to/{_to_chunk(recipients)}" if recipients else base
+
+
+def key_admm_duals(swarm_id: str, i: int, recipients: tuple[int, ...] = ()) -> str:
+    base = f"swarm/{swarm_id}/agent/{i}/admm/duals"
+    return f"{base}/to/{_to_chunk(recipients)}" if recipients else base
 
 
 def key_group(swarm_id: str, i: int) -> str:
@@ -333,6 +358,7 @@ def key_alive_any(swarm_id: str | None = None) -> str:
 # ---------------------------------------------------------------- limits and identifiers
 
 MAX_PAYLOAD_BYTES = 512 * 1024  # no payload, encoded or received, is larger
+MAX_KEY_CHARS = 256  # no key, made or parsed, is longer
 MAX_HORIZON = 256  # rows of any (H, 2) array
 MAX_AGENTS = 1000  # agent ids are 0 .. MAX_AGENTS - 1
 MAX_OBSTACLES = 2000
@@ -407,13 +433,15 @@ _SWARM_ID_RE = re.compile(r"[A-Za-z0-9_.\-]{1,64}")
 class ParsedKey:
     """A key of the wire contract split into its parts. ``agent_id`` is the publishing agent
     (for ``assign``: the receiving agent; for ``alive``: the token's id, None if not a number).
-    ``peer_id`` is unused (None) by the keys of this version."""
+    ``peer_id`` is unused (None) by the keys of this version. ``to``: the recipients of an
+    addressed ``admm/x`` or ``admm/duals`` key (empty: sent to every vehicle)."""
 
     swarm_id: str
     kind: str
     agent_id: int | None = None
     peer_id: int | None = None
     name: str = ""  # the raw last chunk of an ``alive`` key
+    to: tuple[int, ...] = ()
 
 
 def _parse_id(chunk: str, key_expr: str) -> int:
@@ -439,9 +467,29 @@ def parse_key(key_expr: str) -> ParsedKey:
     return parsed
 
 
+def _increasing(ids: tuple[int, ...] | list[int]) -> bool:
+    return all(a < b for a, b in itertools.pairwise(ids))
+
+
+_TO_CHUNK_RE = re.compile(r"_(?:(?:0|[1-9][0-9]{0,5})_)+")
+
+
+def _parse_to(chunk: str, key_expr: str) -> tuple[int, ...]:
+    """The recipients of an addressed key's last chunk (ids strictly increasing)."""
+    if not _TO_CHUNK_RE.fullmatch(chunk):
+        raise DecodeError(f"key {key_expr!r}: {chunk!r} is not a list of recipients",
+                          reason="key")
+    ids = tuple(int(c) for c in chunk[1:-1].split("_"))
+    if not _increasing(ids) or ids[-1] >= MAX_AGENTS:
+        raise DecodeError(f"key {key_expr!r}: recipients {chunk!r} not increasing ids below "
+                          f"{MAX_AGENTS}", reason="key")
+    return ids
+
+
 def _parse_key(key_expr: str) -> ParsedKey:
-    if not isinstance(key_expr, str) or len(key_expr) > 256:
-        raise DecodeError("key is not a string of at most 256 characters", reason="key")
+    if not isinstance(key_expr, str) or len(key_expr) > MAX_KEY_CHARS:
+        raise DecodeError(f"key is not a string of at most {MAX_KEY_CHARS} characters",
+                          reason="key")
     parts = key_expr.split("/")
     if len(parts) < 3 or parts[0] != "swarm" or not _SWARM_ID_RE.fullmatch(parts[1]):
         raise DecodeError(f"key {key_expr!r}: expected swarm/<swarm-id>/...", reason="key")
@@ -455,6 +503,9 @@ def _parse_key(key_expr: str) -> ParsedKey:
             return ParsedKey(sid, KIND_ADMM_X, i)
         if tail == ["admm", "duals"]:
             return ParsedKey(sid, KIND_ADMM_DUALS, i)
+        if len(tail) == 4 and tail[0] == "admm" and tail[2] == "to" and tail[1] in ("x", "duals"):
+            kind = KIND_ADMM_X if tail[1] == "x" else KIND_ADMM_DUALS
+            return ParsedKey(sid, kind, i, to=_parse_to(tail[3], key_expr))
         if tail == ["group"]:
             return ParsedKey(sid, KIND_GROUP, i)
         if tail == ["telemetry"]:
@@ -478,10 +529,13 @@ def key_for(swarm_id: str, msg: object) -> str:
     check_swarm_id(swarm_id)
     if isinstance(msg, AgentState):
         return key_state(swarm_id, msg.sender)
-    if isinstance(msg, AdmmX):
-        return key_admm_x(swarm_id, msg.sender)
-    if isinstance(msg, AdmmDuals):
-        return key_admm_duals(swarm_id, msg.sender)
+    if isinstance(msg, (AdmmX, AdmmDuals)):
+        make = key_admm_x if isinstance(msg, AdmmX) else key_admm_duals
+        key = make(swarm_id, msg.sender, tuple(msg.recipients))
+        if len(key) > MAX_KEY_CHARS:
+            raise EncodeError(f"key of {len(key)} characters, at most {MAX_KEY_CHARS}: too "
+                              "many recipients (fit_recipients)")
+        return key
     if isinstance(msg, GroupReport):
         return key_group(swarm_id, msg.sender)
     if isinstance(msg, Telemetry):
@@ -505,16 +559,19 @@ def key_matches_message(parsed: ParsedKey, msg: object) -> bool:
         return msg.receiver == parsed.agent_id
     if isinstance(msg, (WorldMsg, Command)):
         return True
+    if isinstance(msg, (AdmmX, AdmmDuals)) and msg.recipients != parsed.to:
+        return False
     return getattr(msg, "sender", None) == parsed.agent_id
 
 
 def sub_keys(swarm_id: str) -> dict[str, str]:
-    """Key expressions to subscribe to, by kind (wildcards over agents)."""
+    """Key expressions to subscribe to, by kind (wildcards over agents; the ``admm`` kinds
+    addressed to any vehicle or to all)."""
     r = key_root(check_swarm_id(swarm_id))
     return {
         KIND_STATE: f"{r}/agent/*/state",
-        KIND_ADMM_X: f"{r}/agent/*/admm/x",
-        KIND_ADMM_DUALS: f"{r}/agent/*/admm/duals",
+        KIND_ADMM_X: f"{r}/agent/*/admm/x/**",
+        KIND_ADMM_DUALS: f"{r}/agent/*/admm/duals/**",
         KIND_GROUP: f"{r}/agent/*/group",
         KIND_TELEMETRY: f"{r}/agent/*/telemetry",
         KIND_ASSIGN: f"{r}/gs/assign/*",
@@ -524,6 +581,30 @@ def sub_keys(swarm_id: str) -> dict[str, str]:
         KIND_COMMAND_ACK: f"{r}/agent/*/cmd_ack",
         "all": f"{r}/**",
     }
+
+
+def vehicle_admm_keys(swarm_id: str, i: int) -> tuple[str, ...]:
+    """What vehicle ``i`` subscribes to of the ADMM exchange: the x and duals sent to every
+    vehicle, and those addressed to it (``$*`` matches within the recipients chunk, so Zenoh
+    delivers an addressed message to its recipients only and no other vehicle spends anything
+    on it)."""
+    r = key_root(check_swarm_id(swarm_id))
+    me = f"to/$*_{int(i)}_$*"
+    return (f"{r}/agent/*/admm/x", f"{r}/agent/*/admm/x/{me}",
+            f"{r}/agent/*/admm/duals", f"{r}/agent/*/admm/duals/{me}")
+
+
+_LONGEST_SWARM_ID = "s" * 64
+
+
+def fit_recipients(sender: int, recipients: object) -> tuple[int, ...]:
+    """``recipients`` as a message's field: sorted distinct ids without ``sender``, or ``()``
+    (every vehicle) when they could make a key longer than ``MAX_KEY_CHARS`` (with the longest
+    swarm id)."""
+    ids = tuple(sorted({int(r) for r in recipients} - {int(sender)}))  # type: ignore[attr-defined]
+    if not ids or len(key_admm_duals(_LONGEST_SWARM_ID, sender, ids)) > MAX_KEY_CHARS:
+        return ()
+    return ids
 
 
 # ---------------------------------------------------------------- encoding
@@ -585,6 +666,14 @@ def _enc_ids(v: object, name: str) -> list[int]:
     return ids
 
 
+def _enc_recipients(v: object, sender: int) -> list[int]:
+    ids = _enc_ids(v, "recipients")
+    if not _increasing(ids) or sender in ids:
+        raise EncodeError(f"recipients {ids}: expected increasing ids without the sender "
+                          f"{sender}")
+    return ids
+
+
 def _enc_obstacle(o: Obstacle) -> list:
     return [
         _enc_int(o.obstacle_id, "obstacle_id"),
@@ -616,6 +705,7 @@ def _body(msg: object) -> list:
             _enc_arr(msg.positions_m, "positions_m", H),
             _enc_ids(msg.proposed_neighbours, "proposed_neighbours"),
             _enc_int(msg.group_id, "group_id"),
+            _enc_recipients(msg.recipients, msg.sender),
         ]
     if isinstance(msg, AdmmDuals):
         if len(msg.duals) > MAX_LIST:
@@ -634,10 +724,15 @@ def _body(msg: object) -> list:
             entries.append([_enc_int(d.receiver, "receiver", 0, MAX_AGENTS - 1), z, lam])
         if len({e[0] for e in entries}) != len(entries):
             raise EncodeError("duals: two entries for one receiver")
+        recipients = _enc_recipients(msg.recipients, msg.sender)
+        if recipients and not {e[0] for e in entries} <= set(recipients):
+            raise EncodeError(f"duals: entries for {sorted(e[0] for e in entries)}, not all "
+                              f"among the recipients {recipients}")
         return [
             _enc_int(msg.step, "step", 0),
             _enc_int(msg.iteration, "iteration", 0, 2**31 - 1),
             entries,
+            recipients,
         ]
     if isinstance(msg, GroupReport):
         hclass = [
@@ -885,6 +980,13 @@ def _d_ids(v: object, name: str) -> tuple[int, ...]:
     return tuple(_d_int(i, name, 0, MAX_AGENTS - 1) for i in _d_list(v, name))
 
 
+def _d_recipients(v: object, sender: int) -> tuple[int, ...]:
+    ids = _d_ids(v, "recipients")
+    if not _increasing(ids) or sender in ids:
+        raise _bad(f"recipients {list(ids)}: expected increasing ids without the sender", "schema")
+    return ids
+
+
 def _arr_parts(v: object, name: str, rows: tuple[int, int] | None) -> tuple[tuple, bytes]:
     """(shape, bytes) of a ``[shape, bytes]`` array, checked for shape and size: (2,) when
     ``rows`` is None, else (H, 2) with H in ``rows``."""
@@ -1003,7 +1105,9 @@ def _decode_body(cls: type, sender: int, t_s: float, body: object,
     if cls is AdmmX:
         if isinstance(body, list) and len(body) == 3:
             body = [*body, [], -1]  # without the optional neighbour proposal and group
-        b = _d_list(body, name, 5)
+        if isinstance(body, list) and len(body) == 5:
+            body = [*body, []]  # without the recipients: to every vehicle
+        b = _d_list(body, name, 6)
         return AdmmX(
             sender=sender,
             t_s=t_s,
@@ -1012,11 +1116,15 @@ def _decode_body(cls: type, sender: int, t_s: float, body: object,
             positions_m=_d_arr(b[2], "positions_m", H),
             proposed_neighbours=_d_ids(b[3], "proposed_neighbours"),
             group_id=_d_int(b[4], "group_id"),
+            recipients=_d_recipients(b[5], sender),
         )
     if cls is AdmmDuals:
-        b = _d_list(body, name, 3)
+        if isinstance(body, list) and len(body) == 3:
+            body = [*body, []]  # without the recipients: to every vehicle
+        b = _d_list(body, name, 4)
         step = _d_int(b[0], "step", 0)
         iteration = _d_int(b[1], "iteration", 0, 2**31 - 1)
+        recipients = _d_recipients(b[3], sender)
         duals = []
         receivers = set()
         for e in _d_list(b[2], "duals"):
@@ -1024,6 +1132,8 @@ def _decode_body(cls: type, sender: int, t_s: float, body: object,
             r = _d_int(f[0], "receiver", 0, MAX_AGENTS - 1)
             if r in receivers:
                 raise _bad("duals: two entries for one receiver", "schema")
+            if recipients and r not in recipients:
+                raise _bad(f"duals: an entry for {r}, not among the recipients", "schema")
             receivers.add(r)
             if receiver is not None and r != receiver:  # another vehicle's: shapes only
                 z_shape, lam_shape = _arr_parts(f[1], "z_m", H)[0], _arr_parts(f[2], "lam", H)[0]
@@ -1037,7 +1147,7 @@ def _decode_body(cls: type, sender: int, t_s: float, body: object,
             duals.append(AdmmDual(sender=sender, receiver=r, t_s=t_s, step=step,
                                   iteration=iteration, z_m=z, lam=lam))
         return AdmmDuals(sender=sender, t_s=t_s, step=step, iteration=iteration,
-                         duals=tuple(duals))
+                         duals=tuple(duals), recipients=recipients)
     if cls is GroupReport:
         b = _d_list(body, name, 7)
         hclass = tuple(

@@ -155,10 +155,13 @@ class SwarmBus:
         for kind in kinds:
             self._subs.append(self.transport.subscribe(keys[kind], self._on_sample))
         if self.subscribe_admm:
-            root = wire.key_root(self.swarm_id)
-            self._subs.append(self.transport.subscribe(keys[wire.KIND_ADMM_X], self._on_sample))
-            self._subs.append(
-                self.transport.subscribe(keys[wire.KIND_ADMM_DUALS], self._on_sample))
+            # a vehicle takes what is sent to every vehicle and what is addressed to it; any
+            # other process all of it
+            exprs = (wire.vehicle_admm_keys(self.swarm_id, self.self_id)
+                     if self._receiver is not None
+                     else (keys[wire.KIND_ADMM_X], keys[wire.KIND_ADMM_DUALS]))
+            for expr in exprs:
+                self._subs.append(self.transport.subscribe(expr, self._on_sample))
         root = wire.key_root(self.swarm_id)
         assign_expr = (
             keys[wire.KIND_ASSIGN]
@@ -266,6 +269,10 @@ class SwarmBus:
         msg = dec.msg
         if not wire.key_matches_message(parsed, msg):
             self._count("rejected_auth", "sender_mismatch")
+            return
+        if (parsed.to and self._receiver is not None and self._receiver not in parsed.to
+                and self._receiver != dec.sender):
+            self._count("malformed", "not_addressed")  # delivered although not addressed here
             return
         if not self._guard.accept(dec.sender, dec.seq):
             self._count("rejected_auth", "replay")

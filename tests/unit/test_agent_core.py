@@ -51,9 +51,10 @@ class Swarm:
     def __init__(self, sc=SC, drop: Drop | None = None) -> None:
         self.sc = sc
         self.drop: Drop = drop or (lambda *_: False)
-        self.cores = [AgentCore(i, sc) for i in range(N)]
+        self.n = n = sc.vehicles.count
+        self.cores = [AgentCore(i, sc) for i in range(n)]
         self.pos = sc.start_positions().copy()
-        self.vel = np.zeros((N, 2))
+        self.vel = np.zeros((n, 2))
         self.world: wire.WorldMsg | None = _world(sc)
         self.assignments: dict[int, wire.Assignment] = {}
         self.flown: list[tuple[np.ndarray, np.ndarray]] = []  # (pos, vel) at each update
@@ -69,6 +70,8 @@ class Swarm:
                  sent: Mapping[int, M]) -> dict[int, M]:
         box = self.boxes.setdefault((kind, receiver), {})
         for j, m in sent.items():
+            if getattr(m, "recipients", ()) and receiver not in m.recipients:
+                continue  # addressed to others: Zenoh never hands it to this vehicle
             if j != receiver and not self.drop(kind, j, receiver, k, it):
                 box[j] = m
         return {j: box[j] for j in sorted(expect) if j in box}  # type: ignore[misc]
@@ -84,8 +87,8 @@ class Swarm:
         self.states[k] = states
         for i, c in enumerate(cores):
             world = None if self.drop("world", wire.SIM_ID, i, k, 0) else self.world
-            c.states_arrived(self._deliver("state", k, 0, i, set(range(N)) - {i},
-                                           dict(enumerate(states))), range(N), world)
+            c.states_arrived(self._deliver("state", k, 0, i, set(range(self.n)) - {i},
+                                           dict(enumerate(states))), range(self.n), world)
         for it in range(cores[0].iterations):
             outs = [c.predict() for c in cores]
             self.xs[(k, it)] = sent = {i: o.messages[0] for i, o in enumerate(outs)}
@@ -279,6 +282,38 @@ def test_neighbours_that_disagree_still_exchange_one_message_each() -> None:
         # every vehicle expected at an iteration sent its bundle of that iteration
         assert all(sw.duals[(0, it)][j].iteration == it for j in range(N))
     assert 2 not in t0.neighbours or (2, 0, 0) not in t0.inputs.xs[0]
+
+
+def test_later_x_and_duals_go_to_every_vehicle_that_counts_the_sender_a_neighbour() -> None:
+    """Five vehicles with at most two proposed neighbours each, 25 % of the states and of the
+    first iteration's x lost at random (the Swarm delivers an addressed message to its
+    recipients only, as Zenoh does): whenever a vehicle counts j as its neighbour, it is among
+    the recipients of j's later x and duals of that step, so it gets them unless they are lost
+    and no wait hangs on a message never sent; and without loss the messages are addressed
+    (some vehicle is left out of some sender's recipients)."""
+    sc = load_scenario("tower", count=5, overrides=["planner.max_neighbours=2"])
+    rng = np.random.default_rng(3)
+    lost = {(kind, s, r, k): bool(rng.random() < 0.25) for kind in ("state", "x")
+            for s in range(5) for r in range(5) for k in range(4)}
+
+    def drop(kind: str, s: int, r: int, k: int, it: int) -> bool:
+        return it == 0 and lost.get((kind, s, r, k), False)
+
+    for sw in (Swarm(sc, drop).run(4), Swarm(sc).run(2)):
+        for k, tel in sw.telemetry.items():
+            for t in tel:
+                for j in t.neighbours:
+                    for it in range(1 if k else FIRST_ITERATIONS):
+                        to = sw.duals[(k, it)][j].recipients
+                        assert not to or t.sender in to, (k, it, j, t.sender)
+                    later = sw.xs.get((k, 1))
+                    if later is not None:
+                        assert not later[j].recipients or t.sender in later[j].recipients
+                # a neighbour's bundle was used at every iteration unless it was lost
+                assert {j for j, *_ in t.inputs.duals[0]} == set(t.neighbours)
+    clean = Swarm(sc).run(2)
+    assert any(b.recipients and len(b.recipients) < 4 for b in clean.duals[(1, 0)].values())
+    assert all(m.recipients == () for m in clean.xs[(1, 0)].values())  # x of iteration 0: all
 
 
 def test_lost_group_reports_split_the_view_only_after_the_window_and_the_hysteresis() -> None:

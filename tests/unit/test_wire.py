@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from dataclasses import replace
 
 import msgpack
 import numpy as np
@@ -11,6 +12,7 @@ import pytest
 from onboard import wire
 from onboard.auth import SwarmKey
 from onboard.errors import DecodeError
+from onboard.wire import EncodeError
 from onboard.world import Obstacle
 
 pytestmark = pytest.mark.unit
@@ -51,6 +53,7 @@ def sample_messages() -> list[object]:
             positions_m=rng.normal(size=(h, 2)),
             proposed_neighbours=(0, 3),
             group_id=4,
+            recipients=(0, 3, 7),
         ),
         wire.AdmmDuals(
             1,
@@ -63,6 +66,7 @@ def sample_messages() -> list[object]:
                 )
                 for j in (4, 0)  # in the sender's order, not sorted
             ),
+            recipients=(0, 4, 6),  # 6 may count 1 as its neighbour: it learns there is none
         ),
         wire.AdmmDuals(5, 0.6, step=3, iteration=0),  # no neighbour: an empty bundle
         wire.GroupReport(
@@ -191,6 +195,75 @@ def test_messages_of_an_older_peer_without_optional_fields_decode() -> None:
 
     dec = wire.decode(_repack(wire.encode(x, seq=1), old_x))
     assert dec.msg.proposed_neighbours == () and dec.msg.group_id == -1
+    assert dec.msg.recipients == ()
+
+
+def test_x_and_duals_of_a_sender_before_addressing_decode_as_sent_to_every_vehicle() -> None:
+    for cls, n in ((wire.AdmmX, 5), (wire.AdmmDuals, 3)):
+        msg = next(m for m in sample_messages() if isinstance(m, cls) and m.recipients)
+
+        def older(h: list, n: int = n) -> None:
+            del h[5][n:]
+
+        dec = wire.decode(_repack(wire.encode(msg, seq=1), older))
+        assert dec.msg.recipients == ()
+        assert wire.key_for("s", dec.msg) == wire.key_for("s", replace(msg, recipients=()))
+
+
+def test_addressed_keys_round_trip_and_match_only_their_message() -> None:
+    x = next(m for m in sample_messages() if isinstance(m, wire.AdmmX) and m.recipients)
+    d = next(m for m in sample_messages() if isinstance(m, wire.AdmmDuals) and m.recipients)
+    assert wire.key_for("s", x) == "swarm/s/agent/2/admm/x/to/_0_3_7_"
+    assert wire.key_for("s", d) == "swarm/s/agent/1/admm/duals/to/_0_4_6_"
+    for msg in (x, d):
+        parsed = wire.parse_key(wire.key_for("s", msg))
+        assert parsed.agent_id == msg.sender and parsed.to == msg.recipients
+        assert wire.key_matches_message(parsed, msg)
+        # the same message under its broadcast key, or another list: not its key
+        assert not wire.key_matches_message(wire.parse_key(wire.key_for("s", replace(
+            msg, recipients=()))), msg)
+        assert not wire.key_matches_message(wire.parse_key(wire.key_for("s", replace(
+            msg, recipients=msg.recipients[:-1]))), msg)
+
+
+@pytest.mark.parametrize("chunk", ["_", "__", "_3_3_", "_4_2_", "_01_", "3_4", "_3_x_",
+                                   "_1000_", "_-1_"])
+def test_a_malformed_recipients_chunk_is_refused(chunk: str) -> None:
+    with pytest.raises(DecodeError) as e:
+        wire.parse_key(f"swarm/s/agent/2/admm/x/to/{chunk}")
+    assert e.value.reason == "key"
+
+
+def test_recipients_are_checked_on_both_sides() -> None:
+    x = next(m for m in sample_messages() if isinstance(m, wire.AdmmX) and m.recipients)
+    d = next(m for m in sample_messages() if isinstance(m, wire.AdmmDuals) and m.recipients)
+    for bad in ((3, 0), (0, 0), (x.sender, 5)):
+        with pytest.raises(EncodeError):
+            wire.encode(replace(x, recipients=bad), seq=1)
+    with pytest.raises(EncodeError):  # an entry for 4, which is not a recipient
+        wire.encode(replace(d, recipients=(0, 6)), seq=1)
+
+    def unsorted(h: list) -> None:
+        h[5][5] = [7, 3]
+
+    def entry_outside(h: list) -> None:
+        h[5][3] = [0, 6]
+
+    for msg, edit in ((x, unsorted), (d, entry_outside)):
+        with pytest.raises(DecodeError) as e:
+            wire.decode(_repack(wire.encode(msg, seq=1), edit))
+        assert e.value.reason == "schema"
+
+
+def test_fit_recipients_sorts_drops_the_sender_and_falls_back_to_everyone() -> None:
+    assert wire.fit_recipients(3, [7, 1, 3, 1]) == (1, 7)
+    assert wire.fit_recipients(3, [3]) == ()
+    many = wire.fit_recipients(47, range(48))
+    assert len(many) == 47  # 48 vehicles fit a key with any swarm id
+    assert len(wire.key_admm_duals("s" * 64, 47, many)) <= wire.MAX_KEY_CHARS
+    assert wire.fit_recipients(99, range(100)) == ()  # too long a key: sent to every vehicle
+    keys = wire.vehicle_admm_keys("s", 4)
+    assert "swarm/s/agent/*/admm/x" in keys and "swarm/s/agent/*/admm/duals/to/$*_4_$*" in keys
 
 
 @pytest.mark.parametrize("msg", sample_messages(), ids=lambda m: type(m).__name__)
@@ -287,9 +360,12 @@ def test_key_mismatch_is_detected() -> None:
     assert not wire.key_matches_message(wire.parse_key("swarm/s/agent/4/state"), msg)
     assert not wire.key_matches_message(wire.parse_key("swarm/s/agent/3/group"), msg)
     duals = next(m for m in sample_messages() if isinstance(m, wire.AdmmDuals))
-    assert wire.key_matches_message(wire.parse_key("swarm/s/agent/1/admm/duals"), duals)
-    assert not wire.key_matches_message(wire.parse_key("swarm/s/agent/4/admm/duals"), duals)
-    assert not wire.key_matches_message(wire.parse_key("swarm/s/agent/1/admm/x"), duals)
+    assert wire.key_matches_message(wire.parse_key("swarm/s/agent/1/admm/duals/to/_0_4_6_"),
+                                    duals)
+    assert not wire.key_matches_message(wire.parse_key("swarm/s/agent/4/admm/duals/to/_0_4_6_"),
+                                        duals)
+    assert not wire.key_matches_message(wire.parse_key("swarm/s/agent/1/admm/x/to/_0_4_6_"),
+                                        duals)
 
 
 def test_swarm_id_is_checked() -> None:

@@ -15,6 +15,9 @@ from collections.abc import Callable
 from pymavlink import mavutil
 
 MASK_VELOCITY = 0x0DC7
+# the stamp of keep-alive setpoints: not a tick (ticks are multiples of sim.tick_s), so a lockstep
+# simulator never takes one as the answer to a tick
+KEEPALIVE_STAMP_MS = 1
 MASK_VELOCITY_YAW = 0x09C7
 FRAME_LOCAL_NED = 1
 
@@ -48,10 +51,14 @@ class VehicleClient:
         self._queue.extend(out)
         return out
 
-    def wait_for(self, match: Callable[[object], bool], timeout_s: float) -> object | None:
-        """The first new message for which ``match`` holds, or None after ``timeout_s``."""
+    def wait_for(self, match: Callable[[object], bool], timeout_s: float,
+                 while_waiting: Callable[[], None] | None = None) -> object | None:
+        """The first new message for which ``match`` holds, or None after ``timeout_s``;
+        ``while_waiting`` is called at least every 50 ms meanwhile."""
         deadline = time.monotonic() + timeout_s
         while True:
+            if while_waiting is not None:
+                while_waiting()
             self.poll()
             while self._queue:
                 msg = self._queue.popleft()
@@ -62,20 +69,23 @@ class VehicleClient:
                 return None
             select.select([self.fileno()], [], [], min(remaining, 0.05))
 
-    def wait_type(self, mtype: str, timeout_s: float = 3.0, cond: Callable[[object], bool] | None = None):
-        return self.wait_for(lambda m: m.get_type() == mtype and (cond is None or cond(m)), timeout_s)
+    def wait_type(self, mtype: str, timeout_s: float = 3.0, cond: Callable[[object], bool] | None = None,
+                  while_waiting: Callable[[], None] | None = None):
+        return self.wait_for(lambda m: m.get_type() == mtype and (cond is None or cond(m)), timeout_s,
+                             while_waiting)
 
     def command(self, command: int, *params: float, timeout_s: float = 3.0,
-                target_system: int | None = None) -> int | None:
+                target_system: int | None = None,
+                while_waiting: Callable[[], None] | None = None) -> int | None:
         """Send a COMMAND_LONG and return the COMMAND_ACK result (None if no ack came)."""
         p = list(params) + [0.0] * (7 - len(params))
         tgt = self.system_id if target_system is None else target_system
         self.conn.mav.command_long_send(tgt, 1, command, 0, *p)
-        ack = self.wait_type("COMMAND_ACK", timeout_s, lambda m: m.command == command)
+        ack = self.wait_type("COMMAND_ACK", timeout_s, lambda m: m.command == command, while_waiting)
         return None if ack is None else ack.result
 
-    def arm(self) -> int | None:
-        return self.command(400, 1)
+    def arm(self, while_waiting: Callable[[], None] | None = None) -> int | None:
+        return self.command(400, 1, while_waiting=while_waiting)
 
     def setpoint(self, vx: float, vy: float, time_boot_ms: int = 0, mask: int = MASK_VELOCITY,
                  frame: int = FRAME_LOCAL_NED) -> None:
@@ -143,10 +153,47 @@ def drive_lockstep(clients: list[VehicleClient], script: Callable[[int, int], tu
     return answered
 
 
-def arm_offboard(clients: list[VehicleClient]) -> None:
-    """Arm each client's vehicle and switch it to OFFBOARD (one setpoint first, as PX4 wants)."""
+def keep_alive(clients: list[VehicleClient]) -> Callable[[], None]:
+    """A ``while_waiting`` callback that sends a zero keep-alive setpoint from each of
+    ``clients`` (the list as it is at each call) at most every 50 ms.
+
+    Before a lockstep simulator starts, its autopilots' offboard watchdog (0.5 s) runs on the wall
+    clock, so a vehicle in OFFBOARD whose stream pauses while a test waits for something else
+    (another vehicle's acknowledgement, on a loaded machine) falls back to AUTO.LOITER and the
+    clock never starts."""
+    last = [0.0]
+
+    def send() -> None:
+        now = time.monotonic()
+        if now - last[0] < 0.05:
+            return
+        last[0] = now
+        for c in clients:
+            c.setpoint(0.0, 0.0, time_boot_ms=KEEPALIVE_STAMP_MS)
+    return send
+
+
+def arm_offboard(clients: list[VehicleClient], keep: list[VehicleClient] | tuple = ()) -> None:
+    """Arm each client's vehicle and switch it to OFFBOARD (one setpoint first, as PX4 wants),
+    keeping the streams of ``keep`` and of the clients already switched alive meanwhile."""
+    live = list(keep)
+    tick = keep_alive(live)
     for c in clients:
-        assert c.wait_type("HEARTBEAT", 3.0) is not None
-        assert c.arm() == 0
+        assert c.wait_type("HEARTBEAT", 3.0, while_waiting=tick) is not None
+        assert c.arm(while_waiting=tick) == 0
         c.setpoint(0.0, 0.0, time_boot_ms=0)
-        assert c.command(176, 1, 6, 0) == 0
+        assert c.command(176, 1, 6, 0, while_waiting=tick) == 0
+        live.append(c)
+
+
+def wait_started(sim, clients: list[VehicleClient], timeout_s: float = 20.0) -> bool:
+    """Whether a lockstep simulator's clock starts within ``timeout_s`` (wall; it returns as
+    soon as it does), every client streaming keep-alive setpoints until then (:func:`keep_alive`)."""
+    tick = keep_alive(list(clients))
+    deadline = time.monotonic() + timeout_s
+    while True:
+        tick()
+        if sim.wait_until(lambda: sim.started, min(0.05, max(0.0, deadline - time.monotonic()))):
+            return True
+        if time.monotonic() >= deadline:
+            return False

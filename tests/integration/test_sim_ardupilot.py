@@ -11,7 +11,7 @@ import pytest
 
 from onboard.scenario import load_scenario
 from sim_bridge.simulator import Simulator
-from tests.integration.simclient import VehicleClient, drive_lockstep
+from tests.integration.simclient import VehicleClient, drive_lockstep, wait_started
 
 pytestmark = pytest.mark.integration
 
@@ -61,7 +61,7 @@ def test_lockstep_gates_on_guided_vehicles():
             assert c.wait_type("HEARTBEAT", 3.0) is not None
             assert c.arm() == 0
             assert c.command(176, 1, GUIDED) == 0
-        assert sim.wait_until(lambda: sim.started, 3.0)
+        assert wait_started(sim, clients)
         drive_lockstep(clients, lambda i, t: (0.0, 1.0), until_ms=2000)
         snap = sim.snapshot()
         assert all(1.4 < s.pos_m[1] - sc.start_positions()[s.vehicle_id][1] < 2.0 for s in snap)

@@ -12,7 +12,13 @@ import pytest
 
 from onboard.scenario import load_scenario
 from sim_bridge.simulator import Simulator
-from tests.integration.simclient import VehicleClient, arm_offboard, drive_lockstep
+from tests.integration.simclient import (
+    VehicleClient,
+    arm_offboard,
+    drive_lockstep,
+    keep_alive,
+    wait_started,
+)
 
 pytestmark = pytest.mark.integration
 
@@ -36,13 +42,13 @@ def test_frozen_until_all_in_offboard_then_flies_3m_north(tmp_path):
     try:
         a, b = clients
         arm_offboard([a])
-        # one of two vehicles in offboard: time stays frozen at 0, positions are stamped 0
-        assert not sim.wait_until(lambda: sim.started, 0.5)
-        pos = a.wait_type("LOCAL_POSITION_NED", 1.0)
+        # one of two vehicles in offboard (its stream kept alive): time stays frozen at 0,
+        # positions are stamped 0
+        assert not wait_started(sim, [a], 0.5)
+        pos = a.wait_type("LOCAL_POSITION_NED", 1.0, while_waiting=keep_alive([a]))
         assert pos.time_boot_ms == 0 and sim.time_s == 0.0
-        a.setpoint(0.0, 0.0)  # keep the stream alive while frozen
-        arm_offboard([b])
-        assert sim.wait_until(lambda: sim.started, 3.0)
+        arm_offboard([b], keep=[a])
+        assert wait_started(sim, clients)
         x0 = [s.pos_m[0] for s in sim.snapshot()]
         drive_lockstep(clients, lambda i, t: (1.0, 0.0) if t < 3000 else (0.0, 0.0), until_ms=3000)
         snap = sim.snapshot()
@@ -60,7 +66,7 @@ def test_stream_stops_brakes_and_holds_within_1s():
     try:
         (c,) = clients
         arm_offboard(clients)
-        assert sim.wait_until(lambda: sim.started, 3.0)
+        assert wait_started(sim, clients)
         drive_lockstep(clients, lambda i, t: (1.0, 0.0), until_ms=2000)
         # no more answers: the tick waits 0.5 s wall, the vehicle is counted late, time moves on
         # in real time and after the 0.5 s offboard timeout the vehicle brakes and holds
@@ -93,7 +99,7 @@ def _deterministic_run(port: int, seed: int, out_dir=None, chatter: bool = False
     )
     try:
         arm_offboard(clients)
-        assert sim.wait_until(lambda: sim.started, 3.0)
+        assert wait_started(sim, clients)
         drive_lockstep(clients, _script, until_ms=4000, after=_chatter if chatter else None)
         assert sim.late_counts == (0, 0, 0)
     finally:
@@ -125,7 +131,7 @@ def test_late_vehicle_is_counted_and_rejoins():
     sim, clients = _start_lockstep(15150, 2, ("sim.lockstep_timeout_s=1.0",))
     try:
         arm_offboard(clients)
-        assert sim.wait_until(lambda: sim.started, 3.0)
+        assert wait_started(sim, clients)
         # vehicle 1 misses the ticks in [1000, 1300) ms, less than the offboard timeout
         drive_lockstep(clients, lambda i, t: (0.5, 0.0), until_ms=2500,
                        skip=lambda i, t: i == 1 and 1000 <= t < 1300)
@@ -143,7 +149,7 @@ def test_start_timeout_starts_without_the_missing_vehicles():
     sim = Simulator(sc, lockstep=True, base_port=15160)
     sim.start()
     try:
-        assert sim.wait_until(lambda: sim.started, 3.0)
+        assert sim.wait_until(lambda: sim.started, 20.0)
         # nobody gates: the clock runs at real-time pace, not as fast as it can
         assert sim.wait_until(lambda: sim.time_s >= 0.5, 3.0)
         assert sim.time_s < 5.0

@@ -23,7 +23,13 @@ from pymavlink.dialects.v20 import common as mav
 
 from onboard.scenario import load_scenario
 from sim_bridge.simulator import Simulator
-from tests.integration.simclient import MASK_VELOCITY, VehicleClient, drive_lockstep
+from tests.integration.simclient import (
+    MASK_VELOCITY,
+    VehicleClient,
+    arm_offboard,
+    drive_lockstep,
+    wait_started,
+)
 
 pytestmark = pytest.mark.integration
 
@@ -95,12 +101,8 @@ def test_garbage_in_lockstep_is_counted_and_costs_no_tick():
 
     thread = threading.Thread(target=spray, daemon=True)
     try:
-        for c in clients:
-            assert c.wait_type("HEARTBEAT", 3.0) is not None
-            assert c.arm() == 0
-            c.setpoint(0.0, 0.0)
-            assert c.command(176, 1, 6, 0) == 0
-        assert sim.wait_until(lambda: sim.started, 3.0)
+        arm_offboard(clients)
+        assert wait_started(sim, clients)
         thread.start()
         drive_lockstep(clients, lambda i, t: (1.0, 0.0), until_ms=3000, timeout_s=30.0)
         stop.set()

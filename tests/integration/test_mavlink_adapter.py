@@ -31,6 +31,13 @@ _PORTS = itertools.count(16000, 10)  # one block of 10 ports per test
 MAX_SPEED_MPS = 2.0
 
 
+def _take_control(ap) -> None:
+    """Connect, ask for the 50 Hz streams and take control (10 s, 0.3 s of setpoints first)."""
+    ap.connect(5.0)
+    ap.request_rates(50.0)
+    ap.start_control(timeout_s=10.0, prestream_s=0.3)
+
+
 def _scenario(flavour: str, port: int, count: int = 1):
     return load_scenario(
         "empty", count=count, overrides=(f"sim.autopilot={flavour}", f"sim.base_port={port}")
@@ -150,9 +157,7 @@ def test_connect_waits_for_the_pinned_system_id(rig):
 def test_start_control_then_a_velocity_moves_the_vehicle(rig, flavour):
     r = rig(flavour)
     ap = r.ap
-    ap.connect(5.0)
-    ap.request_rates(50.0)
-    ap.start_control(timeout_s=10.0, prestream_s=0.3)
+    _take_control(ap)
     st = ap.status()
     assert st.armed and st.in_control
     assert st.mode_name == ("OFFBOARD" if flavour == "px4" else "GUIDED")
@@ -198,9 +203,7 @@ def test_start_control_asks_again_when_the_autopilot_leaves_the_mode_while_armin
 
     model.arm = arm_then_lose_the_mode
     ap = r.ap
-    ap.connect(5.0)
-    ap.request_rates(50.0)
-    ap.start_control(timeout_s=10.0, prestream_s=0.3)
+    _take_control(ap)
     st = ap.status()
     assert lost == [("OFFBOARD" if flavour == "px4" else "GUIDED")]
     assert st.armed and st.in_control
@@ -223,9 +226,7 @@ def test_start_control_asks_again_when_offboard_is_denied_for_want_of_setpoints(
 
     model.set_mode_px4 = deny_offboard_once
     ap = r.ap
-    ap.connect(5.0)
-    ap.request_rates(50.0)
-    ap.start_control(timeout_s=10.0, prestream_s=0.3)
+    _take_control(ap)
     st = ap.status()
     assert len(denied) == 1
     assert st.armed and st.in_control and st.mode_name == "OFFBOARD"
@@ -257,9 +258,7 @@ def test_start_control_gives_up_on_a_denied_offboard_at_its_deadline(rig):
 def test_setpoints_are_sanitised_before_they_leave(rig, flavour):
     r = rig(flavour)
     ap = r.ap
-    ap.connect(5.0)
-    ap.request_rates(50.0)
-    ap.start_control(timeout_s=10.0, prestream_s=0.3)
+    _take_control(ap)
 
     pos = ap.next_position(2.0)
     sent = ap.send_velocity([math.nan, 1.0], time_boot_ms=pos.time_boot_ms)
@@ -343,9 +342,7 @@ def test_start_control_with_takeoff(rig, flavour):
 def test_hold_hands_control_back(rig, flavour, mode):
     r = rig(flavour)
     ap = r.ap
-    ap.connect(5.0)
-    ap.request_rates(50.0)
-    ap.start_control(timeout_s=10.0, prestream_s=0.3)
+    _take_control(ap)
     fly(ap, [1.0, 0.0], sim_s=1.0)
     assert ap.hold() is True
     st = ap.status()
@@ -409,9 +406,7 @@ def test_unknown_mode_name_is_a_config_error(rig):
 def test_heartbeat_loss_is_noticed_within_the_timeout(rig, caplog):
     r = rig("px4", heartbeat_timeout_s=1.0)
     ap = r.ap
-    ap.connect(5.0)
-    ap.request_rates(50.0)
-    ap.start_control(timeout_s=10.0, prestream_s=0.3)
+    _take_control(ap)
     fly(ap, [0.5, 0.0], sim_s=0.5)
     assert not ap.lost
     r.stop_sim()
@@ -460,9 +455,7 @@ def test_malformed_and_foreign_messages_are_counted_and_ignored(rig):
 def test_real_time_mode_streams_positions_and_takes_setpoints(rig):
     r = rig("ardupilot", lockstep=False)
     ap = r.ap
-    ap.connect(5.0)
-    ap.request_rates(50.0)
-    ap.start_control(timeout_s=10.0, prestream_s=0.3)
+    _take_control(ap)
     track = fly(ap, [1.5, 0.0], sim_s=1.5)
     assert track[-1].pos_m[0] - track[0].pos_m[0] > 1.2
     # a lower position rate is honoured (SET_MESSAGE_INTERVAL), and 10 Hz answers keep control
@@ -476,9 +469,7 @@ def test_real_time_mode_streams_positions_and_takes_setpoints(rig):
 def test_telemetry_log_is_readable_by_pymavlink(rig, tmp_path):
     r = rig("px4", tlog_dir=tmp_path)
     ap = r.ap
-    ap.connect(5.0)
-    ap.request_rates(50.0)
-    ap.start_control(timeout_s=10.0, prestream_s=0.3)
+    _take_control(ap)
     fly(ap, [1.0, 0.0], sim_s=0.5)
     ap.close()
     log = mavutil.mavlink_connection(str(tmp_path / "vehicle0.tlog"), dialect="ardupilotmega")

@@ -51,7 +51,7 @@ from onboard.auth import write_key_file
 from onboard.errors import ConfigError
 from onboard.scenario import load_scenario
 from sim_bridge.hostile import ATTACK_CLASSES
-from sim_bridge.launcher import GsKillSpec, KillSpec, LaunchOptions
+from sim_bridge.launcher import GsKillSpec, KillSpec, LaunchOptions, ephemeral_port_range
 from sim_bridge.tables import default_jobs
 
 log = logging.getLogger(__name__)
@@ -548,10 +548,37 @@ class FaultsOptions:
             raise ConfigError(f"--jobs {self.jobs}: expected at least 1")
         if not self.wall_timeout_s > 0:
             raise ConfigError(f"--wall-timeout {self.wall_timeout_s}: expected > 0 s")
-        top = max(self.mavlink_base + 20 * PORT_SLOTS, self.zenoh_base + 200 * PORT_SLOTS)
+        top = max(last for _, _, last in self.port_ranges())
         if min(self.mavlink_base, self.zenoh_base) < 1024 or top > 65535:
             raise ConfigError(f"--mavlink-base/--zenoh-base {self.mavlink_base}/{self.zenoh_base}: "
-                              f"the {PORT_SLOTS} port plans must fit in 1024..65535")
+                              f"the {self.port_slots} port plans must fit in 1024..65535")
+
+    @property
+    def port_slots(self) -> int:
+        """Port plans in use: four per job, so that a plan rests for several missions (its
+        sockets' TIME_WAIT) before it is flown again."""
+        return min(PORT_SLOTS, 4 * self.jobs)
+
+    def port_ranges(self) -> tuple[tuple[str, int, int], ...]:
+        """(flag, first, last) of the ports the campaign's missions may listen on."""
+        n = self.port_slots
+        return (("--mavlink-base", self.mavlink_base, self.mavlink_base + 20 * n - 1),
+                ("--zenoh-base", self.zenoh_base, self.zenoh_base + 200 * n - 1))
+
+    def check_ports(self, ephemeral: tuple[int, int] | None) -> None:
+        """ConfigError when a port the missions listen on lies in the kernel's ephemeral range
+        ``ephemeral`` (any outgoing connection may hold it, and a mission then loses a process
+        to 'Address already in use'); None: the range is unknown, nothing is checked."""
+        if ephemeral is None:
+            return
+        lo, hi = ephemeral
+        for flag, first, last in self.port_ranges():
+            if first <= hi and last >= lo:
+                raise ConfigError(
+                    f"{flag} {first}: the campaign's ports {first}..{last} ({self.port_slots} "
+                    f"port plans for --jobs {self.jobs}) overlap the kernel's ephemeral range "
+                    f"{lo}..{hi} (net.ipv4.ip_local_port_range); expected a base with all of "
+                    f"them below {lo}")
 
     @property
     def run_root(self) -> Path:
@@ -574,6 +601,7 @@ def _progress(done: int, total: int, r: RunResult) -> None:
 
 def run_campaign(todo: Sequence[Cell], opts: FaultsOptions) -> dict[str, list[RunResult]]:
     """Fly every (cell, seed) mission, ``opts.jobs`` at a time; results per cell name."""
+    opts.check_ports(ephemeral_port_range())
     root = opts.run_root
     root.mkdir(parents=True, exist_ok=True)
     key_file = None
@@ -596,7 +624,7 @@ def run_campaign(todo: Sequence[Cell], opts: FaultsOptions) -> dict[str, list[Ru
         done = total - len(missions)
     total = done + len(missions)
     slots: queue.Queue[int] = queue.Queue()
-    for k in range(PORT_SLOTS):
+    for k in range(opts.port_slots):
         slots.put(k)
 
     stop = threading.Event()

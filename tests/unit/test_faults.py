@@ -92,7 +92,25 @@ def test_select_cells_quick_named_and_unknown():
     with pytest.raises(ConfigError):
         faults.FaultsOptions(jobs=0)
     with pytest.raises(ConfigError):
-        faults.FaultsOptions(zenoh_base=60000)
+        faults.FaultsOptions(zenoh_base=65000)
+
+
+def test_campaign_ports_are_refused_where_they_meet_the_ephemeral_range():
+    # four port plans per job, each 20 MAVLink and 200 Zenoh ports wide
+    opts = faults.FaultsOptions(jobs=2, mavlink_base=26000, zenoh_base=20000)
+    assert opts.port_slots == 8
+    assert opts.port_ranges() == (("--mavlink-base", 26000, 26159),
+                                  ("--zenoh-base", 20000, 21599))
+    assert faults.FaultsOptions(jobs=64).port_slots == faults.PORT_SLOTS
+    opts.check_ports((32768, 60999))  # below: accepted
+    opts.check_ports(None)  # unknown range: nothing to check
+    with pytest.raises(ConfigError, match=r"--zenoh-base 20000: .*20000\.\.21599.*21000\.\.25999"):
+        opts.check_ports((21000, 25999))
+    high = faults.FaultsOptions(jobs=2, mavlink_base=26000, zenoh_base=30000)
+    with pytest.raises(ConfigError, match="--zenoh-base 30000"):  # 30000..31599 meets 31000..
+        high.check_ports((31000, 60999))
+    with pytest.raises(ConfigError, match="--mavlink-base 26000"):
+        opts.check_ports((26100, 60999))
 
 
 def _summary(*, success: bool = True, sep: float = 1.5, clear: float = 0.2,
@@ -277,6 +295,7 @@ def test_resume_flies_only_the_missions_not_flown_to_their_end(tmp_path, monkeyp
         return _run(cell.name, seed, _summary(sep=2.0))
 
     monkeypatch.setattr(faults, "fly", fake_fly)
+    monkeypatch.setattr(faults, "ephemeral_port_range", lambda: None)  # whatever this kernel's
     opts = faults.FaultsOptions(out=tmp_path / "docs", runs=runs, seeds=4, jobs=1, resume=True)
     results = faults.run_campaign(faults.select_cells(["tower-kill1"]), opts)
     assert sorted(flown) == [("tower-kill1", 2), ("tower-kill1", 3)]

@@ -247,10 +247,6 @@ class AgentCore:
         # vehicles whose newest state says their autopilot no longer takes setpoints: treated
         # as lost (avoided along their stopping path, out of the formation and the group)
         self.out_of_control: set[int] = set()
-        # vehicles whose newest state says they did not fly their planner's answer at their
-        # last update (HEALTH_SOLVER_FALLBACK: they braked, or flew an older plan): their x of
-        # this update may be one they will not fly either (see _conflict)
-        self.not_flying_x: set[int] = set()
         self.hclass: tuple[tuple[int, int], ...] = ()
         self.fitness_deg = 0.0
         self.fallbacks = 0
@@ -377,10 +373,6 @@ class AgentCore:
                     self.out_of_control.add(j)
                 else:
                     self.out_of_control.discard(j)
-                if int(states[j].health) & wire.HEALTH_SOLVER_FALLBACK:
-                    self.not_flying_x.add(j)
-                else:
-                    self.not_flying_x.discard(j)
         # a vehicle its autopilot took over counts as gone (its process may live on)
         u.alive = u.alive_raw - self.out_of_control
         self.heard = {j for j in u.alive if j in self.heard_at and self._recent(self.heard_at[j])}
@@ -581,30 +573,23 @@ class AgentCore:
         this update did not come (on its newest plan, time-shifted to now), or whose process
         died (along its stopping path); None if it does not. Plans of this update are already
         in the prediction's separation rows, and braking for those transient ADMM iterates
-        stopped fault-free flights for nothing. The exception is a vehicle that did not fly its
-        planner's answer at its last update (``not_flying_x``): in a squeeze it will likely
-        brake again instead of flying this update's x, so ``plan_m`` is checked against its
-        braking path from its newest state as well."""
+        stopped fault-free flights for nothing."""
         rows = min(CONFLICT_ROWS, len(plan_m) - 1)
         limit = 2.0 * self.scenario.vehicles.radius_m
         worst: tuple[int, float] | None = None
-        mine = plan_m[1:rows + 1]
         for j in sorted(self.heard | set(self.lost_agents)):
-            paths = []  # where j may be at the samples of ``mine``: (rows, 2) or (1, 2)
             if j in self.lost_agents:
-                paths.append(self._lost_path(j, u.t_s)[1:rows + 1])
+                theirs = self._lost_path(j, u.t_s)[1:rows + 1]
             elif j in self.last_plans:
                 steps = self._plan_age_steps(j, u.t_s)
-                if steps > 0:  # older than this update (this update's is in the rows)
-                    paths.append(shift_plan(self.last_plans[j], steps)[1:rows + 1])
+                if steps <= 0:
+                    continue  # its plan of this update
+                theirs = shift_plan(self.last_plans[j], steps)[1:rows + 1]
             else:
-                paths.append(self.last_positions[j][None, :])
-            if j in self.not_flying_x and j not in self.lost_agents:
-                paths.append(self._braking_path(j, u.t_s)[1:rows + 1])
-            for theirs in paths:
-                d = float(np.min(np.hypot(*(mine - theirs).T)))
-                if d < limit and (worst is None or d < worst[1]):
-                    worst = (j, d)
+                theirs = self.last_positions[j][None, :]
+            d = float(np.min(np.hypot(*(plan_m[1:rows + 1] - theirs).T)))
+            if d < limit and (worst is None or d < worst[1]):
+                worst = (j, d)
         return worst
 
     def _hold_conflict(self, u: _Update, plan_m: np.ndarray) -> int | None:
@@ -626,13 +611,6 @@ class AgentCore:
     def _plan_age_steps(self, j: int, t_s: float) -> int:
         """Control periods from the start of ``j``'s newest known plan to ``t_s``."""
         return round((t_s - self.plan_times[j][0]) / self.cfg.ts_s)
-
-    def _braking_path(self, j: int, t_s: float) -> np.ndarray:
-        """Where vehicle ``j`` is at ``t_s + k ts_s`` (H, 2) [m] if it braked at the
-        acceleration limit from its newest state on."""
-        times = t_s - self.heard_at[j] + self.cfg.ts_s * np.arange(self.cfg.horizon + 1)
-        return coast_then_brake_m(self.last_positions[j], self.last_velocities.get(j, np.zeros(2)), times,
-                                  coast_s=0.0, decel_mps2=self.scenario.vehicles.max_accel_mps2)
 
     def _lost_path(self, j: int, t_s: float) -> np.ndarray:
         """Where vehicle ``j``, whose process died, is at ``t_s + k ts_s`` (H, 2) [m]."""

@@ -121,32 +121,3 @@ def test_a_vehicle_whose_process_died_is_avoided_along_its_stopping_path() -> No
     np.testing.assert_allclose(path[:, 1], 2.0)
     still = coast_then_brake_m(np.zeros(2), np.zeros(2), times, coast_s=1.0, decel_mps2=2.0)
     np.testing.assert_array_equal(still, np.zeros((len(times), 2)))
-
-
-@pytest.mark.parametrize("flagged", [False, True])
-def test_a_plan_into_the_braking_path_of_a_vehicle_that_braked_is_not_flown(flagged) -> None:
-    # vehicle 1, 1.2 m north of vehicle 0's way east, flies south at 2 m/s. Its x of this update
-    # leads it away north; its state says whether it flew its planner's answer last time.
-    planner = dataclasses.replace(SC.planner, admm_iterations=1, init_iterations=0)
-    sc = dataclasses.replace(SC, planner=planner)
-    start = sc.start_positions()
-    core = AgentCore(0, sc)
-    core.begin_update(1, T1, start[0], np.zeros(2), None)
-    pos1, vel1 = np.array([3.0, 1.2]), np.array([0.0, -2.0])
-    health = wire.HEALTH_SOLVER_FALLBACK if flagged else wire.HEALTH_OK
-    core.states_arrived({1: wire.AgentState(1, T1, pos1, vel1, "flying", step=1, health=health)},
-                        {1}, None)
-    assert (1 in core.not_flying_x) is flagged
-    mine = core.predict().messages[0].positions_m
-    h = SC.planner.horizon
-    away = pos1[None, :] + np.column_stack([np.zeros(h + 1), 0.4 * np.arange(h + 1)])
-    core.x_arrived({1: wire.AdmmX(1, T1, 1, 0, away, proposed_neighbours=(0,))})
-    core.duals_arrived({})
-    core.classify()
-    # braking from its state, vehicle 1 crosses where this vehicle's plan goes
-    times = SC.planner.ts_s * np.arange(1, CONFLICT_ROWS + 1)
-    brake = coast_then_brake_m(pos1, vel1, times, coast_s=0.0,
-                               decel_mps2=SC.vehicles.max_accel_mps2)
-    assert np.min(np.hypot(*(mine[1:CONFLICT_ROWS + 1] - brake).T)) < 2 * SC.vehicles.radius_m
-    assert core.conflict_brakes == int(flagged)
-    assert core.plan is not None and core.plan.fallback is flagged

@@ -44,6 +44,7 @@ import hashlib
 import itertools
 import math
 import re
+import struct
 import sys
 from dataclasses import dataclass, field
 
@@ -370,6 +371,7 @@ CHECKSUM_BYTES = 8  # the keyless tag of an unsigned payload
 _CHECKSUM_PERSON = b"swarm-wire-v1"
 _INT64 = (-(2**63), 2**63 - 1)
 _LITTLE_ENDIAN = sys.byteorder == "little"  # arrays decode as views of the payload
+_VEC2 = struct.Struct("<2d")
 
 SERVICE_IDS = (GROUND_ID, SIM_ID)
 
@@ -977,7 +979,11 @@ def _d_bool(v: object, name: str) -> bool:
 
 
 def _d_ids(v: object, name: str) -> tuple[int, ...]:
-    return tuple(_d_int(i, name, 0, MAX_AGENTS - 1) for i in _d_list(v, name))
+    ids = _d_list(v, name)
+    # the common case in one pass of C loops: plain ints (no bools) within the id range
+    if all(type(i) is int for i in ids) and (not ids or (min(ids) >= 0 and max(ids) < MAX_AGENTS)):
+        return tuple(ids)
+    return tuple(_d_int(i, name, 0, MAX_AGENTS - 1) for i in ids)  # names what is wrong
 
 
 def _d_recipients(v: object, sender: int) -> tuple[int, ...]:
@@ -1014,15 +1020,20 @@ def _arr_parts(v: object, name: str, rows: tuple[int, int] | None) -> tuple[tupl
 def _d_arr(v: object, name: str, rows: tuple[int, int] | None) -> np.ndarray:
     """A read-only float64 array from ``[shape, bytes]``; checked before any allocation."""
     shape, data = _arr_parts(v, name, rows)
+    if rows is None:  # a 2-vector: checked on its two floats, cheaper than a numpy reduction
+        x, y = _VEC2.unpack(data)
+        if not (math.isfinite(x) and math.isfinite(y)):
+            raise _bad(f"{name}: contains NaN or infinite values", "nonfinite")
     # a read-only view of the payload's bytes (no copy on a little-endian machine)
     a = np.frombuffer(data, dtype="<f8")
     if not _LITTLE_ENDIAN:
         a = a.astype(np.float64)
-    a = a.reshape(shape)
-    # a finite sum proves every element finite (NaN and inf propagate); only a sum that is not
-    # finite (a bad element, or finite ones overflowing) needs the element-wise look
-    if not math.isfinite(float(np.add.reduce(a, axis=None))) and not np.isfinite(a).all():
-        raise _bad(f"{name}: contains NaN or infinite values", "nonfinite")
+    if rows is not None:
+        a = a.reshape(shape)
+        # a finite sum proves every element finite (NaN and inf propagate); only a sum that is
+        # not finite (a bad element, or finite ones overflowing) needs the element-wise look
+        if not math.isfinite(float(np.add.reduce(a, axis=None))) and not np.isfinite(a).all():
+            raise _bad(f"{name}: contains NaN or infinite values", "nonfinite")
     a.setflags(write=False)
     return a
 

@@ -10,6 +10,7 @@ import sys
 from collections.abc import Callable, Sequence
 
 from onboard.planner import bench as planner_bench
+from onboard.transport import receive_bench
 from sim_bridge import faults, hostile, scale, tables
 
 
@@ -33,6 +34,10 @@ def _scale(argv: Sequence[str]) -> int:
     return scale.main(list(argv))
 
 
+def _receive(argv: Sequence[str]) -> int:
+    return receive_bench.main(list(argv))
+
+
 # subcommand -> (one-line help, entry taking the remaining arguments and returning an exit code)
 _SUBCOMMANDS: dict[str, tuple[str, Callable[[Sequence[str]], int]]] = {
     "planner": ("time the planner core and its gap to the central optimum", _planner),
@@ -41,6 +46,7 @@ _SUBCOMMANDS: dict[str, tuple[str, Callable[[Sequence[str]], int]]] = {
     "faults": ("missions under radio loss, latency, kills and a hostile peer", _faults),
     "hostile": ("a hostile peer on a running swarm's mesh (fault injection)", _hostile),
     "scale": ("the swarm mission at growing sizes: CPU, messages, memory per vehicle", _scale),
+    "receive": ("one vehicle's receive path on a recorded flight, in process", _receive),
 }
 
 

@@ -29,6 +29,7 @@ from __future__ import annotations
 import heapq
 import itertools
 import logging
+import math
 import threading
 import time
 from collections.abc import Callable, Iterable
@@ -104,10 +105,10 @@ class LinkFilter:
         return self.model.timing(sender, self.self_id, key)
 
     def set_own_position(self, pos_m: np.ndarray) -> None:
-        p = np.asarray(pos_m, dtype=float).reshape(2)
-        if np.all(np.isfinite(p)):
+        p = _point(pos_m)
+        if p is not None:
             with self._lock:
-                self._own_pos = p.copy()
+                self._own_pos = p
 
     def update_world(self, world: WorldMsg) -> None:
         with self._lock:
@@ -116,10 +117,10 @@ class LinkFilter:
             self._los = {}
 
     def observe(self, sender: int, pos_m: np.ndarray) -> None:
-        p = np.asarray(pos_m, dtype=float).reshape(2)
-        if np.all(np.isfinite(p)):
+        p = _point(pos_m)
+        if p is not None:
             with self._lock:
-                self._positions[int(sender)] = p.copy()
+                self._positions[int(sender)] = p
 
     def record_own_state(self, step: int, pos_m: np.ndarray) -> None:
         """Own position [m] at control step ``step`` (from the AgentState it publishes)."""
@@ -134,11 +135,11 @@ class LinkFilter:
         self.observe(sender, pos_m)
 
     def _record(self, table: dict[int, np.ndarray], step: int, pos_m: np.ndarray) -> None:
-        p = np.asarray(pos_m, dtype=float).reshape(2)
-        if step < 0 or not np.all(np.isfinite(p)):
+        p = _point(pos_m) if step >= 0 else None
+        if p is None:
             return
         with self._lock:
-            table.setdefault(int(step), p.copy())  # the first state of a step counts
+            table.setdefault(int(step), p)  # the first state of a step counts
             if len(table) > KEEP_STEP_POSITIONS:
                 for k in sorted(table)[: len(table) - KEEP_STEP_POSITIONS]:
                     del table[k]
@@ -186,7 +187,7 @@ class LinkFilter:
             blockers, static, los = self._blockers, self._static_blockers, self._los
         if own is None or other is None:
             return "unknown_position"
-        if float(np.hypot(*(other - own))) > self.radio.range_m:
+        if math.dist(own, other) > self.radio.range_m:
             return "range"
         if not blockers:
             return None
@@ -226,6 +227,13 @@ class LinkFilter:
         with self._lock:
             self.counters["consumed" if reason is None else reason] += 1
         return reason
+
+
+def _point(pos_m: np.ndarray) -> np.ndarray | None:
+    """A copy of the position ``pos_m`` as a float (2,) array [m], or None if not finite."""
+    p = np.array(pos_m, dtype=float).reshape(2)
+    x, y = p.tolist()
+    return p if math.isfinite(x) and math.isfinite(y) else None
 
 
 class DelayLine:

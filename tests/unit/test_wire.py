@@ -765,3 +765,18 @@ def test_tags_without_a_key_checksum_hmac_or_the_old_nil() -> None:
 def test_peek_header() -> None:
     assert wire.peek_header(_state_payload()) == (wire.TYPE_CODES[wire.AgentState], 1, 5, 0.0)
     assert wire.peek_header(b"junk") is None
+
+
+@pytest.mark.parametrize(("ids", "reason"), [
+    ([True], "schema"), ([1.0], "schema"), (["2"], "schema"), ([-1], "range"),
+    ([wire.MAX_AGENTS], "range"), ([0, 3, wire.MAX_AGENTS - 1], None), ([], None),
+])
+def test_id_lists_are_checked_element_by_element(ids, reason) -> None:
+    x = wire.AdmmX(1, 0.0, 3, 0, np.zeros((4, 2)), proposed_neighbours=(2,))
+    payload = _repack(wire.encode(x, seq=5), _set((5, 3), ids))
+    if reason is None:
+        assert wire.decode(payload).msg.proposed_neighbours == tuple(ids)
+        return
+    with pytest.raises(DecodeError, match="proposed_neighbours") as e:
+        wire.decode(payload)
+    assert e.value.reason == reason

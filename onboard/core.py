@@ -28,8 +28,9 @@ neighbour's x of this round uses its older x (the ADMM iterates on stale copies,
 asynchronous ADMM does). Older than that, the vehicle counts as unheard. Collision avoidance
 never waits for a message: every vehicle heard within the window stays in the separation
 rows with its newest plan, time-shifted, and a clearance that grows with the plan's age
-(``AdmmAgent.stale_margin_m``); a plan that comes too close to another vehicle's known plan
-is not flown (brake along the previous plan instead, see :meth:`AgentCore.classify`).
+(``AdmmAgent.stale_margin_m``); a plan that comes too close to the stopping path of a
+vehicle whose process died (or whose autopilot took over) is not flown (brake instead, see
+:meth:`AgentCore.classify`).
 
 The drivers: :class:`onboard.agent.OnboardAgent` (bus waits, the real-time budget of the
 waits, wall-time measurement, the autopilot), :func:`onboard.replay.verify` (the recorded
@@ -569,24 +570,20 @@ class AgentCore:
 
     def _conflict(self, u: _Update, plan_m: np.ndarray) -> tuple[int, float] | None:
         """(j, distance [m]) if ``plan_m`` comes closer than two vehicle radii, within the next
-        CONFLICT_ROWS samples, to a vehicle known only from older information: one whose x of
-        this update did not come (on its newest plan, time-shifted to now), or whose process
-        died (along its stopping path); None if it does not. Plans of this update are already
-        in the prediction's separation rows, and braking for those transient ADMM iterates
-        stopped fault-free flights for nothing."""
+        CONFLICT_ROWS samples, to the stopping path of a vehicle whose process died or whose
+        autopilot took over (``lost_agents``); None if it does not.
+
+        A live vehicle is left to the separation rows, whatever the age of its plan there (the
+        stale margin grows with it): it plans against this vehicle's x, so braking for it here
+        would make this vehicle fly what it told no one. In the `paper` corridor under 30 %
+        loss, a vehicle braked twice for a neighbour's older plan, and the neighbour, planning
+        on the x the braking one did not fly, touched it (0.599 m, fault campaign seed 1); the
+        same flight without that brake keeps 0.65 m."""
         rows = min(CONFLICT_ROWS, len(plan_m) - 1)
         limit = 2.0 * self.scenario.vehicles.radius_m
         worst: tuple[int, float] | None = None
-        for j in sorted(self.heard | set(self.lost_agents)):
-            if j in self.lost_agents:
-                theirs = self._lost_path(j, u.t_s)[1:rows + 1]
-            elif j in self.last_plans:
-                steps = self._plan_age_steps(j, u.t_s)
-                if steps <= 0:
-                    continue  # its plan of this update
-                theirs = shift_plan(self.last_plans[j], steps)[1:rows + 1]
-            else:
-                theirs = self.last_positions[j][None, :]
+        for j in sorted(self.lost_agents):
+            theirs = self._lost_path(j, u.t_s)[1:rows + 1]
             d = float(np.min(np.hypot(*(plan_m[1:rows + 1] - theirs).T)))
             if d < limit and (worst is None or d < worst[1]):
                 worst = (j, d)
@@ -771,8 +768,9 @@ class AgentCore:
                                   np.asarray(result.velocities_mps, dtype=float),
                                   result.inputs_mps2, result.status, result.slack_max, False)
             self.conflict_brakes += 1
-            log.warning("agent %d step %d: the plan comes within %.2f m of vehicle %d's known "
-                        "plan; braking instead", self.id, u.step, blocker[1], blocker[0])
+            log.warning("agent %d step %d: the plan comes within %.2f m of the stopping path of "
+                        "vehicle %d (lost); braking instead", self.id, u.step, blocker[1],
+                        blocker[0])
             self.health |= wire.HEALTH_SOLVER_FALLBACK
             hold = self.planner.hold_plan()
             return FlightPlan(u.t_s, np.asarray(hold.positions_m, dtype=float),

@@ -1,6 +1,6 @@
 """Safety that does not wait for messages: the separation margin grows with the age of what a
-vehicle knows of another, older plans are time-shifted, and a plan that comes too close to
-another vehicle's known plan is not flown."""
+vehicle knows of another, older plans are time-shifted, and a plan that comes too close to a
+lost vehicle's stopping path is not flown (a live vehicle's older plan is left to the rows)."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from onboard import wire
-from onboard.core import CONFLICT_ROWS, AgentCore, coast_then_brake_m
+from onboard.core import CONFLICT_ROWS, AgentCore, UpdateTimings, coast_then_brake_m
 from onboard.planner.admm import AdmmAgent
 from onboard.scenario import load_scenario
 
@@ -79,19 +79,53 @@ def _one_iteration_core() -> tuple[AgentCore, np.ndarray, np.ndarray]:
     return core, start, core.predict().messages[0].positions_m
 
 
-def test_a_plan_through_another_vehicles_known_plan_is_not_flown() -> None:
-    core, start, mine = _one_iteration_core()
+def test_a_live_vehicles_older_plan_is_left_to_the_separation_rows() -> None:
+    core, _, mine = _one_iteration_core()
     # vehicle 1's x of this update is lost; its x of the step before, standing in, holds it
-    # where this vehicle plans to be in half a second
+    # where this vehicle plans to be in half a second. Vehicle 1 plans against this vehicle's
+    # x: braking here would fly what vehicle 1 does not expect, so the plan is flown.
     theirs = np.repeat(mine[3][None, :], len(mine), axis=0)
     core.x_arrived({1: wire.AdmmX(1, 0.0, 0, 0, theirs, proposed_neighbours=(0,))})
     core.duals_arrived({})
     core.classify()
+    assert core.conflict_brakes == 0 and core.plan is not None and not core.plan.fallback
+
+
+def test_a_plan_into_a_lost_vehicles_stopping_path_is_not_flown() -> None:
+    planner = dataclasses.replace(SC.planner, admm_iterations=1, init_iterations=0)
+    sc = dataclasses.replace(SC, planner=planner)
+    start = sc.start_positions()
+    core = AgentCore(0, sc)
+    # update 1: vehicle 1, 1.5 m north of vehicle 0, flies south at 2 m/s
+    pos1, vel1 = start[0] + np.array([0.0, 1.5]), np.array([0.0, -2.0])
+    core.begin_update(1, T1, start[0], np.zeros(2), None)
+    core.states_arrived({1: wire.AgentState(1, T1, pos1, vel1, "flying", step=1)}, {1}, None)
+    core.predict()
+    core.x_arrived({})
+    core.duals_arrived({})
+    core.classify()
+    core.reports_arrived({})
+    core.finish(UpdateTimings(), {})
+    assert core.conflict_brakes == 0
+    # update 2: its process is gone; its autopilot flies it on for lost_vehicle_coast_s
+    # across where vehicle 0 is
+    t2 = 2 * T1
+    core.begin_update(2, t2, start[0], np.zeros(2), None)
+    core.states_arrived({}, set(), None)
+    assert 1 in core.lost_agents
+    mine = core.predict().messages[0].positions_m
+    core.x_arrived({})
+    core.duals_arrived({})
+    core.classify()
+    times = t2 - T1 + SC.planner.ts_s * np.arange(1, CONFLICT_ROWS + 1)
+    lost = coast_then_brake_m(pos1, vel1, times, coast_s=SC.planner.lost_vehicle_coast_s,
+                              decel_mps2=SC.vehicles.max_accel_mps2)
+    assert np.min(np.hypot(*(mine[1:CONFLICT_ROWS + 1] - lost).T)) < 2 * SC.vehicles.radius_m
     assert core.conflict_brakes == 1 and core.plan is not None and core.plan.fallback
     assert core.health & wire.HEALTH_SOLVER_FALLBACK
     # the braking plan slows down from where the vehicle is
     np.testing.assert_array_equal(core.plan.positions_m[0], start[0])
-    assert np.all(np.isfinite(core.plan.positions_m)) and CONFLICT_ROWS >= 1
+    assert np.all(np.isfinite(core.plan.positions_m))
 
 
 def test_plans_of_this_update_are_left_to_the_separation_rows() -> None:

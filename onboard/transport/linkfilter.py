@@ -187,7 +187,7 @@ class LinkFilter:
             blockers, static, los = self._blockers, self._static_blockers, self._los
         if own is None or other is None:
             return "unknown_position"
-        if math.dist(own, other) > self.radio.range_m:
+        if float(np.hypot(*(other - own))) > self.radio.range_m:  # as before: flights repeat
             return "range"
         if not blockers:
             return None

@@ -118,9 +118,16 @@ def live_exchange(base: int, path) -> tuple[Collector, object]:
         deadline = time.monotonic() + 5.0
         while recorder.counts().samples < sent and time.monotonic() < deadline:
             time.sleep(0.01)
+        joined = recorder.counts().liveliness
         for bus in (a, b):
             bus.close()
         assert g.wait_gone({0, 1}, 3.0)
+        # and the recorder has written both departures (its liveliness callback runs on its own
+        # session's thread, which may come after the ground station's)
+        deadline = time.monotonic() + 5.0
+        while recorder.counts().liveliness < joined + 2 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert recorder.counts().liveliness >= joined + 2
     finally:
         for bus in (a, b, g):
             bus.close()

@@ -187,7 +187,9 @@ class LinkFilter:
             blockers, static, los = self._blockers, self._static_blockers, self._los
         if own is None or other is None:
             return "unknown_position"
-        if float(np.hypot(*(other - own))) > self.radio.range_m:  # as before: flights repeat
+        # numpy's hypot, not math.dist: they differ in the last bit, which decides a message at
+        # the range's edge, and lockstep flights of two versions are compared flight for flight
+        if float(np.hypot(*(other - own))) > self.radio.range_m:
             return "range"
         if not blockers:
             return None

@@ -51,7 +51,13 @@ from onboard.auth import write_key_file
 from onboard.errors import ConfigError
 from onboard.scenario import load_scenario
 from sim_bridge.hostile import ATTACK_CLASSES
-from sim_bridge.launcher import GsKillSpec, KillSpec, LaunchOptions, ephemeral_port_range
+from sim_bridge.launcher import (
+    GsKillSpec,
+    KillSpec,
+    LaunchOptions,
+    ephemeral_port_range,
+    meets_range,
+)
 from sim_bridge.tables import default_jobs
 
 log = logging.getLogger(__name__)
@@ -569,11 +575,9 @@ class FaultsOptions:
         """ConfigError when a port the missions listen on lies in the kernel's ephemeral range
         ``ephemeral`` (any outgoing connection may hold it, and a mission then loses a process
         to 'Address already in use'); None: the range is unknown, nothing is checked."""
-        if ephemeral is None:
-            return
-        lo, hi = ephemeral
         for flag, first, last in self.port_ranges():
-            if first <= hi and last >= lo:
+            if meets_range(first, last, ephemeral):
+                lo, hi = ephemeral
                 raise ConfigError(
                     f"{flag} {first}: the campaign's ports {first}..{last} ({self.port_slots} "
                     f"port plans for --jobs {self.jobs}) overlap the kernel's ephemeral range "

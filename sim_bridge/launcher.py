@@ -166,13 +166,18 @@ def ephemeral_port_range(path: Path = Path("/proc/sys/net/ipv4/ip_local_port_ran
     return lo, hi
 
 
+def meets_range(first: int, last: int, rng: tuple[int, int] | None) -> bool:
+    """True when ports ``first..last`` share a port with ``rng`` (None: an unknown range)."""
+    return rng is not None and first <= rng[1] and last >= rng[0]
+
+
 def warn_if_ephemeral(what: str, first: int, last: int,
                       rng: tuple[int, int] | None = None) -> bool:
     """Warn (and return True) when ports ``first..last`` meet the ephemeral range ``rng``
     (default: the kernel's): any outgoing connection on the machine may then hold one of them,
     and a process of the run fails to listen on it."""
     rng = rng or ephemeral_port_range()
-    hit = rng is not None and first <= rng[1] and last >= rng[0]
+    hit = meets_range(first, last, rng)
     if hit:
         log.warning("%s ports %d..%d overlap the kernel's ephemeral range %d..%d: a listener may "
                     "find its port taken by an outgoing connection ('Address already in use'); "

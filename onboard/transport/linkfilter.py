@@ -124,25 +124,31 @@ class LinkFilter:
 
     def record_own_state(self, step: int, pos_m: np.ndarray) -> None:
         """Own position [m] at control step ``step`` (from the AgentState it publishes)."""
-        self._record(self._own_steps, step, pos_m)
-        self.set_own_position(pos_m)
-
-    def record_state(self, sender: int, step: int, pos_m: np.ndarray) -> None:
-        """``sender``'s position [m] at control step ``step`` (from its AgentState)."""
-        with self._lock:
-            table = self._peer_steps.setdefault(int(sender), {})
-        self._record(table, step, pos_m)
-        self.observe(sender, pos_m)
-
-    def _record(self, table: dict[int, np.ndarray], step: int, pos_m: np.ndarray) -> None:
-        p = _point(pos_m) if step >= 0 else None
+        p = _point(pos_m)
         if p is None:
             return
         with self._lock:
-            table.setdefault(int(step), p)  # the first state of a step counts
-            if len(table) > KEEP_STEP_POSITIONS:
-                for k in sorted(table)[: len(table) - KEEP_STEP_POSITIONS]:
-                    del table[k]
+            self._record(self._own_steps, step, p)
+            self._own_pos = p
+
+    def record_state(self, sender: int, step: int, pos_m: np.ndarray) -> None:
+        """``sender``'s position [m] at control step ``step`` (from its AgentState)."""
+        p = _point(pos_m)
+        if p is None:
+            return
+        with self._lock:
+            self._record(self._peer_steps.setdefault(int(sender), {}), step, p)
+            self._positions[int(sender)] = p
+
+    @staticmethod
+    def _record(table: dict[int, np.ndarray], step: int, p: np.ndarray) -> None:
+        """Keep ``p`` (checked, never changed) as the position of ``step`` (``_lock`` held)."""
+        if step < 0:
+            return
+        table.setdefault(int(step), p)  # the first state of a step counts
+        if len(table) > KEEP_STEP_POSITIONS:
+            for k in sorted(table)[: len(table) - KEEP_STEP_POSITIONS]:
+                del table[k]
 
     def ready_for(self, sender: int, step: int) -> bool:
         """False while a message from ``sender`` should wait: a position of either vehicle is

@@ -66,6 +66,14 @@ class Collector:
         return dict(out)
 
 
+def _until(cond, timeout_s: float) -> bool:
+    """Poll ``cond`` (the recorder has no wait of its own) until it holds or ``timeout_s``."""
+    deadline = time.monotonic() + timeout_s
+    while not cond() and time.monotonic() < deadline:
+        time.sleep(0.01)
+    return cond()
+
+
 def open_mesh(base: int, role) -> ZenohTransport:
     listen, connect = mesh_endpoints(base, 2, role)
     return ZenohTransport.open(listen=listen, connect=connect)
@@ -115,19 +123,14 @@ def live_exchange(base: int, path) -> tuple[Collector, object]:
         # (the duals bundles are broadcast: the ground station hears them too)
         sent = a.counters["sent"] + b.counters["sent"]
         assert g.wait_for(lambda: g.counters["received"] >= sent, 5.0)
-        deadline = time.monotonic() + 5.0
-        while recorder.counts().samples < sent and time.monotonic() < deadline:
-            time.sleep(0.01)
+        _until(lambda: recorder.counts().samples >= sent, 5.0)
         joined = recorder.counts().liveliness
         for bus in (a, b):
             bus.close()
         assert g.wait_gone({0, 1}, 3.0)
         # and the recorder has written both departures (its liveliness callback runs on its own
         # session's thread, which may come after the ground station's)
-        deadline = time.monotonic() + 5.0
-        while recorder.counts().liveliness < joined + 2 and time.monotonic() < deadline:
-            time.sleep(0.01)
-        assert recorder.counts().liveliness >= joined + 2
+        assert _until(lambda: recorder.counts().liveliness >= joined + 2, 5.0)
     finally:
         for bus in (a, b, g):
             bus.close()

@@ -345,7 +345,8 @@ class AdmmAgent:
         diff = self.x[None, :, :] - plans
         dist = np.hypot(diff[..., 0], diff[..., 1])  # (M, H)
         dmin = dist.min(axis=1)
-        order = [k for k in np.lexsort((np.array(ids), dmin)) if dmin[k] < reach]
+        order = [k for k in np.lexsort((np.array(ids), self.slot_priority_m(dist)))
+                 if dmin[k] < reach]
         for slot, k in enumerate(order[: normals.shape[0]]):
             j = ids[k]
             q = plans[k, 1:]
@@ -358,6 +359,19 @@ class AdmmAgent:
                 self._sep_margin[slot] = self.stale_margin_m(age)
                 rhs[slot] += self._sep_margin[slot]
             active[slot] = True
+
+    def slot_priority_m(self, dist_m: np.ndarray) -> np.ndarray:
+        """Rank [m] of each other vehicle for the separation rows (smallest first), from the
+        distances ``dist_m`` (M, H) between this vehicle's plan and each other's over the
+        horizon: the closest approach, each step ``t`` counted ``t * ts * 2 * max_speed``
+        further (how far the gap can close before it, at the speed limit both ways).
+
+        There are fewer rows than vehicles nearby in a tight formation. Ranked by the closest
+        approach alone, vehicles whose plans met this one's only near the end of the horizon,
+        which later updates re-plan anyway, took every row in the `paper` mission's gap
+        while a vehicle 0.77 m away now had none, and the two touched 0.2 s later."""
+        lead_m = (2.0 * self.veh.max_speed_mps * self.ts) * np.arange(dist_m.shape[1])
+        return (dist_m + lead_m[None, :]).min(axis=1)
 
     def stale_margin_m(self, age_s: float) -> float:
         """Extra clearance [m] from a vehicle whose plan is ``age_s`` old: how far it may have

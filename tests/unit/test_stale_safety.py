@@ -155,3 +155,29 @@ def test_a_vehicle_whose_process_died_is_avoided_along_its_stopping_path() -> No
     np.testing.assert_allclose(path[:, 1], 2.0)
     still = coast_then_brake_m(np.zeros(2), np.zeros(2), times, coast_s=1.0, decel_mps2=2.0)
     np.testing.assert_array_equal(still, np.zeros((len(times), 2)))
+
+
+def test_a_vehicle_near_now_gets_a_separation_row_before_far_future_meetings() -> None:
+    """More vehicles nearby than rows: the rows go to the ones close soon, not to plans that
+    meet this one's only at the end of the horizon (re-planned by then)."""
+    a = _agent()
+    a.set_goal(np.array([10.0, 0.0]))
+    H, S = a.H, a._sep[2].shape[0]
+    t = np.arange(H, dtype=float)
+    others: dict[int, np.ndarray] = {}
+    for j in range(1, S + 1):  # far now, crossing this vehicle's position at the horizon's end
+        y = 6.0 * (1.0 - t / (H - 1)) + 0.1 * j
+        others[j] = np.column_stack([np.zeros(H), y])
+    near = S + 1  # 0.8 m away now and moving away: closest now, 0.8 m
+    others[near] = np.column_stack([np.zeros(H), -0.8 - 0.05 * t])
+    a.begin_step(0, 0.0, np.zeros(2), np.zeros(2), (), others)
+    dist = np.stack([np.hypot(*(a.x - others[j]).T) for j in sorted(others)])
+    assert dist[-1].min() > dist[:-1].min(axis=1).max()  # by closest approach it would rank last
+    _normals, rhs, active = a._sep
+    assert active.all()
+    # the near vehicle's row: n . q + clearance with q its plan (its normal points away from it)
+    rows_for_near = [s for s in range(S) if np.allclose(
+        rhs[s], (_normals[s] * others[near][1:]).sum(axis=1) + a.vehicle_clearance_m)]
+    assert rows_for_near, "the vehicle 0.8 m away got no separation row"
+    prio = a.slot_priority_m(dist)
+    assert int(np.argmin(prio)) == len(others) - 1

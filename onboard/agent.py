@@ -458,7 +458,7 @@ class OnboardAgent:
                     with self.keeper:
                         self.control_update(k, t_s, p, v)
             elif t_s - self._last_state_pub >= self._state_period:
-                self._publish_state(self.core.state_message(k, t_s, p, v))
+                self._publish_state(self.core.state_message(k, t_s, p, v), between=True)
             sp = self._setpoint(t_s, p)
             self.autopilot.send_velocity(sp, time_boot_ms=pos.time_boot_ms)
             if (self.core.landing and not self._land_sent
@@ -535,10 +535,10 @@ class OnboardAgent:
 
     # ------------------------------------------------------------ one control update
 
-    def _publish_state(self, msg: wire.AgentState) -> None:
+    def _publish_state(self, msg: wire.AgentState, *, between: bool = False) -> None:
         self._last_state_pub = msg.t_s
         self._last_state_wall = self._wall()
-        self.bus.publish(msg)
+        self.bus.publish(msg, between=between)
 
     def _send(self, out: Outgoing) -> frozenset[int]:
         for msg in out.messages:

@@ -22,7 +22,9 @@ class AgentBus(Protocol):
 
     def start(self) -> None: ...
 
-    def publish(self, msg: object) -> None: ...
+    def publish(self, msg: object, *, between: bool = False) -> None:
+        """Send ``msg``; ``between``: an AgentState between control updates (ground tools)."""
+        ...
 
     def set_own_position(self, pos_m: np.ndarray) -> None:
         """Where this vehicle is now [m] (for the radio emulation; a no-op without one)."""

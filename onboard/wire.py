@@ -303,8 +303,13 @@ def key_root(swarm_id: str) -> str:
     return f"swarm/{swarm_id}"
 
 
-def key_state(swarm_id: str, i: int) -> str:
-    return f"swarm/{swarm_id}/agent/{i}/state"
+def key_state(swarm_id: str, i: int, *, between: bool = False) -> str:
+    """``agent/<i>/state``: the state of a control update (and before the mission, and while the
+    autopilot link is lost); ``between``: ``agent/<i>/state/between``, the states a vehicle
+    publishes between its control updates for the ground tools, which no vehicle subscribes to
+    (see :func:`vehicle_state_key`)."""
+    base = f"swarm/{swarm_id}/agent/{i}/state"
+    return f"{base}/between" if between else base
 
 
 def _to_chunk(recipients: tuple[int, ...]) -> str:
@@ -444,6 +449,7 @@ class ParsedKey:
     peer_id: int | None = None
     name: str = ""  # the raw last chunk of an ``alive`` key
     to: tuple[int, ...] = ()
+    between: bool = False  # ``agent/<i>/state/between``: a state between control updates
 
 
 def _parse_id(chunk: str, key_expr: str) -> int:
@@ -501,6 +507,8 @@ def _parse_key(key_expr: str) -> ParsedKey:
         tail = rest[2:]
         if tail == ["state"]:
             return ParsedKey(sid, KIND_STATE, i)
+        if tail == ["state", "between"]:
+            return ParsedKey(sid, KIND_STATE, i, between=True)
         if tail == ["admm", "x"]:
             return ParsedKey(sid, KIND_ADMM_X, i)
         if tail == ["admm", "duals"]:
@@ -526,11 +534,12 @@ def _parse_key(key_expr: str) -> ParsedKey:
     raise DecodeError(f"key {key_expr!r}: not a key of the wire contract", reason="key")
 
 
-def key_for(swarm_id: str, msg: object) -> str:
-    """The key ``msg`` is published on."""
+def key_for(swarm_id: str, msg: object, *, between: bool = False) -> str:
+    """The key ``msg`` is published on; ``between``: an AgentState between control updates
+    (:func:`key_state`)."""
     check_swarm_id(swarm_id)
     if isinstance(msg, AgentState):
-        return key_state(swarm_id, msg.sender)
+        return key_state(swarm_id, msg.sender, between=between)
     if isinstance(msg, (AdmmX, AdmmDuals)):
         make = key_admm_x if isinstance(msg, AdmmX) else key_admm_duals
         key = make(swarm_id, msg.sender, tuple(msg.recipients))
@@ -567,11 +576,11 @@ def key_matches_message(parsed: ParsedKey, msg: object) -> bool:
 
 
 def sub_keys(swarm_id: str) -> dict[str, str]:
-    """Key expressions to subscribe to, by kind (wildcards over agents; the ``admm`` kinds
-    addressed to any vehicle or to all)."""
+    """Key expressions to subscribe to, by kind (wildcards over agents; the states of control
+    updates and between them; the ``admm`` kinds addressed to any vehicle or to all)."""
     r = key_root(check_swarm_id(swarm_id))
     return {
-        KIND_STATE: f"{r}/agent/*/state",
+        KIND_STATE: f"{r}/agent/*/state/**",
         KIND_ADMM_X: f"{r}/agent/*/admm/x/**",
         KIND_ADMM_DUALS: f"{r}/agent/*/admm/duals/**",
         KIND_GROUP: f"{r}/agent/*/group",
@@ -583,6 +592,19 @@ def sub_keys(swarm_id: str) -> dict[str, str]:
         KIND_COMMAND_ACK: f"{r}/agent/*/cmd_ack",
         "all": f"{r}/**",
     }
+
+
+def vehicle_state_key(swarm_id: str) -> str:
+    """What a vehicle subscribes to of the states: those of control updates only.
+
+    The states between updates (10 Hz, for the ground tools) were a third of what each vehicle
+    received and decoded per update. A wait for step k takes a state of step k, the link
+    emulation positions a step by its first state, and the separation rows use the other
+    vehicles' plans (x), so they decided nothing there. Their one use was as the stand-in for a
+    peer whose state of the update was lost or blocked (where the vehicle believes that peer
+    is: neighbour choice, group view, its reported fitness term); that stand-in is now the
+    peer's state of its previous update, 0.2 s old instead of 0.1 s."""
+    return f"{key_root(check_swarm_id(swarm_id))}/agent/*/state"
 
 
 def vehicle_admm_keys(swarm_id: str, i: int) -> tuple[str, ...]:

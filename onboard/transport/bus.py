@@ -152,6 +152,8 @@ class SwarmBus:
         kinds = [wire.KIND_STATE, wire.KIND_GROUP, wire.KIND_WORLD]
         if self.subscribe_telemetry:
             kinds.append(wire.KIND_TELEMETRY)
+        if self._receiver is not None:  # a vehicle: the states of control updates only
+            keys[wire.KIND_STATE] = wire.vehicle_state_key(self.swarm_id)
         for kind in kinds:
             self._subs.append(self.transport.subscribe(keys[kind], self._on_sample))
         if self.subscribe_admm:
@@ -206,8 +208,11 @@ class SwarmBus:
             self._seq += 1
             return self._seq
 
-    def publish(self, msg: object) -> None:
-        """Encode (sign) ``msg`` and publish it on its key. EncodeError for an invalid message."""
+    def publish(self, msg: object, *, between: bool = False) -> None:
+        """Encode (sign) ``msg`` and publish it on its key. EncodeError for an invalid message.
+
+        ``between``: an AgentState between control updates, on ``agent/<i>/state/between``
+        (:func:`wire.key_state`), which the ground tools take and the vehicles do not."""
         payload = wire.encode(msg, seq=self.next_seq(), key=self.key)
         own = getattr(msg, "sender", None) == self.self_id
         if self.link is not None and own:
@@ -217,7 +222,7 @@ class SwarmBus:
                 pos = _carried_position(msg)
                 if pos is not None:
                     self.link.set_own_position(pos)
-        self.transport.publish(wire.key_for(self.swarm_id, msg), payload)
+        self.transport.publish(wire.key_for(self.swarm_id, msg, between=between), payload)
         with self._counter_lock:
             self._counters["sent"] += 1  # type: ignore[operator]
             self._counters["sent_bytes"] += len(payload)  # type: ignore[operator]

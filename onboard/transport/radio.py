@@ -8,7 +8,8 @@ order in which messages arrive or are asked about. No I/O, no clock; the bus app
 **Message identity.** A message of the control loop is identified by (type code, control step,
 ADMM iteration) (``bus._ident``); a message without a step by its sequence number alone (which
 differs between runs). Two messages with the same identity (the AgentState of a control update
-and the ~10 Hz states of the same step) meet the same fate.
+and the ~10 Hz states between updates of the same step, where a link filter sees both: the
+vehicles themselves no longer take the latter) meet the same fate.
 
 **Independent loss.** A message is lost ("loss") if ``loss_draw(seed, sender, receiver, ident)
 < loss_probability`` (the draw the link filter has always used, so runs that only set

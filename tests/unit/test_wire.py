@@ -8,6 +8,7 @@ from dataclasses import replace
 import msgpack
 import numpy as np
 import pytest
+import zenoh
 
 from onboard import wire
 from onboard.auth import SwarmKey
@@ -353,6 +354,25 @@ def test_parsed_keys_are_remembered_within_a_bound() -> None:
     assert wire.parse_key(key) == wire.ParsedKey("s", wire.KIND_STATE, 7)
     with pytest.raises(DecodeError):
         wire.parse_key(123)  # type: ignore[arg-type]
+
+
+def test_state_between_updates_has_its_own_key() -> None:
+    msg = wire.AgentState(3, 0.5, np.zeros(2), np.zeros(2), "flying", step=2)
+    key = wire.key_for("s", msg, between=True)
+    assert key == "swarm/s/agent/3/state/between" == wire.key_state("s", 3, between=True)
+    parsed = wire.parse_key(key)
+    assert parsed == wire.ParsedKey("s", wire.KIND_STATE, 3, between=True)
+    assert wire.key_matches_message(parsed, msg)
+    assert not wire.parse_key(wire.key_for("s", msg)).between
+    for bad in ("swarm/s/agent/3/state/later", "swarm/s/agent/3/state/between/x"):
+        with pytest.raises(DecodeError):
+            wire.parse_key(bad)
+    # the ground tools' expression takes both, a vehicle's the update's only
+    every, vehicle = zenoh.KeyExpr(wire.sub_keys("s")[wire.KIND_STATE]), zenoh.KeyExpr(
+        wire.vehicle_state_key("s"))
+    assert every.intersects(zenoh.KeyExpr(key)) and every.intersects(zenoh.KeyExpr(wire.key_state("s", 3)))
+    assert vehicle.intersects(zenoh.KeyExpr(wire.key_state("s", 3)))
+    assert not vehicle.intersects(zenoh.KeyExpr(key))
 
 
 def test_key_mismatch_is_detected() -> None:

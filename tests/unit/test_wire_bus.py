@@ -262,3 +262,25 @@ def test_counters_flat() -> None:
     t.publish(wire.key_state("s", 1), b"junk")
     flat = me.counters_flat()
     assert flat["received"] == 1 and flat["malformed.msgpack"] == 1
+
+
+def test_states_between_updates_reach_the_ground_tools_and_no_vehicle() -> None:
+    """A state between control updates goes on ``agent/<i>/state/between``: the ground
+    station's bus takes it, a vehicle's does not (it never used one, and they were a third of
+    what it received); the state of an update reaches both."""
+    t = ReplayTransport(samples=[])
+    vehicle = SwarmBus(t, "s", 0)
+    ground = SwarmBus(t, "s", wire.GROUND_ID, subscribe_admm=False)
+    sender = SwarmBus(t, "s", 1, subscribe_admm=False)
+    for b in (vehicle, ground, sender):
+        b.start()
+    sender.publish(state(1, 4))
+    sender.publish(state(1, 4, t_s=0.9), between=True)
+    assert vehicle.latest_states()[1].t_s == pytest.approx(0.8)  # the update's, not the later
+    assert ground.latest_states()[1].t_s == pytest.approx(0.9)
+    assert vehicle.counters["received"] == 1
+    assert ground.counters["received"] == 2
+    # the vehicle waits for step 5 as before: a later state between updates of step 4 is not it
+    sender.publish(state(1, 5))
+    got, missed = vehicle.wait_states(5, {1}, 1.0)
+    assert missed == set() and got[1].step == 5

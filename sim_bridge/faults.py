@@ -368,6 +368,7 @@ def cell_row(cell: Cell, runs: Sequence[RunResult]) -> dict:
         "arrived_runs": len(arrived),
         "time_to_destination_s": {"median": _median(t_arr), "max": max(t_arr, default=None)},
         "fitness_deg": _median(_values(sums, "fitness_deg")),
+        "fitness_truth_deg": _median(_values(sums, "fitness_truth_deg")),
         "splits": _mean(_values(sums, "splits")),
         "merges": _mean(_values(sums, "merges")),
         "worst_update_ms": max(worst, default=None),
@@ -418,9 +419,10 @@ def render_markdown(result: Mapping) -> str:
         "![The cells at a glance](faults.png)",
         "",
         "| cell | fault | success | collisions | min. separation [m] | min. clearance [m] | "
-        "time to destination [s] | fitness [deg] | splits / merges | worst update [ms] | "
-        "waits timed out [%] |" + (" baseline: success (collisions) |" if base else ""),
-        "|---|---|---|---|---|---|---|---|---|---|---|" + ("---|" if base else ""),
+        "time to destination [s] | fitness [deg] | true fitness [deg] | splits / merges | "
+        "worst update [ms] | waits timed out [%] |"
+        + (" baseline: success (collisions) |" if base else ""),
+        "|---|---|---|---|---|---|---|---|---|---|---|---|" + ("---|" if base else ""),
     ]
     for r in rows:
         t = r["time_to_destination_s"]
@@ -430,7 +432,8 @@ def render_markdown(result: Mapping) -> str:
         head.append(
             f"| `{r['cell']}` | {r['what']} | {r['successes']}/{r['runs']} | {r['collisions']} | "
             f"{_f(r['min_separation_m'], 2)} | {_f(r['min_obstacle_clearance_m'], 2)} | {arr} | "
-            f"{_f(r['fitness_deg'], 0)} | {_f(r['splits'])} / {_f(r['merges'])} | "
+            f"{_f(r['fitness_deg'], 0)} | {_f(r.get('fitness_truth_deg'), 0)} | "
+            f"{_f(r['splits'])} / {_f(r['merges'])} | "
             f"{_f(r['worst_update_ms'], 0)} | {_f(r['timeout_share'], 1, 100.0)} |"
             + (f" {_base_cell(base, r['cell'])} |" if base else ""))
     notes = [
@@ -439,8 +442,10 @@ def render_markdown(result: Mapping) -> str:
         "runs of the cell (twice the vehicle radius is a contact), *min. clearance* the smallest "
         "distance from a vehicle's disc to an obstacle, both up to the arrival; *time to "
         "destination* the median (and the largest) over the runs that arrived; *fitness* the "
-        "paper's (the median over runs; it sums over control updates, so a run that does not "
-        "arrive collects more); *splits / merges* the mean number per run; *worst update* the "
+        "paper's as the vehicles report it (the median over runs; it sums over control updates, "
+        "so a run that does not arrive collects more), from where each vehicle believes its "
+        "neighbours are (a lost state's older stand-in included); *true fitness* the same from "
+        "the ground truth's positions at each update; *splits / merges* the mean number per run; *worst update* the "
         "longest wall time of one control update of any vehicle in any run (waits included); "
         "*waits timed out* the share of control updates in which the vehicle waited for other "
         "vehicles' messages as long as one exchange timeout (lockstep: "

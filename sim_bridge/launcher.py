@@ -50,9 +50,11 @@ from groundstation.foxglove_io import FOXGLOVE_FILE, export_recording
 from groundstation.report import render_report
 from onboard import wire
 from onboard.auth import INSECURE_FLAG, SwarmKey, write_key_file
+from onboard.core import initial_mission
 from onboard.errors import ConfigError
 from onboard.mavlink_signing import SigningKey, write_signing_key
 from onboard.planner.grouping import Partition, agreed_partition, group_changes
+from onboard.planner.metrics import fitness_term_deg
 from onboard.scenario import Scenario, load_scenario, scenario_to_dict
 from onboard.transport.bus import SwarmBus
 from onboard.transport.zenoh_transport import DEFAULT_BASE_PORT, ROLE_OFFSETS, open_transport
@@ -406,6 +408,33 @@ class Child:
 # ---------------------------------------------------------------- what the launcher observes
 
 
+def truth_fitness_deg(
+    telemetry: Sequence[wire.Telemetry], ticks_s: np.ndarray, positions_m: np.ndarray,
+    offsets: dict[tuple[int, int], dict[int, np.ndarray]],
+) -> tuple[float, int]:
+    """The paper's fitness [deg] from the ground truth: each control update's term
+    (:func:`fitness_term_deg`) with the vehicle's neighbours and offsets of that update (its
+    telemetry and the epoch it flew), but the true positions of the vehicle and its neighbours
+    at the update's time (``positions_m`` (ticks, n, 2) at ``ticks_s``).
+
+    The telemetry's own ``fitness_deg`` uses where the vehicle believes its neighbours are: a
+    neighbour's state of the update if it came, else an older one standing in. Under loss that
+    adds the staleness of those beliefs to the formation's error. Returns (fitness, number of
+    updates left out: no offsets known for their epoch, or a time off the ground truth)."""
+    total, missing = 0.0, 0
+    n = positions_m.shape[1] if positions_m.ndim == 3 else 0
+    for m in telemetry:
+        offs = offsets.get((m.sender, m.epoch))
+        k = int(np.searchsorted(ticks_s, m.t_s - 1e-6))
+        if offs is None or k >= len(ticks_s) or abs(float(ticks_s[k]) - m.t_s) > 1e-6:
+            missing += 1
+            continue
+        nbrs = [j for j in m.neighbours if 0 <= j < n]
+        total += fitness_term_deg(positions_m[k][m.sender],
+                                  {j: positions_m[k][j] for j in nbrs}, offs)
+    return total, missing
+
+
 @dataclass
 class Observer:
     """Collects the vehicles' telemetry and group reports from Zenoh during the run."""
@@ -415,12 +444,20 @@ class Observer:
     last_telemetry: dict[int, wire.Telemetry] = field(default_factory=dict)
     partitions: list[tuple[int, float, Partition]] = field(default_factory=list)
     _reports: dict[int, dict[int, wire.GroupReport]] = field(default_factory=dict)
+    # (vehicle, epoch) -> its offsets j -> desired p_i - p_j [m], from the assignments
+    offsets: dict[tuple[int, int], dict[int, np.ndarray]] = field(default_factory=dict)
     lock: threading.Lock = field(default_factory=threading.Lock)
 
     def on_telemetry(self, msg: wire.Telemetry) -> None:
         with self.lock:
             self.telemetry.setdefault(msg.sender, []).append(msg)
             self.last_telemetry[msg.sender] = msg
+
+    def on_assignment(self, msg: wire.Assignment) -> None:
+        """Keep each vehicle's formation offsets by epoch (for the true fitness)."""
+        with self.lock:
+            self.offsets.setdefault((msg.receiver, msg.epoch), {
+                int(j): np.asarray(v, dtype=float) for j, v in msg.offsets_m.items()})
 
     def on_group(self, msg: wire.GroupReport) -> None:
         with self.lock:
@@ -720,6 +757,7 @@ class Launcher:
         obs = Observer(self.n)
         bus.on(wire.Telemetry, obs.on_telemetry)
         bus.on(wire.GroupReport, obs.on_group)
+        bus.on(wire.Assignment, obs.on_assignment)
         bus.start()
         self.sim = Simulator(self.scenario, lockstep=self.options.lockstep, speed=self.options.speed,
                              out_dir=self.out, world_publisher=bus.publish,
@@ -936,6 +974,11 @@ class Launcher:
         cut = ref.report()
         tel = sorted((m for msgs in obs.telemetry.values() for m in msgs if m.t_s <= t_end + 1e-9),
                      key=lambda m: (m.t_s, m.sender))
+        with obs.lock:
+            offsets = dict(obs.offsets)
+        for i in range(self.n):
+            offsets.setdefault((i, 0), initial_mission(self.scenario, i).offsets_m)
+        truth, truth_missing = truth_fitness_deg(tel, ticks, pos_all, offsets)
         update_ms = [m.update_ms for msgs in obs.telemetry.values() for m in msgs]
         # the update without its waits for other vehicles' messages: what the planner computes
         compute_ms = [max(0.0, m.update_ms - m.waiting_ms)
@@ -987,6 +1030,8 @@ class Launcher:
             "min_obstacle_clearance_m": _finite_or_none(cut.min_obstacle_clearance_m),
             "time_to_destination_s": t_arr,
             "fitness_deg": math.fsum(m.fitness_deg for m in tel),
+            "fitness_truth_deg": truth,
+            "fitness_truth_missing": truth_missing,
             "control_effort": float(sum(cut.control_effort)),
             "splits": sum(1 for e in events if e["kind"] == "split"),
             "merges": sum(1 for e in events if e["kind"] == "merge"),

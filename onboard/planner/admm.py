@@ -363,14 +363,16 @@ class AdmmAgent:
     def slot_priority_m(self, dist_m: np.ndarray) -> np.ndarray:
         """Rank [m] of each other vehicle for the separation rows (smallest first), from the
         distances ``dist_m`` (M, H) between this vehicle's plan and each other's over the
-        horizon: the closest approach, each step ``t`` counted ``t * ts * 2 * max_speed``
-        further (how far the gap can close before it, at the speed limit both ways).
+        horizon: the closest approach, each step ``t`` counted ``t * ts * max_speed`` further
+        (how far the other vehicle alone can close the gap before it, at the speed limit).
 
         There are fewer rows than vehicles nearby in a tight formation. Ranked by the closest
         approach alone, vehicles whose plans met this one's only near the end of the horizon,
         which later updates re-plan anyway, took every row in the `paper` mission's gap
-        while a vehicle 0.77 m away now had none, and the two touched 0.2 s later."""
-        lead_m = (2.0 * self.veh.max_speed_mps * self.ts) * np.arange(dist_m.shape[1])
+        while a vehicle 0.77 m away now had none, and the two touched 0.2 s later. Twice this
+        lead flew the fault campaign's cells alike, but the in-process `paper` flight of
+        ``tests/sim/test_harness_flight.py`` then regrouped once between its split and merge."""
+        lead_m = (1.0 * self.veh.max_speed_mps * self.ts) * np.arange(dist_m.shape[1])
         return (dist_m + lead_m[None, :]).min(axis=1)
 
     def stale_margin_m(self, age_s: float) -> float:

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from onboard import wire
-from onboard.recording import read_recording
+from onboard.recording import RECORDER_TOKEN, read_recording
 from onboard.scenario import load_scenario
 from onboard.transport.bus import SwarmBus
 from onboard.transport.zenoh_transport import ZenohTransport, endpoint
@@ -54,6 +54,10 @@ def test_record_then_replay_onto_zenoh(tmp_path) -> None:
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         assert swarm.t.wait_for_peers(1, 20.0), "the recorder never connected"
+        # connected is not yet subscribed: the recorder declares its token after its
+        # subscriptions, so once the swarm sees it every step published is recorded (in CI the
+        # recording once began 9 of the 20 steps after the connection)
+        assert swarm.bus.wait_alive({RECORDER_TOKEN}, 20.0), "the recorder never came up"
         k0 = stepper.k
         wait_until(lambda: stepper.k >= k0 + 20, 20.0, "twenty steps while recording")
         proc.send_signal(signal.SIGINT)

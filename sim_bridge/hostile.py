@@ -54,9 +54,6 @@ from onboard.errors import ConfigError, DecodeError
 from onboard.transport.zenoh_transport import MAX_MESH_AGENTS, ZenohTransport, mesh_endpoints
 
 log = logging.getLogger(__name__)
-# the states between control updates (wire.key_state(..., between=True)), which only the
-# ground tools take: what the peer heard there it sends on the vehicles' state key
-BETWEEN_SUFFIX = "/state/between"
 
 ATTACK_CLASSES = ("random", "bitflip", "truncated", "oversized", "replay", "forged")
 POOL_SIZE = 1024  # real payloads kept to copy from (the newest)
@@ -340,8 +337,13 @@ class HostilePeer:
     def _on_sample(self, key: str, payload: bytes) -> None:
         h = self._heard
         now = time.monotonic()
-        if key.endswith(BETWEEN_SUFFIX):  # no vehicle takes those: aim at the update states
-            key = key[: -len(BETWEEN_SUFFIX)]
+        try:
+            parsed = wire.parse_key(key)
+        except DecodeError:
+            parsed = None
+        if parsed is not None and parsed.between:  # only the ground tools take those: what
+            # it heard between control updates it sends on the vehicles' state key
+            key = wire.key_state(parsed.swarm_id, parsed.agent_id)
         with h.lock:
             if hash(payload) in h.own_set:
                 return  # its own message, delivered back by the local session

@@ -129,6 +129,8 @@ class AdmmAgent:
         self.N = int(planner.horizon)
         self.H = self.N + 1
         self.ts = float(planner.ts_s)
+        # the lead of each horizon row in the separation slots' ranking (slot_priority_m) [m]
+        self._slot_lead_m = vehicles.max_speed_mps * self.ts * np.arange(self.H)
         self.rho = float(planner.rho)
         self.backend = backend or planner.backend
         common = dict(horizon=self.N, ts_s=self.ts, max_speed_mps=vehicles.max_speed_mps,
@@ -372,8 +374,7 @@ class AdmmAgent:
         while a vehicle 0.77 m away now had none, and the two touched 0.2 s later. Twice this
         lead flew the fault campaign's cells alike, but the in-process `paper` flight of
         ``tests/sim/test_harness_flight.py`` then regrouped once between its split and merge."""
-        lead_m = (1.0 * self.veh.max_speed_mps * self.ts) * np.arange(dist_m.shape[1])
-        return (dist_m + lead_m[None, :]).min(axis=1)
+        return (dist_m + self._slot_lead_m[None, : dist_m.shape[1]]).min(axis=1)
 
     def stale_margin_m(self, age_s: float) -> float:
         """Extra clearance [m] from a vehicle whose plan is ``age_s`` old: how far it may have

@@ -241,7 +241,10 @@ class AgentCore:
         self.last_plans: dict[int, np.ndarray] = {}  # j -> its newest plan (H, 2) ...
         self.plan_times: dict[int, tuple[float, int]] = {}  # ... (t_s, iteration) it began at
         self.last_positions: dict[int, np.ndarray] = {}
-        self.heard_at: dict[int, float] = {}  # j -> t_s of its newest state used
+        # j -> t_s of its newest state used, or of its newest first x when that is newer (an
+        # x of the first iteration begins where j was then: a vehicle whose x come while its
+        # states are lost is still heard, and still avoided)
+        self.heard_at: dict[int, float] = {}
         self.last_velocities: dict[int, np.ndarray] = {}
         # vehicles whose process died -> (position [m], velocity [m/s], t_s) when last heard
         self.lost_agents: dict[int, tuple[np.ndarray, np.ndarray, float]] = {}
@@ -423,7 +426,7 @@ class AgentCore:
 
     def predict(self) -> Outgoing:
         """ADMM step 1: the prediction. Send the AdmmX; collect the x of ``expect`` (at the
-        first iteration every vehicle heard, then the neighbours)."""
+        first iteration every live vehicle, then the neighbours)."""
         self._advance(_Phase.PREDICT, _Phase.X)
         u = self._current()
         x = self.planner.predict()
@@ -431,7 +434,9 @@ class AgentCore:
                          positions_m=x.positions_m, proposed_neighbours=u.proposal,
                          group_id=self.group_id,
                          recipients=u.recipients if u.iteration > 0 else ())
-        peers = self.heard if u.iteration == 0 else set(self.neighbours)
+        # the first x goes to every vehicle: taken from every live one, so that a vehicle whose
+        # states were lost stays heard (see x_arrived)
+        peers = u.alive if u.iteration == 0 else set(self.neighbours)
         u.expect = frozenset(peers - {self.id})
         return Outgoing((msg,), u.expect)
 
@@ -439,7 +444,15 @@ class AgentCore:
         """ADMM steps 2-4: the x of this round, or each sender's newest older one (a neighbour
         with neither keeps its last x); at the first iteration the neighbour relation. Send
         this vehicle's AdmmDuals (one message, its duals for every neighbour); collect the
-        AdmmDuals of ``expect``."""
+        AdmmDuals of ``expect``.
+
+        At the first iteration the x of a live vehicle not heard (its states of the window
+        lost) counts as hearing it: its plan and where it began (the sender's position then)
+        are kept, so that the next update has it in the separation rows. It takes no part in
+        this update's neighbour relation, which the states heard decided. Before, a vehicle
+        whose states were lost for ``keep_neighbour_steps`` updates dropped out of every row
+        although its plans kept coming: under 50 % loss two vehicles of the `paper` mission
+        touched in the gap 1 s after one of them stopped hearing the other's states."""
         self._advance(_Phase.X, _Phase.DUALS)
         u = self._current()
         got = {j: xs[j] for j in sorted(xs) if j in u.expect and self._recent(xs[j].t_s)}
@@ -448,6 +461,10 @@ class AgentCore:
             if (m.t_s, m.iteration) >= self.plan_times.get(j, (-np.inf, 0)):
                 self.last_plans[j] = np.asarray(m.positions_m, dtype=float)
                 self.plan_times[j] = (float(m.t_s), int(m.iteration))
+            if u.iteration == 0 and m.iteration == 0 and m.t_s > self.heard_at.get(j, -np.inf):
+                self.last_positions[j] = np.asarray(m.positions_m[0], dtype=float)
+                self.heard_at[j] = float(m.t_s)
+        got = {j: m for j, m in got.items() if j in self.heard}
         if u.iteration == 0:
             self._set_neighbours(u.proposal, got)
             u.recipients = self._recipients(u, got)

@@ -232,6 +232,27 @@ def test_a_neighbour_unheard_beyond_the_window_is_dropped_and_comes_back() -> No
             _assert_plan_ok(sc, sw.telemetry[k][i])
 
 
+def test_a_vehicle_whose_states_are_lost_but_whose_plans_come_stays_heard_and_avoided() -> None:
+    """2's states stop reaching 0 from step 1 on, its x keep coming: the first x of each
+    update says where 2 is and what it plans, so 0 keeps hearing 2 beyond the states' window
+    (2 stays among the vehicles it reports as heard and in its separation rows). Before, 2
+    dropped out of every row after ``keep_neighbour_steps`` updates."""
+    keep = 1
+    sc = dataclasses.replace(SC, planner=dataclasses.replace(SC.planner, keep_neighbour_steps=keep))
+    sw = Swarm(sc, drop=lambda kind, s, r, k, _it: kind == "state" and (s, r) == (2, 0) and k >= 1)
+    sw.run(2 + keep + 2)
+    ts = sc.planner.ts_s
+    core = sw.cores[0]
+    for k in range(2, 2 + keep + 2):
+        tel = sw.telemetry[k][0]
+        assert tel.inputs.states[1] == (2, 0.0), k  # 2's newest state: of step 0
+        assert (2, k, 0) in tel.inputs.xs[0], k  # its first x of this update was taken
+        assert sw.reports[k][0].visible == (1, 2), k  # and it is still heard
+    assert core.heard_at[2] == pytest.approx((2 + keep + 1) * ts)
+    np.testing.assert_allclose(core.last_positions[2], sw.flown[-1][0][2])
+    assert 2 in core.planner._others  # in the separation rows, with its newest plan
+
+
 def test_a_lost_x_is_replaced_by_the_older_one(reference: Swarm) -> None:
     sw = Swarm(drop=_lose("x", 2, 0, step=2, iteration=1)).run(3)
     t0 = sw.telemetry[2][0]

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import signal
 import sys
 import threading
@@ -134,6 +135,9 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--wait-peers", type=float, default=10.0,
                     help="wait at most this long for a first Zenoh peer before replaying, so "
                          "that the start is not lost to nobody [s]; 0: start at once")
+    rp.add_argument("--linger", type=float, default=0.5,
+                    help="keep the Zenoh session open this long after the last sample, so that "
+                         "the samples still queued for the peers go out before it closes [s]")
 
     rep = sub.add_parser("report", help="render trajectories.png of a run folder")
     rep.add_argument("run_dir", help="run folder (summary.json, ground_truth.csv, traffic.mcap)")
@@ -358,6 +362,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
             return 0
         print(f"replay verify: MISMATCH: {res.first_difference}")
         return 1
+    if not (math.isfinite(args.linger) and args.linger >= 0.0):
+        raise ConfigError(f"--linger {args.linger!r}: expected seconds >= 0")
     stop = _stop_on_signals()
     # a replay has no control loop to protect: a full queue delays it rather than losing samples
     transport = _open_transport(args, scenario, args.role, lossless=True)
@@ -369,9 +375,13 @@ def cmd_replay(args: argparse.Namespace) -> int:
     t0 = time.monotonic()
     try:
         n = pub.run()
+        elapsed = time.monotonic() - t0
+        # closing the session at once dropped what was still queued for a peer: in CI the
+        # last recorded step once never reached the receiving swarm
+        stop.wait(max(0.0, args.linger))
     finally:
         transport.close()
-    print(f"replayed {n} samples in {time.monotonic() - t0:.1f} s")
+    print(f"replayed {n} samples in {elapsed:.1f} s")
     return 0
 
 

@@ -378,7 +378,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
         elapsed = time.monotonic() - t0
         # closing the session at once dropped what was still queued for a peer: in CI the
         # last recorded step once never reached the receiving swarm
-        stop.wait(max(0.0, args.linger))
+        stop.wait(args.linger)  # validated above: finite, >= 0
     finally:
         transport.close()
     print(f"replayed {n} samples in {elapsed:.1f} s")

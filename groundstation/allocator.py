@@ -188,9 +188,14 @@ def _group_slots(
     offsets_m: np.ndarray,
     pos: Mapping[int, np.ndarray],
     radius_m: float,
+    keep: Mapping[int, np.ndarray] | None = None,
 ) -> dict[int, AssignmentPlan]:
     slots = center_m + offsets_m
-    p = np.array([pos[i] for i in members])
+    if keep is not None and all(i in keep for i in members):
+        # matched from the slots they were last given: each keeps its place in the formation
+        p = np.array([np.asarray(keep[i], dtype=float) for i in members])
+    else:
+        p = np.array([pos[i] for i in members])
     idx = match_slots(p, slots)
     mine = {i: slots[idx[k]] for k, i in enumerate(members)}
     gid = members[0]
@@ -227,6 +232,7 @@ def allocate(
     margin_m: float | None = None,
     search_step_m: float = 0.5,
     search_range_m: float = 30.0,
+    keep_slots: Mapping[int, np.ndarray] | None = None,
 ) -> dict[int, AssignmentPlan]:
     """Assign every vehicle of ``groups`` a group, a destination slot and formation offsets.
 
@@ -236,6 +242,10 @@ def allocate(
     obstacles to keep the sub-formations clear of (default: the scenario's, at ``t_s`` [s]).
     ``margin_m`` is the clearance added to the vehicle radius (default: the planner's safety
     margin plus the vehicle radius, i.e. one vehicle diameter of slack).
+    ``keep_slots``: the destinations [m] the vehicles were last assigned; a group whose members
+    all have one is matched to its slots from those instead of from where the vehicles are, so
+    that re-allocating an unchanged partition does not make vehicles trade places (and cross
+    each other's paths) mid-flight.
     Returns ``{vehicle_id: AssignmentPlan}``.
     """
     members_list, pos = _check_groups(groups, positions_m)
@@ -251,7 +261,7 @@ def allocate(
         members = members_list[0]
         offsets = scenario.formation_offsets(len(members))
         radius = float(np.max(np.hypot(offsets[:, 0], offsets[:, 1]))) if len(offsets) else 0.0
-        return _group_slots(members, goal, offsets, pos, radius)
+        return _group_slots(members, goal, offsets, pos, radius, keep_slots)
 
     spacing = nominal_spacing_m(scenario)
     min_spacing = min_slot_spacing_m(scenario, margin_m)
@@ -303,7 +313,7 @@ def allocate(
         centers.append((center, radii[k]))
         phase = math.atan2(d[1], d[0])
         offsets = circle_offsets(len(members), radii[k], phase)
-        out.update(_group_slots(members, center, offsets, pos, radii[k]))
+        out.update(_group_slots(members, center, offsets, pos, radii[k], keep_slots))
     for a in range(len(centers)):
         for b in range(a + 1, len(centers)):
             (ca, ra), (cb, rb) = centers[a], centers[b]

@@ -131,6 +131,8 @@ class ControllerCore:
         self.keep_steps = keep_steps
         self.epoch = 0
         self.partition: Partition = (tuple(range(self.n)),)
+        # the destination each vehicle was last assigned (slots kept when the partition stays)
+        self._destinations: dict[int, np.ndarray] = {}
         self.rebuilt = False  # True once the picture of the current epoch is known
         self._rebuild_deferred: set[int] = set()  # steps left undecided awaiting telemetry
         self.views: dict[int, dict[int, View]] = {}  # step -> sender -> view
@@ -428,10 +430,12 @@ class ControllerCore:
             self.stats.allocation_errors += 1
             return []
         obstacles = self._obstacles(t_s)
+        # the same partition again (a confirmation): every vehicle keeps its slot's place
+        keep = self._destinations if kind is None and partition == self.partition else None
         try:
             plans = allocate(partition, pos, self.goal_scenario,
                              blocking_obstacles=[o for o in obstacles if o.blocks_radio],
-                             obstacles=obstacles, t_s=t_s)
+                             obstacles=obstacles, t_s=t_s, keep_slots=keep)
         except ValueError as e:
             log.error("step %d: allocation failed: %s", k, e)
             self.stats.allocation_errors += 1
@@ -439,6 +443,7 @@ class ControllerCore:
         old = self.partition
         self.epoch += 1
         self.partition = partition
+        self._destinations = {i: np.asarray(p.destination_m, dtype=float) for i, p in plans.items()}
         self.history.append((self.epoch, partition))
         self.stats.epochs_issued += 1
         kind = kind or ("confirm" if partition == old else change_kind(old, partition))

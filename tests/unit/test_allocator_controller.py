@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from groundstation.allocator import allocate
 from groundstation.controller import ControllerCore
 from onboard import wire
 from onboard.scenario import load_scenario
@@ -287,3 +288,45 @@ def test_a_restarted_vehicle_gets_its_current_assignment_again(tower) -> None:
     again = core.due_resends(1.1)
     assert [(a.receiver, a.epoch) for a in again] == [(4, 1)]
     assert again[0] is next(a for a in out if a.receiver == 4)
+
+
+def test_a_confirmation_keeps_every_vehicle_in_its_slot(tower) -> None:
+    """The same partition issued again (a confirmation for a one-sided view) keeps each
+    vehicle's slot, even where the vehicles now stand so that matching from their positions
+    would make two of them trade places (and cross each other's paths); a new partition is
+    matched from the positions again."""
+    core = ControllerCore(tower, views_from="group")
+    pos = _positions(tower, 8.0)
+    views = [(0, (0, 1, 2, 3)), (1, (0, 1, 2, 3)), (2, (0, 1, 2, 3)), (3, (0, 1, 2, 3)),
+             (4, (4,)), (5, (4, 5))]
+    feed_step(core, 0, [[0, 1, 2, 3], [4, 5]], pos)
+    core.process()
+    for i, m in views:
+        core.on_state(state(i, 1, pos[i]))
+        core.on_group_report(report(i, 1, m, epoch=1))
+    before = {a.receiver: a.destination_m for a in core.process()}
+    assert core.epoch == 2 and core.partition == ((0, 1, 2, 3), (4,), (5,))
+    # the vehicles at their slots, then 0 and 1 at each other's (the slots are where those
+    # positions put them: the groups' centres follow from where their members are)
+    settled = allocate(core.partition, before, core.goal_scenario)
+    moved = dict(before)
+    moved[0], moved[1] = before[1], before[0]
+    fresh = allocate(core.partition, moved, core.goal_scenario)
+    # matched from the positions, 0 and 1 would trade slots
+    assert np.allclose(fresh[0].destination_m, settled[1].destination_m)
+    assert not np.allclose(settled[0].destination_m, settled[1].destination_m)
+    for i, m in views:
+        core.on_state(state(i, 2, moved[i]))
+        core.on_group_report(report(i, 2, m, epoch=2))
+    after = {a.receiver: a for a in core.process()}
+    assert core.epoch == 3 and core.events[-1].kind == "confirm"
+    for i in range(6):
+        assert np.allclose(after[i].destination_m, settled[i].destination_m), i
+        for j, off in after[i].offsets_m.items():
+            assert np.allclose(off, settled[i].destination_m - settled[j].destination_m)
+    # a change of partition is matched from where the vehicles are
+    feed_step(core, 3, [range(6)], moved, epoch=3)
+    merged = {a.receiver: a for a in core.process()}
+    assert core.epoch == 4 and core.partition == ((0, 1, 2, 3, 4, 5),)
+    whole = allocate(core.partition, moved, core.goal_scenario)
+    assert all(np.allclose(merged[i].destination_m, whole[i].destination_m) for i in range(6))

@@ -12,7 +12,8 @@ wait (bounded) for the answers of the senders they name, hand what came to the n
    this step of every live vehicle -> ``states_arrived`` (with the newest world message);
 2. per ADMM iteration: ``predict`` -> publish x, wait for x -> ``x_arrived`` -> publish the
    duals, wait for duals -> ``duals_arrived``;
-3. ``classify`` -> publish the group report, wait for the reports -> ``reports_arrived``;
+3. ``classify`` -> publish the group report for the ground tools (the other vehicles take it
+   from this vehicle's next state; nothing to wait for);
 4. ``finish`` -> publish the telemetry; fly ``core.plan``.
 
 In real time all the waits of one update share a budget (:class:`WaitBudget`); in lockstep
@@ -569,10 +570,9 @@ class OnboardAgent:
             (ds, _), ms = timed_ms(bus.wait_admm_duals, k, it, self._send(out), budget.wait_s())
             tm.waiting_ms += ms
             core.duals_arrived(ds)
+        # the group report goes to the ground tools now, to the vehicles with the next state
         out, tm.hsignature_ms = timed_ms(core.classify)
-        (reports, _), ms = timed_ms(bus.wait_group_reports, k, self._send(out), budget.wait_s())
-        tm.waiting_ms += ms
-        core.reports_arrived(reports)
+        self._send(out)
         tm.total_ms = (time.perf_counter() - t_start) * 1e3
         self.timings.add(tm)
         counters = bus.counters

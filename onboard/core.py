@@ -11,9 +11,16 @@ senders whose answer the next phase consumes), so the driver knows whom to wait 
         out = core.predict()                            # send out.messages (the AdmmX) ...
         out = core.x_arrived(xs)                        # ... x of out.expect; send the duals
         core.duals_arrived(duals)                       # AdmmDuals of out.expect
-    out = core.classify()                               # send the GroupReport
-    core.reports_arrived(reports)                       # reports of out.expect
+    out = core.classify()                               # send the GroupReport (ground)
     telemetry = core.finish(timings, counters)          # send; fly core.plan
+
+The group report of an update (the class of the plan flown and the vehicle's group view)
+travels with the vehicle's state of its next update (``AgentState.report``): the others take
+it from there at :meth:`AgentCore.states_arrived`, where the group view is updated, before the
+plans that use it. That is the moment the report of an update was used anyway (its view shapes
+the next update's neighbours and formation), without a message and a wait of its own. The same
+report also goes out alone at :meth:`AgentCore.classify` for the ground tools (the ground
+station assigns from it at once); no vehicle subscribes to that key.
 
 Calling a phase out of turn raises RuntimeError. What an update consumed (every message passed
 in, named by sender and step or time; the world's t_s; the epoch flown) goes out in
@@ -170,7 +177,6 @@ class _Phase(enum.Enum):
     X = "x_arrived"
     DUALS = "duals_arrived"
     CLASSIFY = "classify"
-    REPORTS = "reports_arrived"
     FINISH = "finish"
 
 
@@ -196,7 +202,6 @@ class _Update:
     xs_used: list[tuple[tuple[int, int, int], ...]] = field(default_factory=list)
     duals_used: list[tuple[tuple[int, int, int], ...]] = field(default_factory=list)
     reports_used: tuple[tuple[int, int], ...] = ()
-    relation: hsignature.ClassRelation | None = None
 
 
 # ---------------------------------------------------------------- the core
@@ -252,6 +257,13 @@ class AgentCore:
         # as lost (avoided along their stopping path, out of the formation and the group)
         self.out_of_control: set[int] = set()
         self.hclass: tuple[tuple[int, int], ...] = ()
+        # the group report of the newest classified update (carried by the next state); the
+        # class relation it was made with (the group view's pairwise class test), and the
+        # vehicles heard then and their positions (where the plans of those reports began)
+        self.report: wire.GroupReport | None = None
+        self._relation: hsignature.ClassRelation | None = None
+        self._report_heard: frozenset[int] = frozenset()
+        self._report_where: dict[int, np.ndarray] = {}
         self.fitness_deg = 0.0
         self.fallbacks = 0
         self.conflict_brakes = 0  # plans not flown because they came too close to another's
@@ -273,11 +285,13 @@ class AgentCore:
 
     # ------------------------------------------------------------ outside an update
 
-    def state_message(self, step: int, t_s: float, pos_m: np.ndarray,
-                      vel_mps: np.ndarray) -> wire.AgentState:
-        """The vehicle's state to publish (at an update, and between updates)."""
+    def state_message(self, step: int, t_s: float, pos_m: np.ndarray, vel_mps: np.ndarray,
+                      report: wire.GroupReport | None = None) -> wire.AgentState:
+        """The vehicle's state to publish (at an update, with the previous update's group
+        ``report``, and between updates)."""
         return wire.AgentState(sender=self.id, t_s=float(t_s), pos_m=pos_m, vel_mps=vel_mps,
-                               mode=self.mode, health=int(self.health), step=int(step))
+                               mode=self.mode, health=int(self.health), step=int(step),
+                               report=report)
 
     def took_control(self) -> None:
         """The driver has taken control of the autopilot: the vehicle flies."""
@@ -337,7 +351,8 @@ class AgentCore:
         """Start control step ``step`` from the vehicle's own position and velocity at ``t_s``;
         fly ``assignment`` (the newest one received, if any) once its step has come, and the
         operator ``command`` (the newest accepted one due, if any). Returns the state of this
-        step to publish; the driver then collects the states of this step."""
+        step to publish (carrying the group report of the previous update); the driver then
+        collects the states of this step."""
         self._advance(_Phase.IDLE, _Phase.STATES)
         self._u = _Update(step, t_s, pos_m, vel_mps)
         self.step = step
@@ -351,15 +366,16 @@ class AgentCore:
             # fixed once is overshot by the autopilot's lag and then flown back to at speed.
             self.hold_point_m = self._stop_point(pos_m, vel_mps)
             self.planner.set_goal(self.hold_point_m)
-        return self.state_message(step, t_s, pos_m, vel_mps)
+        report = self.report if self.report is not None and self.report.step < step else None
+        return self.state_message(step, t_s, pos_m, vel_mps, report)
 
     def states_arrived(self, states: Mapping[int, wire.AgentState], alive: Iterable[int],
                        world: wire.WorldMsg | None) -> None:
         """The newest state of each vehicle (of this step, or older where this step's is late
         or lost), the vehicles whose process is alive, and the newest world message (None:
         plan with the scenario's obstacles). The vehicles heard: alive, with a state at most
-        ``keep_neighbour_steps`` periods old. Starts the planner's step (time-shift warm
-        start)."""
+        ``keep_neighbour_steps`` periods old. The group reports those states carry update the
+        group view. Starts the planner's step (time-shift warm start)."""
         self._advance(_Phase.STATES, _Phase.PREDICT)
         u = self._current()
         u.alive_raw = set(alive) - {self.id}
@@ -394,6 +410,7 @@ class AgentCore:
             if self._recent(self.heard_at.get(j, -np.inf)):
                 self.lost_agents[j] = (self.last_positions[j],
                                        self.last_velocities.get(j, np.zeros(2)), self.heard_at[j])
+        self._update_group(u, {j: states[j].report for j in used})
         if self._hold_started:
             self._set_hold_offsets(u)
         if world is None:
@@ -489,9 +506,10 @@ class AgentCore:
         u.iteration += 1
 
     def classify(self) -> Outgoing:
-        """The plan to fly (the solver's, else a fallback) and its homology class. Send the
-        GroupReport; collect the reports of ``expect`` (the vehicles heard)."""
-        self._advance(_Phase.CLASSIFY, _Phase.REPORTS)
+        """The plan to fly (the solver's, else a fallback), its homology class, and arrival.
+        Send the group report of this update to the ground tools (nothing to wait for); the
+        other vehicles take the same report from this vehicle's next state."""
+        self._advance(_Phase.CLASSIFY, _Phase.FINISH)
         u = self._current()
         self.plan = self._plan_to_fly(u)
         self.last_plans[self.id] = self.plan.positions_m
@@ -499,32 +517,14 @@ class AgentCore:
         self.hclass = hsignature.agent_class_key(self.plan.positions_m, self.goal_center_m,
                                                  key_obs, axis_m=self.axis_m, t_s=u.t_s,
                                                  cache=self.key_cache)
-        u.relation = hsignature.ClassRelation(self.goal_center_m, key_obs, axis_m=self.axis_m,
-                                              t_s=u.t_s, cache=self.key_cache)
-        report = wire.GroupReport(sender=self.id, t_s=u.t_s, step=u.step, hclass=self.hclass,
-                                  visible=tuple(sorted(self.heard)), members=self.group_members,
-                                  group_id=self.group_id, epoch=self.mission.epoch)
-        u.expect = frozenset(self.heard)
-        return Outgoing((report,), u.expect)
-
-    def reports_arrived(self, reports: Mapping[int, wire.GroupReport]) -> None:
-        """The group reports that came: the group view (with hysteresis), then arrival."""
-        self._advance(_Phase.REPORTS, _Phase.FINISH)
-        u = self._current()
-        got = {j: reports[j] for j in sorted(reports)
-               if j in u.expect and self._recent(reports[j].t_s)}
-        u.reports_used = tuple((j, int(r.step)) for j, r in got.items())
-        where = {j: self.last_positions[j] for j in self.heard | {self.id}}
-        assert u.relation is not None
-        view = self.groups.update(
-            self.hclass, {j: (r.hclass, set(r.visible)) for j, r in got.items()}, self.heard,
-            positions=where, same=u.relation.same,
-        )
-        if view.changed and tuple(view.members) != self.group_members:
-            log.info("agent %d step %d: group %s -> %s", self.id, u.step, self.group_members,
-                     view.members)
-            self.group_members = tuple(view.members)
-            self.group_id = view.group_id
+        self._relation = hsignature.ClassRelation(self.goal_center_m, key_obs, axis_m=self.axis_m,
+                                                  t_s=u.t_s, cache=self.key_cache)
+        self._report_heard = frozenset(self.heard)
+        self._report_where = {j: self.last_positions[j] for j in self.heard | {self.id}}
+        self.report = wire.GroupReport(sender=self.id, t_s=u.t_s, step=u.step, hclass=self.hclass,
+                                       visible=tuple(sorted(self.heard)),
+                                       members=self.group_members, group_id=self.group_id,
+                                       epoch=self.mission.epoch)
         # at the destination, slow, and flying a formation that holds every live vehicle (a
         # sub-formation of a split has not arrived; a vehicle whose process died is not waited for)
         dist = float(np.hypot(*(u.pos_m - self.mission.destination_m)))
@@ -538,6 +538,7 @@ class AgentCore:
             self.mode = "arrived"
         elif not self.arrived and self.mode == "arrived":
             self.mode = "flying"
+        return Outgoing((self.report,), frozenset())
 
     def finish(self, timings: UpdateTimings, counters: Mapping[str, int]) -> wire.Telemetry:
         """End the update: the telemetry to publish (with the driver's ``timings`` and the
@@ -573,6 +574,31 @@ class AgentCore:
         )
 
     # ------------------------------------------------------------ helpers
+
+    def _update_group(self, u: _Update, carried: Mapping[int, wire.GroupReport | None]) -> None:
+        """The group view (with hysteresis) from this vehicle's class of its previous update
+        and the group reports of the vehicles it heard then, carried by their states of this
+        update (``carried``: sender -> the report its state carries, if any). The view is made
+        as of the previous update, with the vehicles heard and the positions known then: a
+        class key describes a loop from where its plan began, and positions of another moment
+        can flip the pairwise class test next to an obstacle. Nothing before the first
+        classified update."""
+        # a report is one period older than the state that carries it: judged by that state
+        got = {j: r for j, r in sorted(carried.items())
+               if r is not None and j in self._report_heard
+               and self._recent(r.t_s + self.cfg.ts_s)}
+        u.reports_used = tuple((j, int(r.step)) for j, r in got.items())
+        if self._relation is None:
+            return
+        view = self.groups.update(
+            self.hclass, {j: (r.hclass, set(r.visible)) for j, r in got.items()},
+            self._report_heard, positions=self._report_where, same=self._relation.same,
+        )
+        if view.changed and tuple(view.members) != self.group_members:
+            log.info("agent %d step %d: group %s -> %s", self.id, u.step, self.group_members,
+                     view.members)
+            self.group_members = tuple(view.members)
+            self.group_id = view.group_id
 
     def _advance(self, expected: _Phase, then: _Phase) -> None:
         if self._phase is not expected:

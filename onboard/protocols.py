@@ -56,9 +56,6 @@ class AgentBus(Protocol):
     def wait_admm_duals(self, step: int, iteration: int, peers: Iterable[int], timeout_s: float
                         ) -> tuple[dict[int, wire.AdmmDuals], set[int]]: ...
 
-    def wait_group_reports(self, step: int, peers: Iterable[int], timeout_s: float
-                           ) -> tuple[dict[int, wire.GroupReport], set[int]]: ...
-
 
 class AutopilotIdentity(Protocol):
     """Who answered a connect: its kind ("px4", "ardupilot", ...) and MAVLink system id."""

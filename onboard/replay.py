@@ -211,10 +211,6 @@ class _Feed:
         return _pick(self.k, f"admm/duals iteration {it}", self.used.duals[it],
                      lambda r: self.rec.duals.get((r[1], r[2]), {}).get(r[0]))
 
-    def reports(self) -> dict[int, wire.GroupReport]:
-        return _pick(self.k, "the group report", self.used.reports,
-                     lambda r: self.rec.groups.get(r[1], {}).get(r[0]))
-
 
 def _close(a: np.ndarray, b: np.ndarray, tol: float) -> tuple[bool, float]:
     a = np.asarray(a, dtype=float)
@@ -322,7 +318,6 @@ def _replay_update(core: AgentCore, feed: _Feed, judge: _Judge) -> None:
         judge.check(k, core.x_arrived(feed.xs(it)).messages)
         core.duals_arrived(feed.duals(it))
     judge.check(k, core.classify().messages)
-    core.reports_arrived(feed.reports())
     judge.check(k, (core.finish(UpdateTimings(), {}),))
 
 

@@ -25,7 +25,8 @@ A body is a msgpack array of the message's fields in a fixed order (sender and t
 the envelope). A field added later, with a default, is appended at the end and the decoder also
 accepts the shorter body of an older sender (AdmmX neighbour proposal and group, Telemetry
 members, the inputs of the update and the members of its assignment, and of the inputs the
-operator command flown, the recipients of AdmmX and AdmmDuals). Operator commands (:class:`Command` on ``gs/cmd``, answered by
+operator command flown, the recipients of AdmmX and AdmmDuals, the group report an AgentState
+carries). Operator commands (:class:`Command` on ``gs/cmd``, answered by
 :class:`CommandAck` on ``agent/<i>/cmd_ack``) are judged by :mod:`onboard.commands`. ``encode`` refuses (EncodeError) anything ``decode`` would refuse: nothing non-finite
 or mis-shaped is ever sent.
 
@@ -65,7 +66,15 @@ SIM_ID = 65534  # sender id of the simulator (world publisher)
 
 @dataclass(frozen=True)
 class AgentState:
-    """``agent/<i>/state``: i -> all, 10-20 Hz."""
+    """``agent/<i>/state``: i -> all, at every control update; ``agent/<i>/state/between``
+    at 10 Hz between updates (for the ground tools).
+
+    The state of a control update carries ``report``, the sender's :class:`GroupReport` of its
+    previous update (its class and group view; None at the first update and between updates):
+    the vehicles take the reports from the states, so a vehicle receives one message and waits
+    one round less per update and vehicle heard (the report alone goes to the ground tools,
+    on time for their assignments). A report older than the state only (``step``
+    below the state's): it is refused otherwise."""
 
     sender: int
     t_s: float
@@ -74,6 +83,7 @@ class AgentState:
     mode: str  # "init" | "flying" | "holding" | "arrived" | "landing" | "no_autopilot" | "stopping"
     health: int = 0  # bit flags, see HEALTH_*
     step: int = -1  # control step this state belongs to (lockstep), -1 if none
+    report: GroupReport | None = None  # the sender's group report of its previous update
 
 
 HEALTH_OK = 0
@@ -151,7 +161,13 @@ class AdmmDuals:
 
 @dataclass(frozen=True)
 class GroupReport:
-    """``agent/<i>/group``: i -> all; homology class of its plan and its group view."""
+    """The homology class of a vehicle's plan and its group view, of one control update.
+
+    ``agent/<i>/group``: i -> the ground tools (ground station, recorder, monitor), at the
+    end of the update. The vehicles do not subscribe to it: each takes the others' reports
+    from their next :class:`AgentState` (``report``), which carries the same report. A
+    :class:`~onboard.transport.bus.SwarmBus` keeps either in :meth:`latest_group_reports`;
+    its GroupReport callbacks see the reports sent alone."""
 
     sender: int
     t_s: float
@@ -715,13 +731,22 @@ def _body(msg: object) -> list:
     H = (1, MAX_HORIZON)
     H0 = (0, MAX_HORIZON)
     if isinstance(msg, AgentState):
-        return [
+        body = [
             _enc_arr(msg.pos_m, "pos_m", None),
             _enc_arr(msg.vel_mps, "vel_mps", None),
             _enc_str(msg.mode, "mode"),
             _enc_int(msg.health, "health", 0, 2**32 - 1),
             _enc_int(msg.step, "step", -1),
         ]
+        r = msg.report
+        if r is not None:
+            if not isinstance(r, GroupReport):
+                raise EncodeError(f"report: a GroupReport or None, not {type(r).__name__}")
+            if r.sender != msg.sender or not r.step < msg.step:
+                raise EncodeError(f"report: of sender {r.sender} step {r.step}, expected the "
+                                  f"state's sender {msg.sender} and a step before {msg.step}")
+            body.append([_enc_float(r.t_s, "report t_s"), _body(r)])
+        return body
     if isinstance(msg, AdmmX):
         return [
             _enc_int(msg.step, "step", 0),
@@ -1125,7 +1150,17 @@ def _decode_body(cls: type, sender: int, t_s: float, body: object,
     H0 = (0, MAX_HORIZON)
     name = cls.__name__
     if cls is AgentState:
-        b = _d_list(body, name, 5)
+        if isinstance(body, list) and len(body) == 5:
+            body = [*body, None]  # without a group report
+        b = _d_list(body, name, 6)
+        step = _d_int(b[4], "step", -1)
+        report = None
+        if b[5] is not None:
+            r = _d_list(b[5], "report", 2)
+            report = _decode_body(GroupReport, sender, _d_float(r[0], "report t_s"), r[1])
+            assert isinstance(report, GroupReport)
+            if not report.step < step:
+                raise _bad(f"report of step {report.step}, not before the state's step {step}")
         return AgentState(
             sender=sender,
             t_s=t_s,
@@ -1133,7 +1168,8 @@ def _decode_body(cls: type, sender: int, t_s: float, body: object,
             vel_mps=_d_arr(b[1], "vel_mps", None),
             mode=_d_str(b[2], "mode"),
             health=_d_int(b[3], "health", 0, 2**32 - 1),
-            step=_d_int(b[4], "step", -1),
+            step=step,
+            report=report,
         )
     if cls is AdmmX:
         if isinstance(body, list) and len(body) == 3:

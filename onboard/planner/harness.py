@@ -202,12 +202,9 @@ class Harness:
             sent = {j: out.messages[0] for j, out in enumerate(duals)}
             _each(tm, [c.duals_arrived for c in cores],
                   [_radio(heard[i], sent, duals[i].expect) for i in range(n)])
-        reports, took = _each(tm, [c.classify for c in cores])
+        _, took = _each(tm, [c.classify for c in cores])  # the reports go with the next states
         for t, ms in zip(tm, took, strict=True):
             t.hsignature_ms += ms
-        sent = {j: out.messages[0] for j, out in enumerate(reports)}
-        _each(tm, [c.reports_arrived for c in cores],
-              [_radio(heard[i], sent, reports[i].expect) for i in range(n)])
         return [c.finish(tm[i], {}) for i, c in enumerate(cores)], tm, iterations
 
     # ------------------------------------------------------------ the loop

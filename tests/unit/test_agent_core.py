@@ -97,10 +97,8 @@ class Swarm:
             self.duals[(k, it)] = sent = {i: o.messages[0] for i, o in enumerate(outs)}
             for i, c in enumerate(cores):
                 c.duals_arrived(self._deliver("dual", k, it, i, outs[i].expect, sent))
-        outs = [c.classify() for c in cores]
-        self.reports[k] = sent = {i: o.messages[0] for i, o in enumerate(outs)}
-        for i, c in enumerate(cores):
-            c.reports_arrived(self._deliver("group", k, 0, i, outs[i].expect, sent))
+        # each report goes out alone (to the ground tools) and with its vehicle's next state
+        self.reports[k] = {i: c.classify().messages[0] for i, c in enumerate(cores)}
         self.telemetry[k] = tel = [c.finish(UpdateTimings(), {}) for c in cores]
         u = np.array([c.plan.inputs_mps2[0] for c in cores])
         self.pos, self.vel = dyn_step(self.pos, self.vel, u, ts_s=self.sc.planner.ts_s)
@@ -154,8 +152,12 @@ def test_three_cores_hear_each_other_and_agree(reference: Swarm) -> None:
             rounds = tuple(_refs(k, it, others) for it in range(its))
             assert t.inputs == wire.UpdateInputs(
                 alive=others, states=tuple((j, t.t_s) for j in others), xs=rounds,
-                duals=rounds, reports=tuple((j, k) for j in others), world_t_s=0.0, epoch=0)
-            assert reference.states[k][i].step == k and reference.states[k][i].health == 0
+                duals=rounds, reports=tuple((j, k - 1) for j in others if k > 0),
+                world_t_s=0.0, epoch=0)
+            state = reference.states[k][i]
+            assert state.step == k and state.health == 0
+            # the state carries the report of the update before, the first state none
+            assert state.report == (reference.reports[k - 1][i] if k > 0 else None)
             report = reference.reports[k][i]
             assert report.visible == others and report.members == (0, 1, 2)
         # every core sent one AdmmDuals with an entry for each neighbour at every iteration,
@@ -337,21 +339,29 @@ def test_later_x_and_duals_go_to_every_vehicle_that_counts_the_sender_a_neighbou
     assert all(m.recipients == () for m in clean.xs[(1, 0)].values())  # x of iteration 0: all
 
 
-def test_lost_group_reports_split_the_view_only_after_the_window_and_the_hysteresis() -> None:
+def test_lost_states_take_their_reports_along_the_older_one_stands_in_then_the_view_splits(
+) -> None:
+    """A group report travels in its vehicle's next state: when 2's states stop reaching 0
+    (from step 2 on), 2's newest state that came (of step 1, with its report of step 0) stands
+    in while it is recent enough; after that 2 is unheard and 0's view leaves it out once the
+    hysteresis has passed. 1 keeps hearing 2 and its view stays whole."""
     h, keep = SC.planner.split_hysteresis, 1
     sc = dataclasses.replace(SC, planner=dataclasses.replace(SC.planner, keep_neighbour_steps=keep))
 
     def drop(kind: str, s: int, r: int, k: int, _it: int) -> bool:
-        return kind == "group" and (s, r) == (2, 0) and k >= 1
+        return kind == "state" and (s, r) == (2, 0) and k >= 2
 
-    sw = Swarm(sc, drop=drop).run(1 + keep + h)
-    for k in range(1, 1 + keep + h):
+    end = 2 + keep + h
+    sw = Swarm(sc, drop=drop).run(end)
+    for k in range(2, end):
         tel = sw.telemetry[k][0]
-        # 2's report of step 0 stands in while it is recent enough
-        assert tel.inputs.reports == (((1, k), (2, 0)) if k <= keep else ((1, k),)), k
-        # without 2's report vehicle 0 cannot tell that 2 shares its class
-        assert tel.members == ((0, 1) if k == keep + h else (0, 1, 2)), k
+        stand_in = k < 2 + keep
+        assert tel.inputs.reports == (((1, k - 1), (2, 0)) if stand_in else ((1, k - 1),)), k
+        assert tel.inputs.states[1] == (2, sc.planner.ts_s), k  # 2's state of step 1
+        # the view: whole while 2's report stands in, without 2 once the hysteresis passed
+        assert tel.members == ((0, 1) if k >= 2 + keep + h - 1 else (0, 1, 2)), k
         assert sw.telemetry[k][1].members == (0, 1, 2)
+        assert sw.telemetry[k][1].inputs.reports == ((0, k - 1), (2, k - 1))
 
 
 def test_a_lost_world_plans_with_the_scenario_obstacles() -> None:
@@ -406,6 +416,7 @@ def _recording(sw: Swarm, me: int) -> Recording:
     for msg in (sw.world, *sw.assignments.values()):
         rec.add(msg)
     for k in sw.telemetry:
+        # the states carry the reports of the update before; the reports also go alone
         for msg in (*sw.states[k], *sw.reports[k].values(), *sw.telemetry[k]):
             rec.add(msg)
     for by_sender in (*sw.xs.values(), *sw.duals.values()):

@@ -39,8 +39,11 @@ def _state(step: int, t_s: float, x: float = 0.0) -> wire.AgentState:
     return wire.AgentState(1, t_s, np.array([x, 0.0]), np.zeros(2), "flying", step=step)
 
 
-def _report(step: int, group_id: int = 0) -> wire.GroupReport:
-    return wire.GroupReport(1, 0.2 * step, step, (), (1,), (1,), group_id, 0)
+def _report(step: int, group_id: int = 0) -> wire.AgentState:
+    """Vehicle 1's state of ``step + 1``, carrying its group report of ``step``."""
+    r = wire.GroupReport(1, 0.2 * step, step, (), (1,), (1,), group_id, 0)
+    return wire.AgentState(1, 0.2 * step + 0.2, np.zeros(2), np.zeros(2), "flying",
+                           step=step + 1, report=r)
 
 
 def _telemetry(step: int, mode: str = "flying") -> wire.Telemetry:
@@ -81,6 +84,12 @@ def test_older_group_reports_and_telemetry_never_replace_newer_ones() -> None:
     assert bus.latest_group_reports()[1].group_id == 7
     _send(t, _report(7, group_id=8), 3)  # the same step again: the later one is kept
     assert bus.latest_group_reports()[1].group_id == 8
+    # the ground tools' bus also takes a report sent alone (the key of earlier versions)
+    tg = ReplayTransport(samples=[])
+    ground = SwarmBus(tg, "s", wire.GROUND_ID)
+    ground.start()
+    _send(tg, wire.GroupReport(1, 1.4, 7, (), (1,), (1,), 3, 0), 1)
+    assert ground.latest_group_reports()[1].group_id == 3
     _send(t, _telemetry(9, "arrived"), 4)
     _send(t, _telemetry(8, "flying"), 5)
     assert bus.latest_telemetry()[1].mode == "arrived"

@@ -41,8 +41,11 @@ def _flight(steps: int = 5) -> list[RecordedSample]:
                                   SOURCE_LIVELINESS))
     for k in range(steps):
         t_s = k * SC.planner.ts_s
-        for i in range(3):
-            put(wire.AgentState(i, t_s, start[i], np.zeros(2), "flying", step=k), i)
+        for i in range(3):  # with the group report of the update before
+            report = (wire.GroupReport(i, t_s - SC.planner.ts_s, k - 1, (), (0, 1, 2), (0, 1, 2),
+                                       0, 0) if k > 0 else None)
+            put(wire.AgentState(i, t_s, start[i], np.zeros(2), "flying", step=k, report=report),
+                i)
         for i in range(3):
             plan = np.repeat(start[i][None, :], H, axis=0)
             put(wire.AdmmX(i, t_s, k, 0, plan, proposed_neighbours=()), i)
@@ -52,7 +55,7 @@ def _flight(steps: int = 5) -> list[RecordedSample]:
         duals = tuple(wire.AdmmDual(2, j, t_s, k, 0, np.zeros((H, 2)), np.zeros((H, 2)))
                       for j in (0, 1))
         put(wire.AdmmDuals(2, t_s, k, 0, duals, recipients=(0, 1)), 2)
-        for i in range(3):
+        for i in range(3):  # the reports alone, for the ground tools: no vehicle takes them
             put(wire.GroupReport(i, t_s, k, (), (0, 1, 2), (0, 1, 2), 0, 0), i)
         put(wire.Telemetry(0, t_s, k, "flying", start[0], np.zeros(2),
                            np.repeat(start[0][None, :], H, axis=0), (), 0, 0, 1.0, 1.0, 0.0,
@@ -63,18 +66,19 @@ def _flight(steps: int = 5) -> list[RecordedSample]:
 
 def test_the_inbound_messages_of_one_vehicle_are_timed_and_counted() -> None:
     r = receive_bench.bench_receive(_flight(), SC, 0, key=KEY, repeat=2)
-    # per update: two states, two first x, one duals bundle, two group reports; and the
-    # unsigned state at the end (refused: its sender is not authenticated)
-    assert r.updates == 5 and r.messages == 5 * 7 + 1
+    # per update: two states (carrying the group reports), two first x, one duals bundle (not
+    # the reports sent alone to the ground tools); and the unsigned state at the end (refused:
+    # its sender is not authenticated)
+    assert r.updates == 5 and r.messages == 5 * 5 + 1
     assert len(r.passes_s) == 2 and all(t > 0 for t in r.passes_s)
-    assert set(r.by_kind) == {"state", "admm_x", "admm_duals", "group"}
+    assert set(r.by_kind) == {"state", "admm_x", "admm_duals"}
     assert r.by_kind["admm_x"]["messages"] == 10 and r.by_kind["state"]["messages"] == 11
     assert r.counters["received"] == r.messages
     assert r.counters["rejected_auth.unsigned"] == 1
-    assert r.counters["consumed"] == 5 * 7
+    assert r.counters["consumed"] == 5 * 5
     assert r.best_us <= r.median_us
     rec = r.record()
-    assert rec["messages_per_update"] == pytest.approx(36 / 5)
+    assert rec["messages_per_update"] == pytest.approx(26 / 5)
     assert "state" in receive_bench.render(r)
 
 

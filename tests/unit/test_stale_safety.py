@@ -104,7 +104,6 @@ def test_a_plan_into_a_lost_vehicles_stopping_path_is_not_flown() -> None:
     core.x_arrived({})
     core.duals_arrived({})
     core.classify()
-    core.reports_arrived({})
     core.finish(UpdateTimings(), {})
     assert core.conflict_brakes == 0
     # update 2: its process is gone; its autopilot flies it on for lost_vehicle_coast_s

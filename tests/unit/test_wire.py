@@ -46,6 +46,11 @@ def sample_messages() -> list[object]:
         wire.AgentState(
             3, 1.25, rng.normal(size=2), rng.normal(size=2), "flying", health=5, step=7
         ),
+        wire.AgentState(  # with its group report of the update before
+            3, 1.45, rng.normal(size=2), rng.normal(size=2), "flying", step=8,
+            report=wire.GroupReport(3, 1.25, 7, ((2, -1),), (0, 4), (3, 4), 3, 1,
+                                    h_scalar=(0.5, 2.0)),
+        ),
         wire.AdmmX(
             2,
             0.4,

@@ -30,8 +30,12 @@ def duals(i: int, step: int, it: int, receivers: tuple[int, ...] = (0, 9)) -> wi
 
 
 def state(i: int, step: int, t_s: float | None = None) -> wire.AgentState:
+    """Vehicle ``i``'s state of ``step``, with its group report of the step before (if any)."""
     t = 0.2 * step if t_s is None else t_s
-    return wire.AgentState(i, t, np.array([float(step), 0.0]), np.zeros(2), "flying", step=step)
+    report = (wire.GroupReport(i, t - 0.2, step - 1, (), (0,), (0, i), 0, 0) if step > 0
+              else None)
+    return wire.AgentState(i, t, np.array([float(step), 0.0]), np.zeros(2), "flying", step=step,
+                           report=report)
 
 
 def setup(self_id: int = 0) -> tuple[ReplayTransport, SwarmBus, dict[int, SwarmBus]]:
@@ -122,9 +126,18 @@ def test_wait_states_and_group_reports_by_step() -> None:
     got, missed = me.wait_states(3, {1, 2}, 0.05)
     assert set(got) == {1, 2} and missed == {2}  # 2's state of step 2 stands in for step 3's
     assert got[1].step == 3 and got[2].step == 2
-    peers[2].publish(wire.GroupReport(2, 0.0, 4, (), (0,), (0, 2), 0, 0))
+    # a vehicle takes a group report from the sender's next state (its callbacks are for the
+    # reports sent alone, which a vehicle does not subscribe to)
+    reports: list[wire.GroupReport] = []
+    me.on(wire.GroupReport, reports.append)
+    r = wire.GroupReport(2, 0.0, 4, (), (0,), (0, 2), 0, 0)
+    peers[2].publish(wire.AgentState(2, 0.2, np.zeros(2), np.zeros(2), "flying", step=5,
+                                     report=r))
     got, missed = me.wait_group_reports(4, {2, 3}, 0.05)
-    assert set(got) == {2} and missed == {3}
+    assert set(got) == {2} and missed == {3} and (got[2].step, got[2].members) == (4, (0, 2))
+    assert me.latest_states()[2].report is got[2] and not reports
+    peers[3].publish(wire.GroupReport(3, 0.0, 4, (), (0,), (0, 3), 0, 0))
+    assert 3 not in me.latest_group_reports() and not reports
 
 
 def _rounds(got: dict) -> dict[int, tuple[int, int]]:
@@ -172,7 +185,7 @@ def test_a_missed_peer_is_given_its_newest_older_state_and_report() -> None:
     assert {j: m.step for j, m in got.items()} == {1: 5, 2: 4}
     got, missed = me.wait_states(4, {1, 2}, 0.0)  # a newer state is fresh for an older step
     assert not missed and {j: m.step for j, m in got.items()} == {1: 5, 2: 4}
-    peers[2].publish(wire.GroupReport(2, 0.6, 3, (), (0,), (0, 2), 0, 0))
+    assert {j: m.report.step for j, m in got.items()} == {1: 4, 2: 3}  # the reports they carry
     got, missed = me.wait_group_reports(4, {2}, 0.0)
     assert missed == {2} and got[2].step == 3
 
@@ -195,7 +208,9 @@ def test_an_older_message_delivered_late_never_replaces_a_newer_one() -> None:
     got, missed = me.wait_states(5, {2}, 0.0)
     assert missed == {2} and got[2].t_s == 0.9
     for step in (6, 5):
-        peers[2].publish(wire.GroupReport(2, 0.2 * step, step, (), (0,), (0, 2), 0, 0))
+        r = wire.GroupReport(2, 0.2 * step, step, (), (0,), (0, 2), 0, 0)
+        peers[2].publish(wire.AgentState(2, 0.2 * step + 0.2, np.zeros(2), np.zeros(2),
+                                         "flying", step=step + 1, report=r))
         peers[2].publish(_telemetry(2, step))
     assert me.latest_group_reports()[2].step == 6
     assert me.latest_telemetry()[2].step == 6

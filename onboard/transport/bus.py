@@ -152,9 +152,10 @@ class SwarmBus:
         kinds = [wire.KIND_STATE, wire.KIND_WORLD]
         if self.subscribe_telemetry:
             kinds.append(wire.KIND_TELEMETRY)
-        if self._receiver is not None:  # a vehicle: the states of control updates only
+        if self._receiver is not None:  # a vehicle: the states of control updates only (the
+            # group reports come inside them)
             keys[wire.KIND_STATE] = wire.vehicle_state_key(self.swarm_id)
-        else:  # a vehicle takes the group reports from the states; the ground tools their own key
+        else:  # the ground tools: the group reports sent alone too
             kinds.append(wire.KIND_GROUP)
         for kind in kinds:
             self._subs.append(self.transport.subscribe(keys[kind], self._on_sample))
@@ -395,14 +396,14 @@ class SwarmBus:
                 log.exception("held-back message could not be handled")
 
     def _store(self, msg: object) -> None:
-        report = msg.report if isinstance(msg, AgentState) else None
         with self._cv:
             if isinstance(msg, AgentState):
                 _put_newest(self._states, msg)
-                if report is not None:  # the sender's report of its previous update (a
-                    # vehicle takes the reports from the states; GroupReport callbacks are for
-                    # the reports sent alone, to the ground tools)
-                    _put_newest(self._groups, report)
+                # the sender's report of its previous update (a vehicle takes the reports from
+                # the states; GroupReport callbacks are for the reports sent alone, to the
+                # ground tools)
+                if msg.report is not None:
+                    _put_newest(self._groups, msg.report)
             elif isinstance(msg, AdmmX):
                 self._put_round(self._x, msg)
             elif isinstance(msg, AdmmDuals):

@@ -88,6 +88,9 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--zenoh-config", default=None, help="Zenoh JSON5 configuration file")
     p.add_argument("--zenoh-base-port", type=int, default=DEFAULT_BASE_PORT,
                    help="port plan for one machine when no --zenoh-config is given")
+    p.add_argument("--zenoh-router", default=None, metavar="ENDPOINT",
+                   help="be a Zenoh client of the router at ENDPOINT (e.g. tcp/127.0.0.1:7548, "
+                        "what swarm-sim launch --router runs) instead of a peer of the port plan")
     p.add_argument("--key", default=None, help="pre-shared swarm key file (else $SWARM_KEY)")
     p.add_argument("--log-level", default="INFO")
 
@@ -213,6 +216,7 @@ def _stop_on_signals() -> threading.Event:
 def _open_bus(args: argparse.Namespace, scenario: Scenario, role: str, self_id: int = GROUND_ID,
               *, key: SwarmKey | None, lossless: bool = False):
     return open_ground_bus(scenario, role=role, zenoh_config=args.zenoh_config,
+                           zenoh_router=args.zenoh_router,
                            base_port=args.zenoh_base_port, key=key,
                            swarm_id=args.swarm_id, self_id=self_id, lossless=lossless)
 
@@ -223,7 +227,7 @@ def _open_transport(args: argparse.Namespace, scenario: Scenario | None, role: s
     # port plan's largest swarm
     count = scenario.vehicles.count if scenario is not None else MAX_MESH_AGENTS
     return open_transport(config_file=args.zenoh_config, base_port=args.zenoh_base_port,
-                          count=count, role=role, lossless=lossless)
+                          count=count, role=role, lossless=lossless, router=args.zenoh_router)
 
 
 # ---------------------------------------------------------------- commands

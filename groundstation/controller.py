@@ -651,19 +651,22 @@ def open_ground_bus(
     role: str = "gs",
     self_id: int = wire.GROUND_ID,
     zenoh_config: str | None = None,
+    zenoh_router: str | None = None,
     base_port: int = DEFAULT_BASE_PORT,
     key: SwarmKey | None = None,
     swarm_id: str | None = None,
     subscribe_telemetry: bool = True,
     lossless: bool = False,
 ) -> tuple[SwarmBus, ZenohTransport]:
-    """A ``SwarmBus`` (not started) for a ground tool on the one-machine mesh (or a Zenoh file),
-    signing and checking with ``key`` (None: unauthenticated; the caller loads the key).
+    """A ``SwarmBus`` (not started) for a ground tool on the one-machine mesh (or a Zenoh file,
+    or as a client of ``zenoh_router``), signing and checking with ``key`` (None:
+    unauthenticated; the caller loads the key).
 
     Returns ``(bus, transport)``; close both (bus first) when done.
     """
     transport = open_transport(config_file=zenoh_config, base_port=base_port,
-                               count=scenario.vehicles.count, role=role, lossless=lossless)
+                               count=scenario.vehicles.count, role=role, lossless=lossless,
+                               router=zenoh_router)
     try:
         bus = SwarmBus(transport, swarm_id or scenario.swarm_id, self_id, key=key,
                        subscribe_admm=False, subscribe_telemetry=subscribe_telemetry)

@@ -29,6 +29,7 @@ from collections.abc import Sequence
 import zenoh
 
 from onboard.errors import ConfigError
+from onboard.transport.zenoh_transport import DEFAULT_LEASE_MS, default_config
 
 log = logging.getLogger(__name__)
 
@@ -36,11 +37,13 @@ DEFAULT_LISTEN = ("tcp/0.0.0.0:7447",)
 
 
 def router_config(config_file: str | None = None, listen: Sequence[str] = (),
-                  *, multicast: bool = False) -> zenoh.Config:
+                  *, multicast: bool = False, lease_ms: int = DEFAULT_LEASE_MS) -> zenoh.Config:
     """The router's configuration: ``config_file`` (a Zenoh JSON5 file whose mode must be
     ``router`` or unset) with ``listen`` on top, else router mode listening on ``listen`` (or
-    :data:`DEFAULT_LISTEN`), with multicast scouting only if ``multicast``. ConfigError if the
-    file is unusable or names another mode."""
+    :data:`DEFAULT_LISTEN`) with the swarm's session defaults
+    (:func:`~onboard.transport.zenoh_transport.default_config`: no shared memory, a
+    ``lease_ms`` lease, 20 ms before a full queue drops), with multicast scouting only if
+    ``multicast``. ConfigError if the file is unusable or names another mode."""
     if config_file:
         try:
             cfg = zenoh.Config.from_file(str(config_file))
@@ -52,8 +55,9 @@ def router_config(config_file: str | None = None, listen: Sequence[str] = (),
                               "for swarm-gs router")
         cfg.insert_json5("mode", '"router"')
     else:
-        cfg = zenoh.Config()
-        cfg.insert_json5("mode", '"router"')
+        if isinstance(lease_ms, bool) or not isinstance(lease_ms, int) or lease_ms < 100:
+            raise ConfigError(f"--lease-ms {lease_ms!r}: expected an integer >= 100 [ms]")
+        cfg = default_config((), (), lease_ms, mode="router")
         cfg.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast)))
         listen = tuple(listen) or DEFAULT_LISTEN
     if listen:
@@ -114,6 +118,9 @@ def add_router_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--multicast", action="store_true",
                    help="without a file: answer multicast scouting (clients and peers on the "
                         "same network find the router without its address)")
+    p.add_argument("--lease-ms", type=int, default=DEFAULT_LEASE_MS,
+                   help="without a file: a client silent this long is taken for gone "
+                        f"(default {DEFAULT_LEASE_MS} ms)")
     p.add_argument("--duration", type=float, default=None, help="stop after this long [s]")
     p.add_argument("--log-level", default="INFO")
 
@@ -123,7 +130,8 @@ def run_router(args: argparse.Namespace, stop: threading.Event) -> int:
     (raised as ConfigError)."""
     if args.duration is not None and not args.duration > 0:
         raise ConfigError(f"--duration {args.duration!r}: expected a number of seconds > 0")
-    cfg = router_config(args.zenoh_config, args.listen, multicast=args.multicast)
+    cfg = router_config(args.zenoh_config, args.listen, multicast=args.multicast,
+                        lease_ms=args.lease_ms)
     with Router(cfg) as router:
         log.info("zenoh router %s listening on %s", router.zid, ", ".join(router.listen))
         deadline = None if args.duration is None else time.monotonic() + args.duration

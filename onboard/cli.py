@@ -56,6 +56,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--zenoh-config", default=None, help="Zenoh JSON5 configuration file")
     p.add_argument("--zenoh-base-port", type=int, default=DEFAULT_BASE_PORT,
                    help="port plan for one machine when no --zenoh-config is given")
+    p.add_argument("--zenoh-router", default=None, metavar="ENDPOINT",
+                   help="be a Zenoh client of the router at ENDPOINT (e.g. tcp/127.0.0.1:7548, "
+                        "what swarm-sim launch --router runs) instead of a peer of the port plan")
     p.add_argument("--key", default=None, help="pre-shared swarm key file (else $SWARM_KEY)")
     p.add_argument("--mavlink-key", default=None, metavar="FILE",
                    help="MAVLink 2 signing key of the autopilot link (64 hex digits or a "
@@ -134,7 +137,8 @@ def run(args: argparse.Namespace) -> int:
     # lockstep: a busy machine may slow the run down, never drop a message (see zenoh_transport);
     # the vehicle uses none of its own messages: its session does not deliver them to itself
     transport = open_transport(config_file=args.zenoh_config, base_port=args.zenoh_base_port,
-                               count=n, role=args.id, lossless=args.lockstep, hear_own=False)
+                               count=n, role=args.id, lossless=args.lockstep, hear_own=False,
+                               router=args.zenoh_router)
     link = None
     if scenario.radio.emulate and not args.no_link_filter:
         link = LinkFilter(args.id, scenario.radio, seed=scenario.sim.seed, lockstep=args.lockstep,

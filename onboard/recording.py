@@ -743,6 +743,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--swarm-id", required=True)
     p.add_argument("--out", required=True, help="MCAP file to write")
     p.add_argument("--zenoh-config", default=None, help="standard Zenoh JSON5 configuration file")
+    p.add_argument("--zenoh-router", default=None, metavar="ENDPOINT",
+                   help="be a Zenoh client of the router at ENDPOINT (e.g. tcp/127.0.0.1:7548, "
+                        "what swarm-sim launch --router runs) instead of a peer of the port plan")
     p.add_argument(
         "--listen", action="append", default=[], help="Zenoh endpoint to listen on (repeatable)"
     )
@@ -819,6 +822,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         transport = open_transport(
             config_file=args.zenoh_config, base_port=args.base_port, count=args.agents,
             role="recorder", listen=args.listen, connect=args.connect, lease_ms=args.lease_ms,
+            router=args.zenoh_router,
         )
         recorder = Recorder(transport, args.swarm_id, args.out, json_mirror=args.json_mirror,
                             key=key, scenario=scenario)

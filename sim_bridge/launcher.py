@@ -35,6 +35,7 @@ import math
 import os
 import resource
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -57,7 +58,15 @@ from onboard.planner.grouping import Partition, agreed_partition, group_changes
 from onboard.planner.metrics import fitness_term_deg
 from onboard.scenario import Scenario, load_scenario, scenario_to_dict
 from onboard.transport.bus import SwarmBus
-from onboard.transport.zenoh_transport import DEFAULT_BASE_PORT, ROLE_OFFSETS, open_transport
+from onboard.transport.zenoh_transport import (
+    DEFAULT_BASE_PORT,
+    DEFAULT_LEASE_MS,
+    LOSSLESS_LEASE_MS,
+    ROLE_OFFSETS,
+    open_transport,
+    role_port,
+    router_endpoint,
+)
 from sim_bridge import netns
 from sim_bridge.referee import Referee
 from sim_bridge.simulator import Simulator
@@ -224,6 +233,8 @@ class LaunchOptions:
     mavlink_key: str | None = None
     mavlink_signing: bool = False
     netns: bool = False  # every process on its own network namespace (sim_bridge.netns)
+    # a Zenoh router for the run, every process its client (see Launcher._start_router)
+    router: bool = False
     log_level: str = "INFO"
     quiet: bool = False  # no progress line
     commands: tuple[CommandAt, ...] = ()  # operator commands at simulated times (--cmd)
@@ -238,7 +249,7 @@ class LaunchOptions:
             raise _invalid("overrides", self.overrides, 'a tuple of "KEY=VALUE" strings')
         for name, flag in (("lockstep", self.lockstep), ("ground_station", self.ground_station),
                            ("report", self.report), ("quiet", self.quiet),
-                           ("no_auth", self.no_auth)):
+                           ("no_auth", self.no_auth), ("router", self.router)):
             if not isinstance(flag, bool):
                 raise _invalid(name, flag, "True or False")
         if not _is_seconds(self.speed):
@@ -332,6 +343,8 @@ class LaunchOptions:
             argv.append("--mavlink-signing")
         if self.netns:
             argv.append("--netns")
+        if self.router:
+            argv.append("--router")
         if self.log_level != d.log_level:
             argv += ["--log-level", self.log_level]
         if self.quiet:
@@ -584,20 +597,23 @@ class Launcher:
         for o in self.overrides:
             common += ["--set", o]
         key = ["--key", str(self.key_file)] if self.key_file is not None else []
+        zenoh = ["--zenoh-base-port", str(self.zenoh_base)]
+        if self.router is not None:
+            zenoh += ["--zenoh-router", self.router]
         # a process that publishes to the swarm runs without a key only when told so
         auth = key or [INSECURE_FLAG]
         # the recorder writes the scenario into the recording (self-describing)
         out = [("recorder", [py, "-m", "onboard.recording", *common,
                              "--swarm-id", self.scenario.swarm_id,
                              "--out", str(self.out / "traffic.mcap"), *key,
-                             "--zenoh-base-port", str(self.zenoh_base), "--n-agents", str(self.n)])]
+                             *zenoh, "--n-agents", str(self.n)])]
         if opts.ground_station:
             out.append(("gs", [py, "-m", "groundstation.cli", "run", *common,
-                               "--zenoh-base-port", str(self.zenoh_base), *auth,
+                               *zenoh, *auth,
                                *(["--lossless"] if opts.lockstep else [])]))
         for i in range(self.n):
             argv = [py, "-m", "onboard.cli", "--id", str(i), *common,
-                    "--zenoh-base-port", str(self.zenoh_base), *auth]
+                    *zenoh, *auth]
             if opts.lockstep:
                 argv.append("--lockstep")
             if i in self.mavlink_key_files:
@@ -653,11 +669,13 @@ class Launcher:
         for c in self.children:
             c.expected_exit = True
             c.sample_cpu()
-        # onboard first (they hold), then the ground station, the recorder last
+        # onboard first (they hold), then the ground station, then the recorder, the router
+        # (which carries everything they send) last
         order = [c for c in self.children if c.name.startswith("onboard")]
         order += [c for c in self.children if c.name == "gs"]
-        order += [c for c in self.children if c.name == "recorder"]
-        for group in (order[:-1], order[-1:]):
+        recorder = [c for c in self.children if c.name == "recorder"]
+        router = [c for c in self.children if c.name == "router"]
+        for group in (order, recorder, router):
             for c in group:
                 c.signal(signal.SIGTERM)
             deadline = time.monotonic() + 10.0
@@ -746,25 +764,38 @@ class Launcher:
             return netns.run_launcher(self)  # the run's namespaces around this very method
         self.out.mkdir(parents=True, exist_ok=True)
         key = self._swarm_key()
-        transport = open_transport(config_file=self.net_zenoh_config("sim"),
-                                   base_port=self.zenoh_base, count=self.n,
-                                   role="sim", lossless=self.options.lockstep)
-        bus = SwarmBus(transport, self.scenario.swarm_id, wire.SIM_ID, subscribe_admm=False,
-                       key=key)  # the world must be signed like the rest
-        if self.pending_commands:
-            self.issuer = CommandIssuer(transport, self.scenario.swarm_id, key=key)
-            self.issuer.start()
-        obs = Observer(self.n)
-        bus.on(wire.Telemetry, obs.on_telemetry)
-        bus.on(wire.GroupReport, obs.on_group)
-        bus.on(wire.Assignment, obs.on_assignment)
-        bus.start()
-        self.sim = Simulator(self.scenario, lockstep=self.options.lockstep, speed=self.options.speed,
-                             out_dir=self.out, world_publisher=bus.publish,
-                             vehicle_gone=lambda i: self._vehicle_gone(bus, i),
-                             vehicle_alive=self._vehicle_alive,
-                             vehicle_hosts=self.net_vehicle_hosts(),
-                             mavlink_keys=self._mavlink_keys())
+        if self.net is None and self.options.router:
+            self._start_router()
+        try:
+            transport = open_transport(config_file=self.net_zenoh_config("sim"),
+                                       base_port=self.zenoh_base, count=self.n,
+                                       role="sim", lossless=self.options.lockstep,
+                                       router=self.router)
+        except BaseException:
+            self.stop_children()  # the router
+            raise
+        try:
+            bus = SwarmBus(transport, self.scenario.swarm_id, wire.SIM_ID, subscribe_admm=False,
+                           key=key)  # the world must be signed like the rest
+            if self.pending_commands:
+                self.issuer = CommandIssuer(transport, self.scenario.swarm_id, key=key)
+                self.issuer.start()
+            obs = Observer(self.n)
+            bus.on(wire.Telemetry, obs.on_telemetry)
+            bus.on(wire.GroupReport, obs.on_group)
+            bus.on(wire.Assignment, obs.on_assignment)
+            bus.start()
+            self.sim = Simulator(self.scenario, lockstep=self.options.lockstep,
+                                 speed=self.options.speed, out_dir=self.out,
+                                 world_publisher=bus.publish,
+                                 vehicle_gone=lambda i: self._vehicle_gone(bus, i),
+                                 vehicle_alive=self._vehicle_alive,
+                                 vehicle_hosts=self.net_vehicle_hosts(),
+                                 mavlink_keys=self._mavlink_keys())
+        except BaseException:
+            transport.close()
+            self.stop_children()
+            raise
         wall0 = time.monotonic()
         problems: list[str] = []
         interrupted = False
@@ -801,6 +832,45 @@ class Launcher:
 
     _t_started_wall: float | None = None
     _last_cpu_sample: float = 0.0
+
+    # ------------------------------------------------------------ the run's Zenoh router
+
+    router: str | None = None  # endpoint of the run's router (--router); None: a mesh of peers
+
+    def _start_router(self, timeout_s: float = 15.0) -> None:
+        """Start the run's Zenoh router (``swarm-gs router``, log ``logs/router.log``) on the
+        simulator's port of the plan and wait until it listens; every process of the run is
+        then a client of it. A vehicle hands each message to Zenoh once and receives on one
+        link, where in the mesh it sent each message on a link per peer. ConfigError if the
+        router does not come up."""
+        ep = router_endpoint(self.zenoh_base)
+        port = role_port(self.zenoh_base, "sim")
+        lease = LOSSLESS_LEASE_MS if self.options.lockstep else DEFAULT_LEASE_MS
+        argv = [sys.executable, "-m", "groundstation.cli", "router", "--listen", ep,
+                "--lease-ms", str(lease), "--log-level", self.options.log_level]
+        env = dict(os.environ)
+        env["PYTHONUNBUFFERED"] = "1"
+        c = Child("router", argv, self.out / "logs" / "router.log")
+        c.start(env)
+        self.children.append(c)
+        deadline = time.monotonic() + timeout_s
+        while True:
+            if not c.alive():
+                c.expected_exit = True
+                raise ConfigError(f"the run's Zenoh router on {ep} exited (code "
+                                  f"{c.proc.returncode if c.proc else None}):\n{c.tail()}")
+            try:
+                with socket.create_connection(("127.0.0.1", port), timeout=0.5):
+                    break
+            except OSError:
+                if time.monotonic() > deadline:
+                    self.stop_children()
+                    raise ConfigError(f"the run's Zenoh router does not listen on {ep} after "
+                                      f"{timeout_s:.0f} s; last lines of {c.log_path}:\n"
+                                      f"{c.tail()}") from None
+                time.sleep(0.05)
+        self.router = ep
+        log.info("zenoh router on %s (every process of the run is its client)", ep)
 
     # ------------------------------------------------------------ --netns (sim_bridge.netns)
 

@@ -166,6 +166,10 @@ def size_row(n: int, summary: Mapping, *, wall_s: float,
         return counters.get(key, 0) / total_updates if total_updates else None
 
     rss = [m for m in cpu.get("onboard_rss_peak_mb") or [] if m]
+    # the run's Zenoh router forwards what the vehicles publish (in a mesh of peers each vehicle
+    # sent on a link per peer itself): its CPU, shared out per vehicle and update
+    router_s = cpu.get("router")
+    router_ms = (router_s / total_updates * 1e3) if router_s is not None and total_updates else None
     return {
         "n": n,
         "success": bool(summary.get("success")),
@@ -185,6 +189,7 @@ def size_row(n: int, summary: Mapping, *, wall_s: float,
         "compute_ms_per_update": compute_ms,
         "planner_cpu_ms_per_update": planner_cpu_ms,
         "cpu_over_planner_cpu": (cpu_ms / planner_cpu_ms) if cpu_ms and planner_cpu_ms else None,
+        "router_cpu_ms_per_update": router_ms,
         "received_per_update": per_update("received"),
         "sent_per_update": per_update("sent"),
         "received_bytes_per_update": per_update("received_bytes"),
@@ -235,6 +240,7 @@ ROWS: tuple[tuple[str, str, int], ...] = (
     ("cpu_ms_per_update", "onboard CPU per vehicle and update [ms]", 1),
     ("planner_cpu_ms_per_update", "planner CPU per vehicle and update, in process [ms]", 1),
     ("cpu_over_planner_cpu", "onboard CPU / planner CPU", 2),
+    ("router_cpu_ms_per_update", "the run's Zenoh router, CPU per vehicle and update [ms]", 2),
     ("compute_ms_per_update", "update minus waits, wall clock (median, under load) [ms]", 1),
     ("received_per_update", "messages received per vehicle and update", 0),
     ("sent_per_update", "messages sent per vehicle and update", 1),
@@ -338,6 +344,7 @@ class ScaleOptions:
     mavlink_base: int = 17000
     zenoh_base: int = 18000
     render_only: bool = False
+    router: bool = False  # fly through a Zenoh router for each run (swarm-sim launch --router)
     notes: tuple[str, ...] = ()  # written under the table (what the numbers do not say)
 
     def __post_init__(self) -> None:
@@ -382,7 +389,7 @@ def fly_size(n: int, opts: ScaleOptions) -> tuple[dict | None, float]:
     launch = LaunchOptions(scenario=str(toml), lockstep=True, out=out, seed=opts.seed,
                            wall_timeout_s=opts.wall_timeout_s, report=False,
                            zenoh_base_port=opts.zenoh_base, base_port=opts.mavlink_base,
-                           log_level="INFO")
+                           log_level="INFO", router=opts.router)
     argv = [sys.executable, "-m", "sim_bridge.cli", "launch", *launch.to_argv()]
     t0 = time.monotonic()
     with open(out / "launch.log", "wb") as fh:
@@ -500,6 +507,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="wall seconds cap of one mission")
     p.add_argument("--mavlink-base", type=int, default=17000)
     p.add_argument("--zenoh-base", type=int, default=18000)
+    p.add_argument("--router", action="store_true",
+                   help="fly each size through a Zenoh router (swarm-sim launch --router)")
     p.add_argument("--render-only", action="store_true",
                    help="rebuild the documents from the run folders")
     p.add_argument("--note", action="append", default=[],
@@ -520,7 +529,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                             runs=Path(args.runs) if args.runs else None,
                             wall_timeout_s=args.wall_timeout, mavlink_base=args.mavlink_base,
                             zenoh_base=args.zenoh_base, render_only=args.render_only,
-                            notes=tuple(args.note))
+                            router=args.router, notes=tuple(args.note))
         words = list(argv if argv is not None else sys.argv[1:])
         shown = [w for k, w in enumerate(words)  # the notes are printed on their own
                  if w != "--note" and not (k > 0 and words[k - 1] == "--note")]

@@ -31,6 +31,14 @@ base + i, the ground station on base + 100, the simulator on base + 101, the rec
 base + 102, the monitor on base + 103, further tools on base + 104 + k. Every process connects
 to every agent, the ground station and the simulator (a full mesh over the core processes);
 a connect to a process that is not up yet is retried by Zenoh in the background.
+
+Clients of a router (``router=ENDPOINT``, what ``swarm-sim launch --router`` runs, see
+:func:`router_endpoint`): the session is a Zenoh client that connects to that router alone and
+listens on nothing; the router (a zenoh-python session in router mode, Rust code only) forwards
+each sample to the sessions that subscribe to it. A vehicle then hands each message to Zenoh
+once instead of once per peer, and receives it on one link. The router listens on the
+simulator's port of the plan, so a ground tool started on the plan (a peer) reaches the swarm
+through it.
 """
 
 from __future__ import annotations
@@ -104,12 +112,28 @@ def mesh_endpoints(
     return (endpoint(own),), connect
 
 
+def router_endpoint(base_port: int) -> str:
+    """Where the one-machine router of a launched swarm listens: the simulator's port of the
+    plan (the simulator is then a client like every other process)."""
+    return endpoint(role_port(base_port, "sim"))
+
+
+ZENOH_MODES = ("peer", "client", "router")
+CLIENT_CONNECT_TIMEOUT_MS = 30000  # a client waits this long for its router at open()
+
+
 def default_config(
-    listen: Sequence[str] = (), connect: Sequence[str] = (), lease_ms: int = 1000
+    listen: Sequence[str] = (), connect: Sequence[str] = (), lease_ms: int = 1000,
+    *, mode: str = "peer",
 ) -> zenoh.Config:
-    """Peer mode, no multicast scouting, explicit endpoints, short lease."""
+    """``mode`` (peer by default, or client, router), no multicast scouting, explicit
+    endpoints, short lease. A client tries its router for up to CLIENT_CONNECT_TIMEOUT_MS."""
+    if mode not in ZENOH_MODES:
+        raise ConfigError(f"zenoh mode {mode!r}: expected one of {', '.join(ZENOH_MODES)}")
     cfg = zenoh.Config()
-    cfg.insert_json5("mode", '"peer"')
+    cfg.insert_json5("mode", json.dumps(mode))
+    if mode == "client":
+        cfg.insert_json5("connect/timeout_ms", str(CLIENT_CONNECT_TIMEOUT_MS))
     cfg.insert_json5("scouting/multicast/enabled", "false")
     # no shared-memory transport: every payload here is a small bytes object, never a Zenoh SHM
     # buffer, yet each session made a 16 MB segment in /dev/shm and mapped every local peer's,
@@ -183,8 +207,12 @@ class ZenohTransport:
         lease_ms: int | None = None,
         lossless: bool = False,
         hear_own: bool = True,
+        router: str | None = None,
     ) -> ZenohTransport:
         """Open a peer session (see the module docstring); ConfigError if it cannot be opened.
+
+        ``router`` (an endpoint, without a configuration file): a client session of that
+        router instead, which neither listens nor connects anywhere else.
 
         ``hear_own`` False: the session's subscribers do not receive its own publications.
 
@@ -196,6 +224,9 @@ class ZenohTransport:
         its TCP connections at once and is seen gone without the lease)."""
         if lease_ms is None:
             lease_ms = LOSSLESS_LEASE_MS if lossless else DEFAULT_LEASE_MS
+        if config_file and router:
+            raise ConfigError(f"zenoh router {router} and configuration file {config_file}: "
+                              "expected one of them (a configuration file names its own router)")
         if config_file:
             try:
                 cfg = zenoh.Config.from_file(str(config_file))
@@ -208,8 +239,15 @@ class ZenohTransport:
         else:
             if lease_ms < 100:
                 raise ConfigError(f"zenoh lease_ms {lease_ms}: expected >= 100")
-            cfg = default_config(listen, connect, lease_ms)
-        desc = f"listen={list(listen)} connect={len(connect)} endpoints"
+            if router is not None:
+                if listen or connect:
+                    raise ConfigError(f"zenoh client of {router}: no other endpoints expected "
+                                      f"(listen {list(listen)}, connect {list(connect)})")
+                cfg = default_config((), (router,), lease_ms, mode="client")
+            else:
+                cfg = default_config(listen, connect, lease_ms)
+        desc = (f"client of {router}" if router is not None and not config_file
+                else f"listen={list(listen)} connect={len(connect)} endpoints")
         try:
             session = zenoh.open(cfg)
         except Exception as e:
@@ -335,16 +373,23 @@ def open_transport(
     lease_ms: int | None = None,
     lossless: bool = False,
     hear_own: bool = True,
+    router: str | None = None,
 ) -> ZenohTransport:
     """Open a peer session the way every tool does: from a Zenoh configuration file, or else on
     the one-machine port plan (:func:`mesh_endpoints` of ``role`` in a swarm of ``count``
-    vehicles from ``base_port``).
+    vehicles from ``base_port``), or else (``router``, an endpoint) as a client of that router.
 
     Explicit ``listen``/``connect`` endpoints are applied on top of the file, and without a file
     replace the plan's; with ``base_port`` None there is no plan (only the explicit endpoints).
     ``lease_ms``, ``lossless`` and ``hear_own`` as in :meth:`ZenohTransport.open`. ConfigError
     if the role, the ports or the file are not usable or the session cannot be opened.
     """
+    if config_file and router:
+        raise ConfigError(f"--zenoh-router {router} and --zenoh-config {config_file}: expected "
+                          "one of them (a configuration file names its own router)")
+    if router:
+        return ZenohTransport.open(router=router, listen=listen, connect=connect,
+                                   lease_ms=lease_ms, lossless=lossless, hear_own=hear_own)
     if not config_file and base_port is not None:
         plan_listen, plan_connect = mesh_endpoints(base_port, count, role)
         listen, connect = listen or plan_listen, connect or plan_connect

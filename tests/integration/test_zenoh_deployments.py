@@ -1,6 +1,7 @@
 """The Zenoh deployments of docs/DEPLOYMENT.md: every ``examples/zenoh/*.json5`` is started here.
 
-Router and clients on loopback (TCP/TLS ports 13920-13939; the files' own endpoints are
+Router and clients on loopback (TCP/TLS ports 13920-13939, the launcher's topology on
+13840-13943; the files' own endpoints are
 replaced, their paths to keys and dictionaries pointed at files made here, everything else as
 shipped); the mesh of peers with multicast scouting in network namespaces (root and ``ip``,
 else skipped), where the file is used unchanged.
@@ -20,7 +21,7 @@ import pytest
 
 from groundstation.router import Router, router_config
 from onboard.errors import ConfigError
-from onboard.transport.zenoh_transport import ZenohTransport
+from onboard.transport.zenoh_transport import ZenohTransport, open_transport, router_endpoint
 from sim_bridge import netns
 
 pytestmark = pytest.mark.integration
@@ -143,6 +144,37 @@ def test_router_over_tls(tmp_path):
         finally:
             a.close()
             b.close()
+
+
+def test_the_launchers_router_carries_clients_and_a_peer_of_the_plan():
+    """``swarm-sim launch``'s topology on one machine: a router on the simulator's port of the
+    plan (router_config with the session defaults), vehicles as clients of it
+    (``open_transport(router=...)``), and a ground tool started on the port plan (a peer that
+    connects to every role's port) reaching them through the router."""
+    base = 13840
+    ep = router_endpoint(base)
+    assert ep == f"tcp/127.0.0.1:{base + 101}"
+    with Router(router_config(None, [ep], lease_ms=1000)):
+        a = open_transport(config_file=None, base_port=base, count=2, role=0, router=ep)
+        b = open_transport(config_file=None, base_port=base, count=2, role=1, router=ep)
+        tool = open_transport(config_file=None, base_port=base, count=2, role="monitor")
+        try:
+            assert _exchange(a, b, "deploy/launch/ab") == 20
+            assert _exchange(a, tool, "deploy/launch/tool") == 20
+            assert _exchange(tool, b, "deploy/launch/back") == 20
+        finally:
+            for t in (a, b, tool):
+                t.close()
+
+
+def test_a_client_of_a_router_takes_no_other_endpoints():
+    with pytest.raises(ConfigError, match="no other endpoints"):
+        ZenohTransport.open(router="tcp/127.0.0.1:13849", connect=["tcp/127.0.0.1:13848"])
+    with pytest.raises(ConfigError, match="one of them"):
+        open_transport(config_file=str(EXAMPLES / "client.json5"), base_port=None, count=0,
+                       role="monitor", router="tcp/127.0.0.1:13849")
+    with pytest.raises(ConfigError, match="lease-ms"):
+        router_config(None, ["tcp/127.0.0.1:13849"], lease_ms=10)
 
 
 def test_router_refuses_a_peer_configuration():

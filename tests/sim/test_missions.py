@@ -43,6 +43,16 @@ def test_empty_four_vehicles_ardupilot(tmp_path):
         m.summary["success"]
 
 
+def test_through_the_runs_zenoh_router(tmp_path):
+    """``--router``: a Zenoh router for the run, every process its client; the mission flies
+    and the router's CPU is reported beside the other processes'."""
+    m = fly(tmp_path / "run", "empty", "-n", "3", "--no-report", "--router")
+    _check_flown(m)
+    assert m.summary["cpu_s"]["router"] > 0
+    assert m.summary["late_ticks"] == [0, 0, 0]
+    assert (m.out / "logs" / "router.log").exists()  # its log (empty at --log-level WARNING)
+
+
 def test_tower_splits_and_merges(tower_mission):
     m = tower_mission
     _check_flown(m)

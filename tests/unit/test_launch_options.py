@@ -37,12 +37,12 @@ def test_flags_become_typed_options():
                 "--speed", "2", "--out", "runs/x", "--seed", "3", "--kill", "1@12",
                 "--kill", "2@3.5", "--timeout", "90", "--wall-timeout", "60", "--no-gs",
                 "--no-report", "--zenoh-base-port", "17000", "--base-port", "15000",
-                "--key", "k.key", "--log-level", "DEBUG", "--quiet"])
+                "--key", "k.key", "--log-level", "DEBUG", "--quiet", "--router"])
     assert o == LaunchOptions(
         scenario="tower", count=4, overrides=("planner.rho=1.5",), lockstep=True, speed=2.0,
         out=Path("runs/x"), seed=3, kills=(KillSpec(1, 12.0), KillSpec(2, 3.5)), timeout_s=90.0,
         wall_timeout_s=60.0, ground_station=False, report=False, zenoh_base_port=17000,
-        base_port=15000, key="k.key", log_level="DEBUG", quiet=True)
+        base_port=15000, key="k.key", log_level="DEBUG", quiet=True, router=True)
     assert o.scenario_overrides() == ["planner.rho=1.5", "sim.seed=3", "sim.base_port=15000"]
     # and back: what a caller flying the mission in a child process passes
     assert _parse(o.to_argv()) == o
@@ -53,7 +53,7 @@ def test_flags_become_typed_options():
     ("speed", 0.0), ("speed", float("nan")), ("out", "runs/x"), ("seed", True),
     ("kills", ((1, 2.0),)), ("timeout_s", -1.0), ("wall_timeout_s", float("inf")),
     ("zenoh_base_port", 0), ("base_port", 80), ("key", 3), ("log_level", "LOUD"),
-    ("no_auth", "yes"),
+    ("no_auth", "yes"), ("router", 1),
 ])
 def test_a_bad_value_is_a_value_error_naming_the_field(field, value):
     with pytest.raises(ValueError, match=rf"\b{field}="):
@@ -104,6 +104,19 @@ def test_a_given_key_file_or_no_auth(tmp_path):
     assert all("--insecure" in a for name, a in argv.items() if name != "recorder")
     with pytest.raises(ConfigError, match=r"missing\.key"):
         _children(tmp_path / "c", key=str(tmp_path / "missing.key"))
+
+
+def test_with_the_runs_router_every_child_is_its_client(tmp_path):
+    """The launcher's router (Launcher.router, set by _start_router) goes to every child as
+    --zenoh-router; without one (the default, and always with --netns) the children are peers
+    of the plan."""
+    launcher, argv = _children(tmp_path)
+    assert all("--zenoh-router" not in a for a in argv.values())
+    launcher.router = "tcp/127.0.0.1:17101"
+    argv = dict(launcher._child_argv())
+    for name, a in argv.items():
+        assert a[a.index("--zenoh-router") + 1] == "tcp/127.0.0.1:17101", name
+        assert "--zenoh-base-port" in a, name  # the plan's ports still name the roles
 
 
 def test_a_bad_flag_value_names_the_field():

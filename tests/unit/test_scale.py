@@ -57,6 +57,11 @@ def test_size_row_per_vehicle_and_update():
     assert row["sent_bytes_per_update"] == pytest.approx(6000.0)
     assert row["rss_mb_median"] == 120.0
     assert row["success"] and row["collisions"] == 0
+    assert row["router_cpu_ms_per_update"] is None  # a mesh of peers: no router
+    with_router = _summary(4)
+    with_router["cpu_s"]["router"] = 2.0
+    row = scale.size_row(4, with_router, wall_s=60.0, planner_cpu_ms=10.0)
+    assert row["router_cpu_ms_per_update"] == pytest.approx(5.0)  # 2 CPU-s over 400 updates
 
 
 def test_documents(tmp_path):

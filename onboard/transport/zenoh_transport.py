@@ -246,7 +246,7 @@ class ZenohTransport:
                 cfg = default_config((), (router,), lease_ms, mode="client")
             else:
                 cfg = default_config(listen, connect, lease_ms)
-        desc = (f"client of {router}" if router is not None and not config_file
+        desc = (f"client of {router}" if router is not None
                 else f"listen={list(listen)} connect={len(connect)} endpoints")
         try:
             session = zenoh.open(cfg)
@@ -384,12 +384,10 @@ def open_transport(
     ``lease_ms``, ``lossless`` and ``hear_own`` as in :meth:`ZenohTransport.open`. ConfigError
     if the role, the ports or the file are not usable or the session cannot be opened.
     """
-    if config_file and router:
-        raise ConfigError(f"--zenoh-router {router} and --zenoh-config {config_file}: expected "
-                          "one of them (a configuration file names its own router)")
-    if router:
-        return ZenohTransport.open(router=router, listen=listen, connect=connect,
-                                   lease_ms=lease_ms, lossless=lossless, hear_own=hear_own)
+    if router:  # ZenohTransport.open refuses a configuration file beside it
+        return ZenohTransport.open(config_file=config_file, router=router, listen=listen,
+                                   connect=connect, lease_ms=lease_ms, lossless=lossless,
+                                   hear_own=hear_own)
     if not config_file and base_port is not None:
         plan_listen, plan_connect = mesh_endpoints(base_port, count, role)
         listen, connect = listen or plan_listen, connect or plan_connect

@@ -373,6 +373,8 @@ class OnboardAgent:
             ap.send_heartbeat_if_due()
             pos = ap.next_position(timeout_s=0.5)
             if pos is None:
+                if self.lockstep:
+                    self.bus.resend_if_stalled()
                 continue
             if pos.time_boot_ms <= 0 and self.clock == "autopilot":  # lockstep, not yet running
                 ap.send_velocity(np.zeros(2), time_boot_ms=pos.time_boot_ms)
@@ -429,6 +431,8 @@ class OnboardAgent:
             self.autopilot.send_heartbeat_if_due()
             pos = self.autopilot.next_position(timeout_s=0.5)
             if pos is None:
+                if self.lockstep:  # the tick does not come: a peer may lack one of ours
+                    self.bus.resend_if_stalled()
                 if self.autopilot.lost:
                     # no autopilot time: the last one, advanced by the wall time since
                     t_now = self._last_state_pub + (self._wall() - self._last_state_wall)

@@ -32,6 +32,7 @@ from onboard.mavlink_signing import SigningKey
 from onboard.replay import replay_main
 from onboard.scenario import load_scenario
 from onboard.transport.bus import SwarmBus
+from onboard.transport.faulty import LosingTransport
 from onboard.transport.linkfilter import LinkFilter
 from onboard.transport.zenoh_transport import DEFAULT_BASE_PORT, open_transport
 
@@ -75,6 +76,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "token: 'gs', 'recorder' or a vehicle id (repeatable)")
     p.add_argument("--no-link-filter", action="store_true",
                    help="do not emulate radio range/line of sight even if the scenario asks")
+    p.add_argument("--inject-transport-loss", type=float, default=0.0, metavar="P",
+                   help="fault injection (tests, the fault campaign): lose this share of the "
+                        "vehicle's control-update states and ADMM messages on their way out, "
+                        "for every receiver (seeded by sim.seed and --id)")
     return p
 
 
@@ -133,12 +138,20 @@ def run(args: argparse.Namespace) -> int:
     if not 0 <= args.id < n:
         raise ConfigError(f"--id {args.id}: expected a vehicle id in [0, {n - 1}] for "
                           f"scenario {scenario.name!r} with {n} vehicles")
+    if not 0.0 <= args.inject_transport_loss < 1.0:
+        raise ConfigError(f"--inject-transport-loss {args.inject_transport_loss}: expected a "
+                          "share in [0, 1)")
     key = SwarmKey.load_for_publisher(args.key, insecure=args.insecure)
     # lockstep: a busy machine may slow the run down, never drop a message (see zenoh_transport);
     # the vehicle uses none of its own messages: its session does not deliver them to itself
     transport = open_transport(config_file=args.zenoh_config, base_port=args.zenoh_base_port,
                                count=n, role=args.id, lossless=args.lockstep, hear_own=False,
                                router=args.zenoh_router)
+    if args.inject_transport_loss:
+        transport = LosingTransport(transport, args.inject_transport_loss,
+                                    seed=scenario.sim.seed * 1000 + args.id)
+        log.warning("agent %d: fault injection: %g of the states and ADMM messages lost on "
+                    "their way out", args.id, args.inject_transport_loss)
     link = None
     if scenario.radio.emulate and not args.no_link_filter:
         link = LinkFilter(args.id, scenario.radio, seed=scenario.sim.seed, lockstep=args.lockstep,
@@ -146,7 +159,8 @@ def run(args: argparse.Namespace) -> int:
     # the vehicle uses no other vehicle's telemetry (it is for the ground station and the
     # recorder): not subscribing saves decoding the largest message of every peer every step
     bus = SwarmBus(transport, scenario.swarm_id, args.id, key=key, link=link,
-                   subscribe_telemetry=False)
+                   subscribe_telemetry=False,
+                   resend_after_s=scenario.planner.lockstep_resend_s if args.lockstep else None)
     url = args.mavlink or f"udpin:0.0.0.0:{scenario.sim.base_port + args.id}"
     # a lockstep simulator starved of CPU may fall silent for seconds: that is no lost autopilot
     mavlink_key = SigningKey.from_file(args.mavlink_key) if args.mavlink_key else None

@@ -47,6 +47,11 @@ class AgentBus(Protocol):
         """Message counters (sent, received, drops per reason) for the telemetry."""
         ...
 
+    def resend_if_stalled(self) -> int:
+        """Lockstep: send this control update's own messages again if nothing was sent for a
+        while (a no-op elsewhere); how many were sent."""
+        ...
+
     def wait_states(self, step: int, peers: Iterable[int], timeout_s: float
                     ) -> tuple[dict[int, wire.AgentState], set[int]]: ...
 

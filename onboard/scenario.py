@@ -139,6 +139,10 @@ class PlannerConfig:
     # the same in lockstep simulation (wall clock): only the last resort against a frozen peer
     # (a gone one is known from its liveliness), so long enough for a live one on a loaded machine
     lockstep_exchange_timeout_s: float = 20.0
+    # lockstep: a vehicle that has heard nothing new this long [s, wall clock] sends its messages
+    # of the update again (then after twice as long, ...), against a message the transport lost
+    # (onboard.transport.bus); simulated time waits meanwhile, so the flight is the same
+    lockstep_resend_s: float = 3.0
     update_budget_fraction: float = 0.6  # real time: all waits of one update within this x ts_s
     position_gain: float = 1.0  # setpoint = planned velocity + gain * position error
     velocity_lead_s: float = 0.2  # planned velocity taken this far ahead (autopilot lag)
@@ -422,6 +426,8 @@ def validate(s: Scenario) -> None:
     need(p.exchange_timeout_s > 0, "planner.exchange_timeout_s", p.exchange_timeout_s, "a timeout > 0 s")
     need(0.0 < p.update_budget_fraction <= 1.0, "planner.update_budget_fraction", p.update_budget_fraction, "a fraction in (0, 1]")
     need(p.lockstep_exchange_timeout_s > 0, "planner.lockstep_exchange_timeout_s", p.lockstep_exchange_timeout_s, "a timeout > 0 s")
+    need(0.0 < p.lockstep_resend_s <= p.lockstep_exchange_timeout_s, "planner.lockstep_resend_s",
+         p.lockstep_resend_s, "a time > 0 s and at most planner.lockstep_exchange_timeout_s")
     need(0 <= p.keep_neighbour_steps <= 50, "planner.keep_neighbour_steps", p.keep_neighbour_steps,
          "an integer in [0, 50] control periods")
     need(0.0 <= p.lost_vehicle_coast_s <= 30.0, "planner.lost_vehicle_coast_s",

@@ -223,6 +223,9 @@ def add_launch_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--netns", action="store_true",
                    help="every process on its own network namespace, joined by a bridge, "
                         "Zenoh discovery by multicast scouting (Linux, root; sim_bridge.netns)")
+    p.add_argument("--inject-transport-loss", type=float, default=0.0, metavar="P",
+                   help="fault injection: every vehicle loses this share of its states and ADMM "
+                        "messages on their way out (lockstep recovers them by resending)")
     p.add_argument("--log-level", default="INFO")
     p.add_argument("--quiet", action="store_true", help="no progress line")
     p.add_argument("--cmd", dest="commands", action="append", default=[], metavar="COMMAND@T",
@@ -247,7 +250,7 @@ def launch_options(args: argparse.Namespace) -> LaunchOptions:
         wall_timeout_s=args.wall_timeout, ground_station=not args.no_gs,
         report=not args.no_report, zenoh_base_port=args.zenoh_base_port,
         base_port=args.base_port, key=args.key, no_auth=args.no_auth, netns=args.netns,
-        router=args.router,
+        router=args.router, transport_loss=args.inject_transport_loss,
         mavlink_key=args.mavlink_key, mavlink_signing=args.mavlink_signing,
         log_level=args.log_level,
         quiet=args.quiet, commands=tuple(parse_command_at(c) for c in args.commands))

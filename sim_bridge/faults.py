@@ -67,6 +67,8 @@ LOSSES = (0.0, 0.1, 0.3, 0.5)
 BURST_OVERRIDES = ("radio.burst_loss_probability=0.1", "radio.mean_burst_length=5")
 LATENCIES_MS = (0, 50, 100, 200)
 JITTER_S = 0.02
+TRANSPORT_LOSS = 0.01  # the transport cells' injected loss
+TRANSPORT_RESEND_S = 0.5  # and their planner.lockstep_resend_s
 QUICK_CELLS = ("tower-loss0", "tower-loss10", "tower-lat50-lockstep", "tower-hostile-key")
 PORT_SLOTS = 40  # port plans of missions: MAVLink base + 20 k, Zenoh base + 200 k
 GRACE_S = 90.0  # beyond the launcher's own wall cap, before the campaign kills the mission
@@ -80,7 +82,7 @@ class Cell:
     """One fault condition, flown once per seed."""
 
     name: str
-    group: str  # "loss" | "burst" | "latency" | "kill" | "ground station" | "hostile"
+    group: str  # "loss" | "burst" | "latency" | "transport" | "kill" | "ground station" | "hostile"
     scenario: str
     what: str  # what is done to the swarm, for the documents
     overrides: tuple[str, ...] = ()  # --set KEY=VALUE on top of COMMON_OVERRIDES
@@ -91,6 +93,8 @@ class Cell:
     keyed: bool = False  # every process uses the campaign's key file (else the run's own key)
     open_swarm: bool = False  # flown with --no-auth: no process has a key
     hostile_classes: tuple[str, ...] = ATTACK_CLASSES  # what the hostile peer sends
+    # share of each vehicle's states and ADMM messages its transport loses (fault injection)
+    transport_loss: float = 0.0
 
 
 def cells() -> tuple[Cell, ...]:
@@ -114,6 +118,15 @@ def cells() -> tuple[Cell, ...]:
     out.append(Cell("paper-lat50-lockstep", "latency", "paper",
                     f"latency 50 ms + jitter {1e3 * JITTER_S:.0f} ms, lockstep",
                     ("radio.latency_s=0.05", f"radio.jitter_s={JITTER_S:g}")))
+    # a lockstep transport must lose nothing; one lost message once stalled a mission for the
+    # exchange timeout (through a Zenoh router): the vehicles resend (here after 0.5 s)
+    for sc in ("tower", "paper"):
+        out.append(Cell(
+            f"{sc}-transport1", "transport", sc,
+            f"{100 * TRANSPORT_LOSS:.0f} % of each vehicle's states and ADMM messages lost on "
+            "their way out (for every receiver), lockstep, resent after "
+            f"{TRANSPORT_RESEND_S:g} s", (f"planner.lockstep_resend_s={TRANSPORT_RESEND_S:g}",),
+            transport_loss=TRANSPORT_LOSS))
     out += [
         Cell("tower-kill1", "kill", "tower", "vehicle 3 SIGKILLed at 10 s",
              kills=(KillSpec(3, 10.0),)),
@@ -202,7 +215,8 @@ def failure_reason(summary: Mapping | None, exit_code: int | None, *, wall_timeo
 
 
 def mission_options(cell: Cell, seed: int, out: Path, *, mavlink_base: int, zenoh_base: int,
-                    wall_timeout_s: float, key_file: Path | None) -> LaunchOptions:
+                    wall_timeout_s: float, key_file: Path | None,
+                    router: bool = False) -> LaunchOptions:
     """The ``swarm-sim launch`` of one mission of ``cell``."""
     if cell.keyed and key_file is None:
         raise ValueError(f"cell {cell.name} needs a key file")
@@ -211,7 +225,8 @@ def mission_options(cell: Cell, seed: int, out: Path, *, mavlink_base: int, zeno
         lockstep=cell.lockstep, out=out, seed=seed, kills=cell.kills, gs_kill=cell.gs_kill,
         wall_timeout_s=wall_timeout_s, report=False, zenoh_base_port=zenoh_base,
         base_port=mavlink_base, key=str(key_file) if cell.keyed else None,
-        no_auth=cell.open_swarm, log_level="WARNING", quiet=True)
+        no_auth=cell.open_swarm, router=router, transport_loss=cell.transport_loss,
+        log_level="WARNING", quiet=True)
 
 
 @dataclass(frozen=True)
@@ -266,7 +281,7 @@ def fly(cell: Cell, seed: int, out: Path, *, slot: int, opts: FaultsOptions,
     zenoh_base = opts.zenoh_base + 200 * slot
     mission = mission_options(cell, seed, out, mavlink_base=opts.mavlink_base + 20 * slot,
                               zenoh_base=zenoh_base, wall_timeout_s=opts.wall_timeout_s,
-                              key_file=key_file)
+                              key_file=key_file, router=opts.router)
     t0 = time.monotonic()
     launch = _spawn([sys.executable, "-m", "sim_bridge.cli", "launch", *mission.to_argv()],
                     out / "launch.log")
@@ -362,6 +377,7 @@ def cell_row(cell: Cell, runs: Sequence[RunResult]) -> dict:
         "successes": successes,
         "success_rate": successes / len(runs) if runs else None,
         "collisions": sum(len(s.get("collisions") or []) for s in sums),
+        "resent": sum(int((s.get("messages") or {}).get("resent") or 0) for s in sums),
         "runs_with_collisions": sum(1 for s in sums if s.get("collisions")),
         "min_separation_m": min(_values(sums, "min_separation_m"), default=None),
         "min_obstacle_clearance_m": min(_values(sums, "min_obstacle_clearance_m"), default=None),
@@ -551,6 +567,7 @@ class FaultsOptions:
     zenoh_base: int = 24000
     hostile: HostileSettings = field(default_factory=HostileSettings)
     baseline: Path | None = None  # faults.json of an earlier campaign, shown beside this one
+    router: bool = False  # every mission through a Zenoh router (swarm-sim launch --router)
 
     def __post_init__(self) -> None:
         if self.seeds < 1:
@@ -738,6 +755,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--zenoh-base", type=int, default=24000)
     p.add_argument("--baseline", default=None,
                    help="faults.json of an earlier campaign: its successes beside these")
+    p.add_argument("--router", action="store_true",
+                   help="fly every mission through a Zenoh router (swarm-sim launch --router)")
     return p
 
 
@@ -749,7 +768,7 @@ def parse_options(argv: Sequence[str]) -> tuple[FaultsOptions, bool]:
         cells=tuple(c.strip() for c in a.cells.split(",") if c.strip()), quick=a.quick,
         render_only=a.render_only, resume=a.resume, wall_timeout_s=a.wall_timeout, mavlink_base=a.mavlink_base,
         zenoh_base=a.zenoh_base, baseline=Path(a.baseline) if a.baseline else None,
-        hostile=HostileSettings(rate_hz=a.hostile_rate, duration_s=a.hostile_duration))
+        router=a.router, hostile=HostileSettings(rate_hz=a.hostile_rate, duration_s=a.hostile_duration))
     return opts, bool(a.list)
 
 

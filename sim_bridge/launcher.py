@@ -235,6 +235,9 @@ class LaunchOptions:
     netns: bool = False  # every process on its own network namespace (sim_bridge.netns)
     # a Zenoh router for the run, every process its client (see Launcher._start_router)
     router: bool = False
+    # fault injection: each vehicle loses this share of its states and ADMM messages on their
+    # way out (onboard.transport.faulty), to show that lockstep recovers them by resending
+    transport_loss: float = 0.0
     log_level: str = "INFO"
     quiet: bool = False  # no progress line
     commands: tuple[CommandAt, ...] = ()  # operator commands at simulated times (--cmd)
@@ -283,6 +286,9 @@ class LaunchOptions:
                            "True or False (False when a MAVLink key file is given)")
         if not isinstance(self.netns, bool):
             raise _invalid("netns", self.netns, "True or False")
+        if not (isinstance(self.transport_loss, (int, float)) and not isinstance(
+                self.transport_loss, bool) and 0.0 <= self.transport_loss < 1.0):
+            raise _invalid("transport_loss", self.transport_loss, "a share in [0, 1)")
         if not isinstance(self.log_level, str) or self.log_level.upper() not in _LOG_LEVELS:
             raise _invalid("log_level", self.log_level, f"one of {', '.join(_LOG_LEVELS)}")
         if not isinstance(self.commands, tuple) or not all(isinstance(c, CommandAt)
@@ -345,6 +351,8 @@ class LaunchOptions:
             argv.append("--netns")
         if self.router:
             argv.append("--router")
+        if self.transport_loss:
+            argv += ["--inject-transport-loss", repr(float(self.transport_loss))]
         if self.log_level != d.log_level:
             argv += ["--log-level", self.log_level]
         if self.quiet:
@@ -616,6 +624,8 @@ class Launcher:
                     *zenoh, *auth]
             if opts.lockstep:
                 argv.append("--lockstep")
+            if opts.transport_loss:
+                argv += ["--inject-transport-loss", repr(float(opts.transport_loss))]
             if i in self.mavlink_key_files:
                 argv += ["--mavlink-key", str(self.mavlink_key_files[i])]
             # a repeatable run records from the first message and is answered from the first step
@@ -1079,6 +1089,7 @@ class Launcher:
             "dropped_link": sum(v for k, v in counters.items() if k.startswith("dropped_link")),
             "malformed": sum(v for k, v in counters.items() if k.startswith("malformed")),
             "rejected_auth": sum(v for k, v in counters.items() if k.startswith("rejected_auth")),
+            "resent": counters.get("resent", 0),  # lockstep: sent again after a stall
             "by_counter": counters,
         }
         events = partition_events([p for p in parts if p[1] <= t_end + 1e-9])

@@ -28,6 +28,18 @@ Nothing raised by a malformed or hostile message escapes a transport callback.
 
 Sequence numbers start at the wall-clock time in microseconds (or ``seq_start``) and increase
 by one per message, so a restarted process is not taken for a replay by its peers.
+
+Lockstep resend (``resend_after_s``, what a vehicle of a lockstep run opens): a message a lossless
+transport lost anyway (one such loss was seen through a Zenoh router) would stall every vehicle
+waiting for it until the wall-clock timeout, after which the flight differs from the one without
+the loss. So a vehicle whose wait (or whose wait for the simulator's next tick,
+:meth:`SwarmBus.resend_if_stalled`) has seen nothing new for ``resend_after_s`` publishes its
+own messages of the current control update again (its AgentState, ADMM x and AdmmDuals so far;
+fresh sequence numbers, the same content), then again after twice as long, and so on. Simulated
+time waits for the vehicles, so a resend changes nothing but the wall time; a receiver that had
+the message stores the same content again, the emulated radio judges the copy as the original
+(its verdicts are functions of the message's identity), and the replay indexes messages by
+identity too. Counted as ``resent``.
 """
 
 from __future__ import annotations
@@ -62,6 +74,7 @@ log = logging.getLogger(__name__)
 KEEP_STEPS = 8  # ADMM buffers keep this many steps behind the newest seen (stale stand-ins)
 PENDING_MAX_S = 1.0  # wall seconds a message may wait for the AgentStates of its step
 MAX_PENDING = 4096
+RESEND_BACKOFF = 2.0  # each further resend of one stall waits this many times longer
 MAX_BUFFERED_ROUNDS = 64  # (step, iteration) entries at most, whatever the steps claim
 
 
@@ -79,7 +92,10 @@ class SwarmBus:
         subscribe_admm: bool = True,
         subscribe_telemetry: bool = True,
         seq_start: int | None = None,
+        resend_after_s: float | None = None,
     ) -> None:
+        if resend_after_s is not None and not resend_after_s > 0.0:
+            raise ValueError(f"SwarmBus resend_after_s {resend_after_s!r}: expected > 0 s or None")
         self.transport = transport
         self.swarm_id = wire.check_swarm_id(swarm_id)
         self.self_id = int(self_id)
@@ -140,6 +156,13 @@ class SwarmBus:
             "radio": defaultdict(int),
         }
         self._counter_lock = threading.Lock()
+        # lockstep resend (see the module docstring): this control update's own messages, and
+        # when the next resend is due (pushed back by every publish and doubled by each resend)
+        self._resend_after_s = resend_after_s
+        self._update_sent: list[AgentState | AdmmX | AdmmDuals] = []
+        self._resend_gap_s = resend_after_s or 0.0
+        self._resend_due = float("inf")
+        self._resend_lock = threading.Lock()
 
     # ------------------------------------------------------------ lifecycle
 
@@ -229,12 +252,49 @@ class SwarmBus:
         with self._counter_lock:
             self._counters["sent"] += 1  # type: ignore[operator]
             self._counters["sent_bytes"] += len(payload)  # type: ignore[operator]
+        if self._resend_after_s is not None and own and not between:
+            self._keep_for_resend(msg)
         if self.link is not None and isinstance(msg, AgentState):
             if own and self.link.lockstep:
                 with self._pending_lock:
                     self._sim_now_s = max(self._sim_now_s, float(msg.t_s))
             self._release_pending()
             self._release_due()
+
+    def _keep_for_resend(self, msg: object) -> None:
+        """Lockstep: note an own message of the current control update (an AgentState of a step
+        starts the next update) and push the next resend back."""
+        with self._resend_lock:
+            if isinstance(msg, AgentState) and msg.step >= 0:
+                self._update_sent = [msg]
+            elif isinstance(msg, (AdmmX, AdmmDuals)):
+                self._update_sent.append(msg)
+            self._resend_gap_s = float(self._resend_after_s or 0.0)
+            self._resend_due = time.monotonic() + self._resend_gap_s
+
+    def resend_if_stalled(self) -> int:
+        """Lockstep: publish this control update's own messages again if nothing was sent (or
+        resent) for the resend gap (``resend_after_s``, doubled by each resend of one stall);
+        returns how many were sent. A no-op (0) without ``resend_after_s``; called by the waits
+        and by the vehicle while the simulator's next tick does not come."""
+        if self._resend_after_s is None or self._closed:
+            return 0
+        with self._resend_lock:
+            if not self._update_sent or time.monotonic() < self._resend_due:
+                return 0
+            msgs = list(self._update_sent)
+            self._resend_gap_s *= RESEND_BACKOFF
+            self._resend_due = time.monotonic() + self._resend_gap_s
+        for msg in msgs:
+            payload = wire.encode(msg, seq=self.next_seq(), key=self.key)
+            self.transport.publish(wire.key_for(self.swarm_id, msg), payload)
+            with self._counter_lock:
+                self._counters["sent"] += 1  # type: ignore[operator]
+                self._counters["sent_bytes"] += len(payload)  # type: ignore[operator]
+                self._counters["resent"] = int(self._counters.get("resent", 0)) + 1  # type: ignore[call-overload]
+        log.info("vehicle %d: nothing new for a while in lockstep: sent its %d messages of step "
+                 "%d again", self.self_id, len(msgs), msgs[0].step)
+        return len(msgs)
 
     def set_own_position(self, pos_m: np.ndarray) -> None:
         """Where this vehicle is now [m], for the link emulation (a no-op without one)."""
@@ -595,17 +655,24 @@ class SwarmBus:
         token = next(self._waiter_ids)
         with self._cv:
             self._waiters[token] = ready if own else None
+        resend = self._resend_after_s is not None
         try:
             while True:
                 self._release_pending()  # held-back messages past their own deadline
+                if resend:
+                    self.resend_if_stalled()
                 with self._cv:
                     if ready() or self._closed:
                         return
-                    remaining = deadline - time.monotonic()
+                    now = time.monotonic()
+                    remaining = deadline - now
                     if remaining <= 0.0:
                         return
                     # while messages are held back, look again soon: they may time out meanwhile
-                    self._cv.wait(min(remaining, 0.05) if self._pending else remaining)
+                    wait_s = min(remaining, 0.05) if self._pending else remaining
+                    if resend:  # wake for the next resend
+                        wait_s = min(wait_s, max(0.001, self._resend_due - now))
+                    self._cv.wait(wait_s)
         finally:
             with self._cv:
                 self._waiters.pop(token, None)

@@ -43,16 +43,6 @@ def test_empty_four_vehicles_ardupilot(tmp_path):
         m.summary["success"]
 
 
-def test_through_the_runs_zenoh_router(tmp_path):
-    """``--router``: a Zenoh router for the run, every process its client; the mission flies
-    and the router's CPU is reported beside the other processes'."""
-    m = fly(tmp_path / "run", "empty", "-n", "3", "--no-report", "--router")
-    _check_flown(m)
-    assert m.summary["cpu_s"]["router"] > 0
-    assert m.summary["late_ticks"] == [0, 0, 0]
-    assert (m.out / "logs" / "router.log").exists()  # its log (empty at --log-level WARNING)
-
-
 def test_tower_splits_and_merges(tower_mission):
     m = tower_mission
     _check_flown(m)
@@ -68,12 +58,22 @@ def test_tower_splits_and_merges(tower_mission):
 
 
 def test_lockstep_runs_are_repeatable(tower_mission, tower_mission_again):
+    """The same flight from a mesh of peers and, the second time, through the run's Zenoh
+    router with messages lost in the vehicles' own transports (and resent)."""
     a, b = tower_mission.summary, tower_mission_again.summary
     for key in ("success", "arrived", "collisions", "min_separation_m",
                 "min_obstacle_clearance_m", "time_to_destination_s", "fitness_deg",
                 "control_effort", "splits", "merges", "events", "formation_scale_min"):
         assert a[key] == b[key], f"{key}: {a[key]} != {b[key]}"
     assert tower_mission.ground_truth() == tower_mission_again.ground_truth()
+    # what the second run went through: the router, and losses that the vehicles resent
+    assert "router" not in a["cpu_s"] and b["cpu_s"]["router"] > 0
+    assert (tower_mission_again.out / "logs" / "router.log").exists()
+    lost = [int(n) for p in sorted((tower_mission_again.out / "logs").glob("onboard*.log"))
+            for n in re.findall(r"fault injection: (\d+) of \d+", p.read_text())]
+    assert len(lost) == a["n_agents"] and sum(lost) > 0, lost
+    assert a["messages"]["resent"] == 0 and b["messages"]["resent"] > 0
+    assert b["wait_timeouts"]["timed_out"] == 0 and b["late_ticks"] == a["late_ticks"]
 
 
 def test_corridor_squeezes_through(tmp_path):

@@ -57,6 +57,11 @@ def test_cells_cover_the_campaign():
                             settings=faults.HostileSettings())
     assert h[h.index("--classes") + 1] == "random,bitflip,truncated,oversized,replay"
     assert all(c.lockstep for c in cs if c.group != "latency")
+    for sc in ("tower", "paper"):  # loss inside the vehicles' own transports, resent
+        t = _cell(f"{sc}-transport1")
+        assert t.group == "transport" and t.transport_loss == 0.01 and t.lockstep
+        assert t.overrides == ("planner.lockstep_resend_s=0.5",)
+    assert [c.name for c in cs if c.transport_loss] == ["tower-transport1", "paper-transport1"]
 
 
 def test_every_mission_flies_in_wind_with_jittered_starts_on_its_own_ports():
@@ -69,6 +74,7 @@ def test_every_mission_flies_in_wind_with_jittered_starts_on_its_own_ports():
         assert (m.key is not None) == c.keyed
         assert m.no_auth == c.open_swarm and ("--no-auth" in m.to_argv()) == c.open_swarm
         assert m.wall_timeout_s == 300.0 and m.quiet and not m.report
+        assert m.transport_loss == c.transport_loss and not m.router
     argv = _mission(_cell("tower-gs-restart")).to_argv()
     assert argv[argv.index("--kill-gs") + 1] == "8.0:3.0"
     with pytest.raises(ValueError, match="key file"):

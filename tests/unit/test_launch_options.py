@@ -37,12 +37,14 @@ def test_flags_become_typed_options():
                 "--speed", "2", "--out", "runs/x", "--seed", "3", "--kill", "1@12",
                 "--kill", "2@3.5", "--timeout", "90", "--wall-timeout", "60", "--no-gs",
                 "--no-report", "--zenoh-base-port", "17000", "--base-port", "15000",
-                "--key", "k.key", "--log-level", "DEBUG", "--quiet", "--router"])
+                "--key", "k.key", "--log-level", "DEBUG", "--quiet", "--router",
+                "--inject-transport-loss", "0.02"])
     assert o == LaunchOptions(
         scenario="tower", count=4, overrides=("planner.rho=1.5",), lockstep=True, speed=2.0,
         out=Path("runs/x"), seed=3, kills=(KillSpec(1, 12.0), KillSpec(2, 3.5)), timeout_s=90.0,
         wall_timeout_s=60.0, ground_station=False, report=False, zenoh_base_port=17000,
-        base_port=15000, key="k.key", log_level="DEBUG", quiet=True, router=True)
+        base_port=15000, key="k.key", log_level="DEBUG", quiet=True, router=True,
+        transport_loss=0.02)
     assert o.scenario_overrides() == ["planner.rho=1.5", "sim.seed=3", "sim.base_port=15000"]
     # and back: what a caller flying the mission in a child process passes
     assert _parse(o.to_argv()) == o
@@ -53,7 +55,8 @@ def test_flags_become_typed_options():
     ("speed", 0.0), ("speed", float("nan")), ("out", "runs/x"), ("seed", True),
     ("kills", ((1, 2.0),)), ("timeout_s", -1.0), ("wall_timeout_s", float("inf")),
     ("zenoh_base_port", 0), ("base_port", 80), ("key", 3), ("log_level", "LOUD"),
-    ("no_auth", "yes"), ("router", 1),
+    ("no_auth", "yes"), ("router", 1), ("transport_loss", 1.0), ("transport_loss", -0.1),
+    ("transport_loss", True),
 ])
 def test_a_bad_value_is_a_value_error_naming_the_field(field, value):
     with pytest.raises(ValueError, match=rf"\b{field}="):
@@ -117,6 +120,19 @@ def test_with_the_runs_router_every_child_is_its_client(tmp_path):
     for name, a in argv.items():
         assert a[a.index("--zenoh-router") + 1] == "tcp/127.0.0.1:17101", name
         assert "--zenoh-base-port" in a, name  # the plan's ports still name the roles
+
+
+def test_an_injected_transport_loss_goes_to_the_vehicles_only(tmp_path):
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    _, argv = _children(tmp_path / "a")
+    assert all("--inject-transport-loss" not in a for a in argv.values())
+    _, argv = _children(tmp_path / "b", transport_loss=0.01)
+    for name, a in argv.items():
+        if name.startswith("onboard"):
+            assert a[a.index("--inject-transport-loss") + 1] == "0.01", name
+        else:
+            assert "--inject-transport-loss" not in a, name
 
 
 def test_a_bad_flag_value_names_the_field():

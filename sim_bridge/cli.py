@@ -206,9 +206,13 @@ def add_launch_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-report", action="store_true", help="skip trajectories.png and foxglove.mcap")
     p.add_argument("--zenoh-base-port", type=int, default=DEFAULT_BASE_PORT,
                    help="base TCP port of the Zenoh port plan on this machine")
-    p.add_argument("--router", action="store_true",
-                   help="run a Zenoh router for the run (on base + 101) and make every process "
-                        "its client, instead of a full mesh of peers")
+    topology = p.add_mutually_exclusive_group()
+    topology.add_argument("--router", action="store_true",
+                          help="a Zenoh router for the run (on base + 101), every process its "
+                               "client (the default)")
+    topology.add_argument("--mesh", action="store_true",
+                          help="no router: every process a Zenoh peer of every other (a full "
+                               "mesh of the port plan)")
     p.add_argument("--base-port", type=int, default=None, help="MAVLink base port (sim.base_port)")
     p.add_argument("--key", default=None,
                    help="swarm key file for every process (default: a new random key per run, "
@@ -250,7 +254,7 @@ def launch_options(args: argparse.Namespace) -> LaunchOptions:
         wall_timeout_s=args.wall_timeout, ground_station=not args.no_gs,
         report=not args.no_report, zenoh_base_port=args.zenoh_base_port,
         base_port=args.base_port, key=args.key, no_auth=args.no_auth, netns=args.netns,
-        router=args.router, transport_loss=args.inject_transport_loss,
+        router=not args.mesh, transport_loss=args.inject_transport_loss,
         mavlink_key=args.mavlink_key, mavlink_signing=args.mavlink_signing,
         log_level=args.log_level,
         quiet=args.quiet, commands=tuple(parse_command_at(c) for c in args.commands))

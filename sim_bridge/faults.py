@@ -216,7 +216,7 @@ def failure_reason(summary: Mapping | None, exit_code: int | None, *, wall_timeo
 
 def mission_options(cell: Cell, seed: int, out: Path, *, mavlink_base: int, zenoh_base: int,
                     wall_timeout_s: float, key_file: Path | None,
-                    router: bool = False) -> LaunchOptions:
+                    router: bool = True) -> LaunchOptions:
     """The ``swarm-sim launch`` of one mission of ``cell``."""
     if cell.keyed and key_file is None:
         raise ValueError(f"cell {cell.name} needs a key file")
@@ -567,7 +567,7 @@ class FaultsOptions:
     zenoh_base: int = 24000
     hostile: HostileSettings = field(default_factory=HostileSettings)
     baseline: Path | None = None  # faults.json of an earlier campaign, shown beside this one
-    router: bool = False  # every mission through a Zenoh router (swarm-sim launch --router)
+    router: bool = True  # every mission through its Zenoh router (False: swarm-sim launch --mesh)
 
     def __post_init__(self) -> None:
         if self.seeds < 1:
@@ -755,8 +755,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--zenoh-base", type=int, default=24000)
     p.add_argument("--baseline", default=None,
                    help="faults.json of an earlier campaign: its successes beside these")
-    p.add_argument("--router", action="store_true",
-                   help="fly every mission through a Zenoh router (swarm-sim launch --router)")
+    p.add_argument("--mesh", action="store_true",
+                   help="fly every mission as a mesh of peers (swarm-sim launch --mesh), not "
+                        "through the run's Zenoh router")
     return p
 
 
@@ -768,7 +769,7 @@ def parse_options(argv: Sequence[str]) -> tuple[FaultsOptions, bool]:
         cells=tuple(c.strip() for c in a.cells.split(",") if c.strip()), quick=a.quick,
         render_only=a.render_only, resume=a.resume, wall_timeout_s=a.wall_timeout, mavlink_base=a.mavlink_base,
         zenoh_base=a.zenoh_base, baseline=Path(a.baseline) if a.baseline else None,
-        router=a.router, hostile=HostileSettings(rate_hz=a.hostile_rate, duration_s=a.hostile_duration))
+        router=not a.mesh, hostile=HostileSettings(rate_hz=a.hostile_rate, duration_s=a.hostile_duration))
     return opts, bool(a.list)
 
 

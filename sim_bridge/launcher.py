@@ -233,8 +233,9 @@ class LaunchOptions:
     mavlink_key: str | None = None
     mavlink_signing: bool = False
     netns: bool = False  # every process on its own network namespace (sim_bridge.netns)
-    # a Zenoh router for the run, every process its client (see Launcher._start_router)
-    router: bool = False
+    # a Zenoh router for the run, every process its client (see Launcher._start_router); False
+    # (--mesh): every process a peer of every other, a full mesh
+    router: bool = True
     # fault injection: each vehicle loses this share of its states and ADMM messages on their
     # way out (onboard.transport.faulty), to show that lockstep recovers them by resending
     transport_loss: float = 0.0
@@ -349,8 +350,8 @@ class LaunchOptions:
             argv.append("--mavlink-signing")
         if self.netns:
             argv.append("--netns")
-        if self.router:
-            argv.append("--router")
+        if not self.router:
+            argv.append("--mesh")
         if self.transport_loss:
             argv += ["--inject-transport-loss", repr(float(self.transport_loss))]
         if self.log_level != d.log_level:

@@ -344,7 +344,7 @@ class ScaleOptions:
     mavlink_base: int = 17000
     zenoh_base: int = 18000
     render_only: bool = False
-    router: bool = False  # fly through a Zenoh router for each run (swarm-sim launch --router)
+    router: bool = True  # each run through its Zenoh router (False: swarm-sim launch --mesh)
     notes: tuple[str, ...] = ()  # written under the table (what the numbers do not say)
 
     def __post_init__(self) -> None:
@@ -507,8 +507,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="wall seconds cap of one mission")
     p.add_argument("--mavlink-base", type=int, default=17000)
     p.add_argument("--zenoh-base", type=int, default=18000)
-    p.add_argument("--router", action="store_true",
-                   help="fly each size through a Zenoh router (swarm-sim launch --router)")
+    p.add_argument("--mesh", action="store_true",
+                   help="fly each size as a mesh of peers (swarm-sim launch --mesh), not through "
+                        "the run's Zenoh router")
     p.add_argument("--render-only", action="store_true",
                    help="rebuild the documents from the run folders")
     p.add_argument("--note", action="append", default=[],
@@ -529,7 +530,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                             runs=Path(args.runs) if args.runs else None,
                             wall_timeout_s=args.wall_timeout, mavlink_base=args.mavlink_base,
                             zenoh_base=args.zenoh_base, render_only=args.render_only,
-                            router=args.router, notes=tuple(args.note))
+                            router=not args.mesh, notes=tuple(args.note))
         words = list(argv if argv is not None else sys.argv[1:])
         shown = [w for k, w in enumerate(words)  # the notes are printed on their own
                  if w != "--note" and not (k > 0 and words[k - 1] == "--note")]

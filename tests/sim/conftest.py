@@ -9,7 +9,8 @@ from tests.sim.missions import Mission, fly
 
 @pytest.fixture(scope="session")
 def tower_mission(tmp_path_factory) -> Mission:
-    return fly(tmp_path_factory.mktemp("tower") / "run", "tower")
+    """The tower mission as a mesh of peers (no router: ``--mesh``)."""
+    return fly(tmp_path_factory.mktemp("tower") / "run", "tower", "--mesh")
 
 
 INJECTED_LOSS = 0.01  # tower_mission_again: the share its vehicles' transports lose
@@ -17,8 +18,8 @@ INJECTED_LOSS = 0.01  # tower_mission_again: the share its vehicles' transports 
 
 @pytest.fixture(scope="session")
 def tower_mission_again(tmp_path_factory) -> Mission:
-    """The tower mission again, through a Zenoh router for the run (every process its client),
-    with each vehicle's transport losing 1 % of its states and ADMM messages on their way out,
+    """The tower mission again, through the run's Zenoh router (the default; every process its
+    client), with each vehicle's transport losing 1 % of its states and ADMM messages on their way out,
     resent after 0.3 s: in lockstep neither may change the flight."""
     return fly(tmp_path_factory.mktemp("tower2") / "run", "tower", "--no-report", "--router",
                "--inject-transport-loss", str(INJECTED_LOSS),

@@ -74,7 +74,7 @@ def test_every_mission_flies_in_wind_with_jittered_starts_on_its_own_ports():
         assert (m.key is not None) == c.keyed
         assert m.no_auth == c.open_swarm and ("--no-auth" in m.to_argv()) == c.open_swarm
         assert m.wall_timeout_s == 300.0 and m.quiet and not m.report
-        assert m.transport_loss == c.transport_loss and not m.router
+        assert m.transport_loss == c.transport_loss and m.router  # the run's router
     argv = _mission(_cell("tower-gs-restart")).to_argv()
     assert argv[argv.index("--kill-gs") + 1] == "8.0:3.0"
     with pytest.raises(ValueError, match="key file"):
@@ -83,6 +83,16 @@ def test_every_mission_flies_in_wind_with_jittered_starts_on_its_own_ports():
                             settings=faults.HostileSettings(rate_hz=150.0, duration_s=40.0))
     assert h[h.index("--swarm-id") + 1] == "tower" and h[h.index("--agents") + 1] == "6"
     assert h[h.index("--zenoh-base-port") + 1] == "24400" and "--json" in h
+
+
+def test_missions_fly_through_the_runs_router_unless_mesh():
+    assert faults.parse_options([])[0].router
+    opts = faults.parse_options(["--mesh"])[0]
+    assert not opts.router
+    m = faults.mission_options(_cell("tower-loss0"), 0, Path("/tmp/x"), mavlink_base=23000,
+                               zenoh_base=24000, wall_timeout_s=300.0, key_file=None,
+                               router=opts.router)
+    assert "--mesh" in m.to_argv()
 
 
 def test_select_cells_quick_named_and_unknown():

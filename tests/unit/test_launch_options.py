@@ -37,13 +37,13 @@ def test_flags_become_typed_options():
                 "--speed", "2", "--out", "runs/x", "--seed", "3", "--kill", "1@12",
                 "--kill", "2@3.5", "--timeout", "90", "--wall-timeout", "60", "--no-gs",
                 "--no-report", "--zenoh-base-port", "17000", "--base-port", "15000",
-                "--key", "k.key", "--log-level", "DEBUG", "--quiet", "--router",
+                "--key", "k.key", "--log-level", "DEBUG", "--quiet", "--mesh",
                 "--inject-transport-loss", "0.02"])
     assert o == LaunchOptions(
         scenario="tower", count=4, overrides=("planner.rho=1.5",), lockstep=True, speed=2.0,
         out=Path("runs/x"), seed=3, kills=(KillSpec(1, 12.0), KillSpec(2, 3.5)), timeout_s=90.0,
         wall_timeout_s=60.0, ground_station=False, report=False, zenoh_base_port=17000,
-        base_port=15000, key="k.key", log_level="DEBUG", quiet=True, router=True,
+        base_port=15000, key="k.key", log_level="DEBUG", quiet=True, router=False,
         transport_loss=0.02)
     assert o.scenario_overrides() == ["planner.rho=1.5", "sim.seed=3", "sim.base_port=15000"]
     # and back: what a caller flying the mission in a child process passes
@@ -120,6 +120,14 @@ def test_with_the_runs_router_every_child_is_its_client(tmp_path):
     for name, a in argv.items():
         assert a[a.index("--zenoh-router") + 1] == "tcp/127.0.0.1:17101", name
         assert "--zenoh-base-port" in a, name  # the plan's ports still name the roles
+
+
+def test_the_runs_router_is_the_default_and_mesh_flies_peers():
+    assert LaunchOptions().router and _parse([]).router and _parse(["--router"]).router
+    mesh = _parse(["--mesh"])
+    assert not mesh.router and mesh.to_argv() == ["--scenario", "paper", "--mesh"]
+    with pytest.raises(SystemExit):  # one topology or the other
+        _parse(["--router", "--mesh"])
 
 
 def test_an_injected_transport_loss_goes_to_the_vehicles_only(tmp_path):

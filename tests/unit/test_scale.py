@@ -76,6 +76,12 @@ def test_documents(tmp_path):
     assert result["cpu_growth"]["ratio"] == pytest.approx(1.0)
 
 
+def test_each_size_flies_through_its_router_unless_mesh():
+    assert scale.ScaleOptions(counts=(6,)).router
+    assert scale.build_parser().parse_args(["--mesh"]).mesh
+    assert not scale.build_parser().parse_args([]).mesh
+
+
 def test_options_are_validated():
     with pytest.raises(ConfigError):
         scale.ScaleOptions(counts=())

@@ -139,8 +139,8 @@ class PlannerConfig:
     # the same in lockstep simulation (wall clock): only the last resort against a frozen peer
     # (a gone one is known from its liveliness), so long enough for a live one on a loaded machine
     lockstep_exchange_timeout_s: float = 20.0
-    # lockstep: a vehicle that has heard nothing new this long [s, wall clock] sends its messages
-    # of the update again (then after twice as long, ...), against a message the transport lost
+    # lockstep: a vehicle still waiting this long [s, wall clock] after its last publish sends its
+    # messages of the update again (then after twice as long, ...), against a message the transport lost
     # (onboard.transport.bus); simulated time waits meanwhile, so the flight is the same
     lockstep_resend_s: float = 3.0
     update_budget_fraction: float = 0.6  # real time: all waits of one update within this x ts_s

@@ -32,8 +32,8 @@ by one per message, so a restarted process is not taken for a replay by its peer
 Lockstep resend (``resend_after_s``, what a vehicle of a lockstep run opens): a message a lossless
 transport lost anyway (one such loss was seen through a Zenoh router) would stall every vehicle
 waiting for it until the wall-clock timeout, after which the flight differs from the one without
-the loss. So a vehicle whose wait (or whose wait for the simulator's next tick,
-:meth:`SwarmBus.resend_if_stalled`) has seen nothing new for ``resend_after_s`` publishes its
+the loss. So a vehicle still waiting (for its peers, or for the simulator's next tick,
+:meth:`SwarmBus.resend_if_stalled`) ``resend_after_s`` after its last publish publishes its
 own messages of the current control update again (its AgentState, ADMM x and AdmmDuals so far;
 fresh sequence numbers, the same content), then again after twice as long, and so on. Simulated
 time waits for the vehicles, so a resend changes nothing but the wall time; a receiver that had
@@ -292,8 +292,8 @@ class SwarmBus:
                 self._counters["sent"] += 1  # type: ignore[operator]
                 self._counters["sent_bytes"] += len(payload)  # type: ignore[operator]
                 self._counters["resent"] = int(self._counters.get("resent", 0)) + 1  # type: ignore[call-overload]
-        log.info("vehicle %d: nothing new for a while in lockstep: sent its %d messages of step "
-                 "%d again", self.self_id, len(msgs), msgs[0].step)
+        log.info("vehicle %d: still waiting in lockstep: sent its %d messages of step %d again",
+                 self.self_id, len(msgs), msgs[0].step)
         return len(msgs)
 
     def set_own_position(self, pos_m: np.ndarray) -> None:

@@ -1014,6 +1014,11 @@ class Launcher:
             if all(not self.onboard[i].alive() for i in live):
                 log.error("every onboard process has exited")
                 break
+            if any(c.name == "router" and not c.alive() for c in self.children):
+                # every process was its client: none reaches another, the launcher sees nothing
+                log.error("the run's Zenoh router is gone: no process reaches another; "
+                          "ending the mission")
+                break
         return problems
 
     # ------------------------------------------------------------ summary

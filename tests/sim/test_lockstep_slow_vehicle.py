@@ -4,7 +4,7 @@ nothing else. The simulator's ``sim.lockstep_timeout_s`` is set far below the st
 simulator that stopped waiting for a slow vehicle after it would fly the mission without it
 (PX4's offboard failsafe would take that vehicle) and the flight would differ.
 
-Ports: MAVLink 17100 / 17200, Zenoh 18100 / 18300 (this file's own range).
+Ports: MAVLink 17100 / 17200 / 17150, Zenoh 18100 / 18300 / 18500 (this file's own range).
 """
 
 from __future__ import annotations
@@ -111,3 +111,65 @@ def test_stopped_vehicle_is_waited_for_and_the_flight_is_unchanged(tmp_path):
     for key in METRICS:
         assert slow[key] == base[key], f"{key}: {slow[key]} != {base[key]}"
     assert slow_gt == base_gt
+
+
+def _router_pid(launcher_pid: int) -> int | None:
+    """The pid of the launcher's child ``groundstation.cli router`` (the run's router)."""
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            stat = (entry / "stat").read_text()
+            argv = (entry / "cmdline").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        ppid = int(stat.rsplit(")", 1)[1].split()[1])
+        if ppid == launcher_pid and b"groundstation.cli" in argv and b"router" in argv:
+            return int(entry.name)
+    return None
+
+
+@pytest.mark.timeout(600)
+def test_a_dead_router_ends_the_mission_and_says_so(tmp_path):
+    """Every process of the run is a client of its router: when it dies none reaches another,
+    so the launcher ends the mission at once (a failure naming the router) instead of flying
+    blind until the timeout."""
+    out = tmp_path / "run"
+    argv = _argv(out, 17150, 18500)
+    k = argv.index(TIMEOUT_OVERRIDE)
+    del argv[k - 1:k + 1]  # the simulator's own default wait for the vehicles
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            stdin=subprocess.DEVNULL)
+    lines: list[str] = []
+    clock_started = threading.Event()
+
+    def read() -> None:
+        assert proc.stdout is not None
+        for line in proc.stdout:
+            lines.append(line)
+            if "clock starts" in line:
+                clock_started.set()
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    try:
+        deadline = time.monotonic() + 400.0
+        while not clock_started.wait(0.5):
+            assert proc.poll() is None and time.monotonic() < deadline, (
+                "the lockstep clock never started:\n" + "".join(lines))
+        pid = _router_pid(proc.pid)
+        assert pid is not None, "the run's router not found:\n" + "".join(lines)
+        assert proc.poll() is None, "the mission ended before the kill"
+        os.kill(pid, signal.SIGKILL)
+        assert proc.wait(timeout=120.0) == 1
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    reader.join(timeout=10.0)
+    log = "".join(lines)
+    assert "the run's Zenoh router is gone" in log, log[-3000:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["success"] is False
+    assert any(p.startswith("router exited unexpectedly") for p in summary["problems"])
+    assert "timeout:" not in log  # ended for the router, not by running out of time

@@ -17,6 +17,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -38,8 +39,8 @@ def _argv(out: Path, mav_base: int, zenoh_base: int) -> list[str]:
             "--base-port", str(mav_base), "--zenoh-base-port", str(zenoh_base)]
 
 
-def _onboard_pid(launcher_pid: int, vehicle_id: int) -> int | None:
-    """The pid of the launcher's child ``onboard.cli --id <vehicle_id>``, if it runs."""
+def _child_pid(launcher_pid: int, wanted: Callable[[list[bytes]], bool]) -> int | None:
+    """The pid of the launcher's child whose argv is ``wanted``, if it runs."""
     for entry in Path("/proc").iterdir():
         if not entry.name.isdigit():
             continue
@@ -49,10 +50,15 @@ def _onboard_pid(launcher_pid: int, vehicle_id: int) -> int | None:
         except OSError:
             continue
         ppid = int(stat.rsplit(")", 1)[1].split()[1])
-        if (ppid == launcher_pid and b"onboard.cli" in argv
-                and argv[argv.index(b"--id") + 1] == str(vehicle_id).encode()):
+        if ppid == launcher_pid and wanted(argv):
             return int(entry.name)
     return None
+
+
+def _onboard_pid(launcher_pid: int, vehicle_id: int) -> int | None:
+    """The pid of the launcher's child ``onboard.cli --id <vehicle_id>``, if it runs."""
+    return _child_pid(launcher_pid, lambda argv: b"onboard.cli" in argv
+                      and argv[argv.index(b"--id") + 1] == str(vehicle_id).encode())
 
 
 def _fly(out: Path, mav_base: int, zenoh_base: int, *, stop: bool) -> tuple[dict, list[str], str]:
@@ -115,18 +121,8 @@ def test_stopped_vehicle_is_waited_for_and_the_flight_is_unchanged(tmp_path):
 
 def _router_pid(launcher_pid: int) -> int | None:
     """The pid of the launcher's child ``groundstation.cli router`` (the run's router)."""
-    for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit():
-            continue
-        try:
-            stat = (entry / "stat").read_text()
-            argv = (entry / "cmdline").read_bytes().split(b"\0")
-        except OSError:
-            continue
-        ppid = int(stat.rsplit(")", 1)[1].split()[1])
-        if ppid == launcher_pid and b"groundstation.cli" in argv and b"router" in argv:
-            return int(entry.name)
-    return None
+    return _child_pid(launcher_pid, lambda argv: b"groundstation.cli" in argv
+                      and b"router" in argv)
 
 
 @pytest.mark.timeout(600)

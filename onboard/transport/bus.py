@@ -248,10 +248,7 @@ class SwarmBus:
                 pos = _carried_position(msg)
                 if pos is not None:
                     self.link.set_own_position(pos)
-        self.transport.publish(wire.key_for(self.swarm_id, msg, between=between), payload)
-        with self._counter_lock:
-            self._counters["sent"] += 1  # type: ignore[operator]
-            self._counters["sent_bytes"] += len(payload)  # type: ignore[operator]
+        self._put(wire.key_for(self.swarm_id, msg, between=between), payload)
         if self._resend_after_s is not None and own and not between:
             self._keep_for_resend(msg)
         if self.link is not None and isinstance(msg, AgentState):
@@ -261,6 +258,13 @@ class SwarmBus:
             self._release_pending()
             self._release_due()
 
+    def _put(self, key: str, payload: bytes) -> None:
+        """Hand an encoded message to the transport and count it as sent."""
+        self.transport.publish(key, payload)
+        with self._counter_lock:
+            self._counters["sent"] += 1  # type: ignore[operator]
+            self._counters["sent_bytes"] += len(payload)  # type: ignore[operator]
+
     def _keep_for_resend(self, msg: object) -> None:
         """Lockstep: note an own message of the current control update (an AgentState of a step
         starts the next update) and push the next resend back."""
@@ -269,7 +273,7 @@ class SwarmBus:
                 self._update_sent = [msg]
             elif isinstance(msg, (AdmmX, AdmmDuals)):
                 self._update_sent.append(msg)
-            self._resend_gap_s = float(self._resend_after_s or 0.0)
+            self._resend_gap_s = float(self._resend_after_s)  # type: ignore[arg-type]
             self._resend_due = time.monotonic() + self._resend_gap_s
 
     def resend_if_stalled(self) -> int:
@@ -286,12 +290,10 @@ class SwarmBus:
             self._resend_gap_s *= RESEND_BACKOFF
             self._resend_due = time.monotonic() + self._resend_gap_s
         for msg in msgs:
-            payload = wire.encode(msg, seq=self.next_seq(), key=self.key)
-            self.transport.publish(wire.key_for(self.swarm_id, msg), payload)
-            with self._counter_lock:
-                self._counters["sent"] += 1  # type: ignore[operator]
-                self._counters["sent_bytes"] += len(payload)  # type: ignore[operator]
-                self._counters["resent"] = int(self._counters.get("resent", 0)) + 1  # type: ignore[call-overload]
+            self._put(wire.key_for(self.swarm_id, msg),
+                      wire.encode(msg, seq=self.next_seq(), key=self.key))
+        with self._counter_lock:
+            self._counters["resent"] = int(self._counters.get("resent", 0)) + len(msgs)  # type: ignore[call-overload]
         log.info("vehicle %d: still waiting in lockstep: sent its %d messages of step %d again",
                  self.self_id, len(msgs), msgs[0].step)
         return len(msgs)

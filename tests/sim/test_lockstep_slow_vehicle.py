@@ -61,12 +61,12 @@ def _onboard_pid(launcher_pid: int, vehicle_id: int) -> int | None:
                       and argv[argv.index(b"--id") + 1] == str(vehicle_id).encode())
 
 
-def _fly(out: Path, mav_base: int, zenoh_base: int, *, stop: bool) -> tuple[dict, list[str], str]:
-    """Fly the mission; with ``stop``, SIGSTOP vehicle STOPPED_ID one wall second after the
-    lockstep clock started, SIGCONT it STOP_WALL_S later. Returns the summary, the ground truth
-    up to the metrics' end and the launcher's log."""
-    proc = subprocess.Popen(_argv(out, mav_base, zenoh_base), stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True, stdin=subprocess.DEVNULL)
+def _launch(argv: list[str]) -> tuple[subprocess.Popen, list[str], threading.Event,
+                                      threading.Thread]:
+    """Start ``swarm-sim launch``; its output lines are collected by a reader thread, which sets
+    the event once the lockstep clock starts."""
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            stdin=subprocess.DEVNULL)
     lines: list[str] = []
     clock_started = threading.Event()
 
@@ -79,6 +79,14 @@ def _fly(out: Path, mav_base: int, zenoh_base: int, *, stop: bool) -> tuple[dict
 
     reader = threading.Thread(target=read, daemon=True)
     reader.start()
+    return proc, lines, clock_started, reader
+
+
+def _fly(out: Path, mav_base: int, zenoh_base: int, *, stop: bool) -> tuple[dict, list[str], str]:
+    """Fly the mission; with ``stop``, SIGSTOP vehicle STOPPED_ID one wall second after the
+    lockstep clock started, SIGCONT it STOP_WALL_S later. Returns the summary, the ground truth
+    up to the metrics' end and the launcher's log."""
+    proc, lines, clock_started, reader = _launch(_argv(out, mav_base, zenoh_base))
     try:
         if stop:
             assert clock_started.wait(400.0), "the lockstep clock never started:\n" + "".join(lines)
@@ -134,20 +142,7 @@ def test_a_dead_router_ends_the_mission_and_says_so(tmp_path):
     argv = _argv(out, 17150, 18500)
     k = argv.index(TIMEOUT_OVERRIDE)
     del argv[k - 1:k + 1]  # the simulator's own default wait for the vehicles
-    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            stdin=subprocess.DEVNULL)
-    lines: list[str] = []
-    clock_started = threading.Event()
-
-    def read() -> None:
-        assert proc.stdout is not None
-        for line in proc.stdout:
-            lines.append(line)
-            if "clock starts" in line:
-                clock_started.set()
-
-    reader = threading.Thread(target=read, daemon=True)
-    reader.start()
+    proc, lines, clock_started, reader = _launch(argv)
     try:
         deadline = time.monotonic() + 400.0
         while not clock_started.wait(0.5):

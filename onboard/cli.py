@@ -159,7 +159,7 @@ def run(args: argparse.Namespace) -> int:
     # the vehicle uses no other vehicle's telemetry (it is for the ground station and the
     # recorder): not subscribing saves decoding the largest message of every peer every step
     bus = SwarmBus(transport, scenario.swarm_id, args.id, key=key, link=link,
-                   subscribe_telemetry=False,
+                   subscribe_telemetry=False, fleet_size=scenario.vehicles.count,
                    resend_after_s=scenario.planner.lockstep_resend_s if args.lockstep else None)
     url = args.mavlink or f"udpin:0.0.0.0:{scenario.sim.base_port + args.id}"
     # a lockstep simulator starved of CPU may fall silent for seconds: that is no lost autopilot

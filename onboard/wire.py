@@ -586,9 +586,21 @@ def key_matches_message(parsed: ParsedKey, msg: object) -> bool:
         return msg.receiver == parsed.agent_id
     if isinstance(msg, (WorldMsg, Command)):
         return True
-    if isinstance(msg, (AdmmX, AdmmDuals)) and msg.recipients != parsed.to:
+    if isinstance(msg, (AdmmX, AdmmDuals)) and not _addressed_within(parsed.to, msg):
         return False
     return getattr(msg, "sender", None) == parsed.agent_id
+
+
+def _addressed_within(to: tuple[int, ...], msg: AdmmX | AdmmDuals) -> bool:
+    """True iff a key addressing ``to`` may carry ``msg``: its own recipients, or (a sender
+    leaving out whom the emulated radio cuts off, see :meth:`SwarmBus._key_of`) some of them,
+    or of every vehicle if it names none, or the sender alone when none is left. A key never
+    addresses a vehicle that the signed message does not."""
+    if to == msg.recipients:
+        return True
+    if not to:
+        return False  # an addressed message on the key of every vehicle
+    return not msg.recipients or set(to) <= {*msg.recipients, msg.sender}
 
 
 def sub_keys(swarm_id: str) -> dict[str, str]:

@@ -26,6 +26,14 @@ from its step and t_s); see :meth:`SwarmBus.wait_states`.
 
 Nothing raised by a malformed or hostile message escapes a transport callback.
 
+Radio-aware addressing (with a link filter and ``fleet_size``, what a vehicle of a simulation
+opens): an own AdmmX or AdmmDuals of control step k goes out on a key addressing its
+recipients (every vehicle, if it names none) less those whose link the emulated radio certainly
+cuts at step k (:meth:`LinkFilter.cut`: both vehicles' states of step k known, out of range or
+behind a radio-blocking obstacle). Such a vehicle would have dropped it unread; it reaches the
+same verdict and counts the message as not coming (:meth:`SwarmBus._lost`), so it consumes
+what it did before and is spared the rest. The message and its signature are unchanged.
+
 Sequence numbers start at the wall-clock time in microseconds (or ``seq_start``) and increase
 by one per message, so a restarted process is not taken for a replay by its peers.
 
@@ -93,7 +101,11 @@ class SwarmBus:
         subscribe_telemetry: bool = True,
         seq_start: int | None = None,
         resend_after_s: float | None = None,
+        fleet_size: int | None = None,
     ) -> None:
+        """``fleet_size``: the vehicles of the swarm (ids 0..n-1), with ``link``: the ADMM
+        messages of a control update go only to the vehicles the emulated radio does not
+        certainly cut off (see the module docstring)."""
         if resend_after_s is not None and not resend_after_s > 0.0:
             raise ValueError(f"SwarmBus resend_after_s {resend_after_s!r}: expected > 0 s or None")
         self.transport = transport
@@ -101,6 +113,7 @@ class SwarmBus:
         self.self_id = int(self_id)
         self.key = key
         self.link = link
+        self.fleet_size = None if fleet_size is None else int(fleet_size)
         self.subscribe_admm = subscribe_admm
         self.subscribe_telemetry = subscribe_telemetry
         # a vehicle decodes only its own entry of each AdmmDuals bundle (wire.decode receiver);
@@ -243,12 +256,12 @@ class SwarmBus:
         own = getattr(msg, "sender", None) == self.self_id
         if self.link is not None and own:
             if isinstance(msg, AgentState) and msg.step >= 0:
-                self.link.record_own_state(msg.step, msg.pos_m)
+                self.link.record_own_state(msg.step, msg.pos_m, msg.t_s)
             else:
                 pos = _carried_position(msg)
                 if pos is not None:
                     self.link.set_own_position(pos)
-        self._put(wire.key_for(self.swarm_id, msg, between=between), payload)
+        self._put(self._key_of(msg, between=between), payload)
         if self._resend_after_s is not None and own and not between:
             self._keep_for_resend(msg)
         if self.link is not None and isinstance(msg, AgentState):
@@ -264,6 +277,37 @@ class SwarmBus:
         with self._counter_lock:
             self._counters["sent"] += 1  # type: ignore[operator]
             self._counters["sent_bytes"] += len(payload)  # type: ignore[operator]
+
+    def _key_of(self, msg: object, *, between: bool = False) -> str:
+        """The key to publish ``msg`` on: its own (:func:`wire.key_for`), except that an own
+        AdmmX or AdmmDuals of a control step, with the link emulation and ``fleet_size``, is
+        addressed to its recipients (every vehicle, if it names none) less those whose link
+        the emulation certainly cuts at that step (:meth:`LinkFilter.cut`): they would drop
+        it unread, and they count it as not coming. The message itself is unchanged."""
+        key = wire.key_for(self.swarm_id, msg, between=between)
+        link = self.link
+        if (link is None or self.fleet_size is None or not isinstance(msg, (AdmmX, AdmmDuals))
+                or msg.sender != self.self_id or msg.step < 0):
+            return key
+        to = set(msg.recipients) if msg.recipients else self._fleet_ids()
+        cut = {j for j in to if link.cut(j, msg.step, outbound=True)}
+        if not cut or not link.own_step_t_is(msg.step, msg.t_s):
+            return key
+        # none left: to this vehicle alone, which hears none of its own (the recorder and the
+        # ground tools take every message whatever its address)
+        reach = tuple(sorted(to - cut - {self.self_id})) or (self.self_id,)
+        make = wire.key_admm_x if isinstance(msg, AdmmX) else wire.key_admm_duals
+        narrowed = make(self.swarm_id, msg.sender, reach)
+        return narrowed if len(narrowed) <= wire.MAX_KEY_CHARS else key
+
+    def _fleet_ids(self) -> set[int]:
+        """Every vehicle id this process knows of: 0..fleet_size-1, those alive, those heard."""
+        ids = set(range(self.fleet_size or 0))
+        with self._cv:
+            ids.update(j for j in self._alive if isinstance(j, int) and wire.is_agent_id(j))
+            ids.update(self._states)
+        ids.discard(self.self_id)
+        return ids
 
     def _keep_for_resend(self, msg: object) -> None:
         """Lockstep: note an own message of the current control update (an AgentState of a step
@@ -290,8 +334,7 @@ class SwarmBus:
             self._resend_gap_s *= RESEND_BACKOFF
             self._resend_due = time.monotonic() + self._resend_gap_s
         for msg in msgs:
-            self._put(wire.key_for(self.swarm_id, msg),
-                      wire.encode(msg, seq=self.next_seq(), key=self.key))
+            self._put(self._key_of(msg), wire.encode(msg, seq=self.next_seq(), key=self.key))
         with self._counter_lock:
             self._counters["resent"] = int(self._counters.get("resent", 0)) + len(msgs)  # type: ignore[call-overload]
         log.info("vehicle %d: still waiting in lockstep: sent its %d messages of step %d again",
@@ -355,15 +398,22 @@ class SwarmBus:
             link.update_world(msg)
         pos = _carried_position(msg)
         if isinstance(msg, AgentState) and msg.step >= 0:
-            link.record_state(dec.sender, msg.step, msg.pos_m)
+            link.record_state(dec.sender, msg.step, msg.pos_m, msg.t_s)
         elif pos is not None:
             link.observe(dec.sender, pos)
         step = _step_of(msg)
         if not link.ready_for(dec.sender, step):
             with self._pending_lock:
-                if len(self._pending) < MAX_PENDING:
+                held = len(self._pending) < MAX_PENDING
+                if held:
                     self._pending.append((time.monotonic() + PENDING_MAX_S, dec, msg))
-                    return
+            if held:
+                # a caller's predicate is evaluated on every inbound message (wait_for), a held
+                # one too; the bus's own predicates look at stored messages only
+                with self._cv:
+                    if None in self._waiters.values():
+                        self._cv.notify_all()
+                return
         self._through_link(dec, msg)
         if isinstance(msg, AgentState):
             self._release_pending()
@@ -502,8 +552,13 @@ class SwarmBus:
     def _lost(self, cls: type, j: int, step: int, iteration: int = 0) -> bool:
         """True if ``j``'s message of this (step, iteration) will not come: the link filter
         dropped it or a later one, or holds it or a later one until it is due (lockstep
-        delay), or ``j``'s liveliness token went (its process is gone)."""
-        return j in self._gone or self._link_dropped.get((cls, j), (-1, -1)) >= (step, iteration)
+        delay), or ``j``'s liveliness token went (its process is gone), or (ADMM messages) the
+        emulated radio cuts the link at that step, so that ``j`` did not address it here or
+        the link filter would drop it."""
+        if j in self._gone or self._link_dropped.get((cls, j), (-1, -1)) >= (step, iteration):
+            return True
+        return (cls is AdmmX or cls is AdmmDuals) and self.link is not None and self.link.cut(
+            j, step, outbound=False)
 
     def _store_assignment(self, msg: Assignment) -> None:
         mine = msg.receiver == self.self_id or self.self_id in wire.SERVICE_IDS

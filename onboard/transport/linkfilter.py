@@ -48,6 +48,7 @@ log = logging.getLogger(__name__)
 DROP_REASONS = ("range", "blocked", "loss", "burst", "unknown_position")
 KEEP_STEP_POSITIONS = 32  # per vehicle, the AgentState positions of this many recent steps
 LOS_CACHE_MAX = 4096  # line-of-sight verdicts kept (the cache starts afresh when full)
+CUT_CACHE_MAX = 8192  # cut links kept, by (peer, step, direction), as LOS_CACHE_MAX
 
 
 class LinkFilter:
@@ -83,6 +84,11 @@ class LinkFilter:
         # vehicles' positions at step k, whatever the order the messages arrived in
         self._own_steps: dict[int, np.ndarray] = {}
         self._peer_steps: dict[int, dict[int, np.ndarray]] = {}
+        # the t_s of those AgentStates (a moving blocker is judged at a message's t_s, which is
+        # its sender's t_s of the step), and the links found cut, by (peer, step, outbound)
+        self._own_step_t: dict[int, float] = {}
+        self._peer_step_t: dict[int, dict[int, float]] = {}
+        self._cuts: dict[tuple[int, int, bool], bool] = {}
         self.counters: dict[str, int] = dict.fromkeys(("consumed", *DROP_REASONS), 0)
 
     @property
@@ -115,6 +121,7 @@ class LinkFilter:
             self._blockers = tuple(o for o in world.obstacles if o.blocks_radio)
             self._static_blockers = all(not np.any(o.velocity_mps) for o in self._blockers)
             self._los = {}
+            self._cuts = {}
 
     def observe(self, sender: int, pos_m: np.ndarray) -> None:
         p = _point(pos_m)
@@ -122,30 +129,38 @@ class LinkFilter:
             with self._lock:
                 self._positions[int(sender)] = p
 
-    def record_own_state(self, step: int, pos_m: np.ndarray) -> None:
-        """Own position [m] at control step ``step`` (from the AgentState it publishes)."""
+    def record_own_state(self, step: int, pos_m: np.ndarray, t_s: float | None = None) -> None:
+        """Own position [m] at control step ``step`` (from the AgentState it publishes, whose
+        ``t_s`` [s] it was)."""
         p = _point(pos_m)
         if p is None:
             return
         with self._lock:
             self._record(self._own_steps, step, p)
+            if t_s is not None:
+                self._record(self._own_step_t, step, float(t_s))
             self._own_pos = p
 
-    def record_state(self, sender: int, step: int, pos_m: np.ndarray) -> None:
-        """``sender``'s position [m] at control step ``step`` (from its AgentState)."""
+    def record_state(
+        self, sender: int, step: int, pos_m: np.ndarray, t_s: float | None = None
+    ) -> None:
+        """``sender``'s position [m] at control step ``step`` (from its AgentState, of ``t_s``)."""
         p = _point(pos_m)
         if p is None:
             return
         with self._lock:
             self._record(self._peer_steps.setdefault(int(sender), {}), step, p)
+            if t_s is not None:
+                self._record(self._peer_step_t.setdefault(int(sender), {}), step, float(t_s))
             self._positions[int(sender)] = p
 
     @staticmethod
-    def _record(table: dict[int, np.ndarray], step: int, p: np.ndarray) -> None:
-        """Keep ``p`` (checked, never changed) as the position of ``step`` (``_lock`` held)."""
+    def _record(table: dict, step: int, value: object) -> None:
+        """Keep ``value`` (a checked position, or a t_s; never changed) as that of ``step``
+        (``_lock`` held)."""
         if step < 0:
             return
-        table.setdefault(int(step), p)  # the first state of a step counts
+        table.setdefault(int(step), value)  # the first state of a step counts
         if len(table) > KEEP_STEP_POSITIONS:
             for k in sorted(table)[: len(table) - KEEP_STEP_POSITIONS]:
                 del table[k]
@@ -193,24 +208,69 @@ class LinkFilter:
             blockers, static, los = self._blockers, self._static_blockers, self._los
         if own is None or other is None:
             return "unknown_position"
+        return self._geometry(sender, own, other, t_s, blockers, static, los)
+
+    def _geometry(self, peer: int, own: np.ndarray, other: np.ndarray, t_s: float,
+                  blockers: tuple[Obstacle, ...], static: bool, los: dict) -> str | None:
+        """None, "range" or "blocked" for the link between this vehicle at ``own`` and ``peer``
+        at ``other`` [m] at ``t_s``: the same verdict at both ends of the link."""
         # numpy's hypot, not math.dist: they differ in the last bit, which decides a message at
         # the range's edge, and lockstep flights of two versions are compared flight for flight
         if float(np.hypot(*(other - own))) > self.radio.range_m:
             return "range"
         if not blockers:
             return None
-        # the messages of one step of a sender are judged on the same two positions: the
-        # line of sight is looked at once (per time too, when a blocker moves)
-        key = (own.tobytes(), other.tobytes(), None if static else float(t_s))
+        # the segment from the lower id to the higher, so that both vehicles of a link compute
+        # the same floating-point verdict (a sender leaves out whom its radio cannot reach,
+        # :meth:`cut`, and the receiver must agree); the messages of one step of a sender are
+        # judged on the same two positions: the line of sight is looked at once (per time too,
+        # when a blocker moves)
+        a, b = (own, other) if self.self_id < peer else (other, own)
+        key = (a.tobytes(), b.tobytes(), None if static else float(t_s))
         clear = los.get(key)
         if clear is None:
-            clear = geometry.line_of_sight(own, other, blockers, t_s)
+            clear = geometry.line_of_sight(a, b, blockers, t_s)
             with self._lock:
                 if los is self._los:  # not a verdict on an older world
                     if len(los) >= LOS_CACHE_MAX:
                         los.clear()
                     los[key] = clear
         return None if clear else "blocked"
+
+    def own_step_t_is(self, step: int, t_s: float) -> bool:
+        """True iff this vehicle's AgentState of ``step`` had ``t_s`` (that of its messages of
+        the step, which the receivers judge at it)."""
+        with self._lock:
+            return self._own_step_t.get(step) == float(t_s)
+
+    def cut(self, peer: int, step: int, *, outbound: bool) -> bool:
+        """True iff range or line of sight certainly cut the link with ``peer`` for the
+        messages of control step ``step``: both vehicles' AgentStates of that step are known
+        and their positions give "range" or "blocked", at the t_s of the sender's state of the
+        step (``outbound``: this vehicle sends). Both ends of the link reach the same answer,
+        so a sender may leave such a peer out of a message's addressees
+        (:meth:`onboard.transport.bus.SwarmBus.publish`) and the peer counts that message as
+        not coming instead of waiting for it. False while anything is unknown."""
+        if peer in SERVICE_IDS or peer == self.self_id or step < 0:
+            return False
+        key = (int(peer), int(step), bool(outbound))
+        with self._lock:
+            known = self._cuts.get(key)
+            if known is not None:
+                return known
+            own = self._own_steps.get(step)
+            other = self._peer_steps.get(peer, {}).get(step)
+            t_s = (self._own_step_t if outbound else self._peer_step_t.get(peer, {})).get(step)
+            blockers, static, los = self._blockers, self._static_blockers, self._los
+        if own is None or other is None or t_s is None:
+            return False  # not yet known: not kept
+        verdict = self._geometry(peer, own, other, t_s, blockers, static, los) is not None
+        with self._lock:
+            if los is self._los:
+                if len(self._cuts) >= CUT_CACHE_MAX:
+                    self._cuts.clear()
+                self._cuts[key] = verdict
+        return verdict
 
     def allows(
         self,

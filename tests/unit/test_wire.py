@@ -225,11 +225,21 @@ def test_addressed_keys_round_trip_and_match_only_their_message() -> None:
         parsed = wire.parse_key(wire.key_for("s", msg))
         assert parsed.agent_id == msg.sender and parsed.to == msg.recipients
         assert wire.key_matches_message(parsed, msg)
-        # the same message under its broadcast key, or another list: not its key
+        # the same message under its broadcast key, or a list naming another vehicle: not its
+        # key
         assert not wire.key_matches_message(wire.parse_key(wire.key_for("s", replace(
             msg, recipients=()))), msg)
+        other = max(msg.recipients) + 1
         assert not wire.key_matches_message(wire.parse_key(wire.key_for("s", replace(
-            msg, recipients=msg.recipients[:-1]))), msg)
+            msg, recipients=(*msg.recipients[:-1], other)))), msg)
+        # some of its recipients (those the emulated radio does not cut off), or its sender
+        # alone when none is left: its key
+        for fewer in (msg.recipients[:-1], (msg.sender,)):
+            assert wire.key_matches_message(wire.parse_key(wire.key_for("s", replace(
+                msg, recipients=fewer))), msg)
+        # a message to every vehicle may be addressed to any of them
+        to_all = replace(msg, recipients=())
+        assert wire.key_matches_message(wire.parse_key(wire.key_for("s", msg)), to_all)
 
 
 @pytest.mark.parametrize("chunk", ["_", "__", "_3_3_", "_4_2_", "_01_", "3_4", "_3_x_",

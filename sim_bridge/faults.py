@@ -63,7 +63,9 @@ from sim_bridge.tables import default_jobs
 log = logging.getLogger(__name__)
 
 COMMON_OVERRIDES = ("sim.disturbance_std_mps2=0.3", "vehicles.start_jitter_m=0.2")
-LOSSES = (0.0, 0.1, 0.3, 0.5)
+# up to 0.5 the swarm flies its mission; 0.9 is where it stops being safe (contacts, no
+# arrival: docs/faults.md), the yardstick for flying on stale knowledge of the neighbours
+LOSSES = (0.0, 0.1, 0.3, 0.5, 0.9)
 BURST_OVERRIDES = ("radio.burst_loss_probability=0.1", "radio.mean_burst_length=5")
 LATENCIES_MS = (0, 50, 100, 200)
 JITTER_S = 0.02

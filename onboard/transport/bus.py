@@ -287,11 +287,12 @@ class SwarmBus:
         key = wire.key_for(self.swarm_id, msg, between=between)
         link = self.link
         if (link is None or self.fleet_size is None or not isinstance(msg, (AdmmX, AdmmDuals))
-                or msg.sender != self.self_id or msg.step < 0):
+                or msg.sender != self.self_id or msg.step < 0
+                or not link.own_step_t_is(msg.step, msg.t_s)):
             return key
         to = set(msg.recipients) if msg.recipients else self._fleet_ids()
         cut = {j for j in to if link.cut(j, msg.step, outbound=True)}
-        if not cut or not link.own_step_t_is(msg.step, msg.t_s):
+        if not cut:
             return key
         # none left: to this vehicle alone, which hears none of its own (the recorder and the
         # ground tools take every message whatever its address)

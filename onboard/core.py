@@ -37,7 +37,18 @@ never waits for a message: every vehicle heard within the window stays in the se
 rows with its newest plan, time-shifted, and a clearance that grows with the plan's age
 (``AdmmAgent.stale_margin_m``); a plan that comes too close to the stopping path of a
 vehicle whose process died (or whose autopilot took over) is not flown (brake instead, see
-:meth:`AgentCore.classify`).
+:meth:`AgentCore.classify`). An alive vehicle unheard beyond the window whose newest plan (or
+position) puts it within radio range and line of sight now stays in the separation rows for up
+to ``planner.unheard_avoid_s``: its silence is loss, not distance or a blocker.
+
+**The radio hold.** Each update a vehicle counts the vehicles it expected to hear (alive,
+heard within the last RADIO_WINDOW_STEPS periods, in radio reach by what it knows) and how many
+of them a new state came from. When, over its newest RADIO_WINDOW_SAMPLES of these samples, the
+share heard falls below ``planner.radio_hold_share`` it brakes to a hold (as an operator hold
+does; ``HEALTH_RADIO_HOLD`` in its state) and flies on once the share is back at
+``planner.radio_resume_share`` (an operator ``resume`` ends it too). Below that share the
+vehicles plan on knowledge of each other seconds old, and at 90 % loss they flew into each
+other (docs/faults.md).
 
 The drivers: :class:`onboard.agent.OnboardAgent` (bus waits, the real-time budget of the
 waits, wall-time measurement, the autopilot), :func:`onboard.replay.verify` (the recorded
@@ -49,13 +60,14 @@ from __future__ import annotations
 
 import enum
 import logging
+import math
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from onboard import wire
-from onboard.planner import hsignature
+from onboard.planner import geometry, hsignature
 from onboard.planner.admm import AdmmAgent
 from onboard.planner.grouping import GroupTracker
 from onboard.planner.metrics import fitness_term_deg
@@ -180,6 +192,48 @@ class _Phase(enum.Enum):
     FINISH = "finish"
 
 
+RADIO_WINDOW_SAMPLES = 60  # the radio hold judges the newest this many (vehicle, update) samples
+RADIO_MIN_SAMPLES = 20  # fewer (the first updates, a group of two or three): no verdict
+RADIO_WINDOW_STEPS = 25  # samples of updates older than this are forgotten
+
+
+class HeardShare:
+    """The share of the vehicles one vehicle expected to hear (alive and, by what it knows, in
+    radio reach) that it heard anew, one sample per expected vehicle and update, over its newest
+    ``max_samples`` samples of the last ``max_steps`` updates; no verdict (None) on fewer than
+    ``min_samples``. Whole updates are counted, the oldest of them possibly past
+    ``max_samples``."""
+
+    def __init__(self, max_samples: int = RADIO_WINDOW_SAMPLES,
+                 min_samples: int = RADIO_MIN_SAMPLES, max_steps: int = RADIO_WINDOW_STEPS) -> None:
+        if not 1 <= min_samples <= max_samples or max_steps < 1:
+            raise ValueError(f"HeardShare: min_samples {min_samples}, max_samples {max_samples}, "
+                             f"max_steps {max_steps}: expected 1 <= min <= max and max_steps >= 1")
+        self.max_samples, self.min_samples, self.max_steps = max_samples, min_samples, max_steps
+        self._rows: list[tuple[int, int, int]] = []  # (step, expected, heard), oldest first
+
+    def add(self, step: int, expected: int, heard: int) -> None:
+        if not 0 <= heard <= expected:
+            raise ValueError(f"HeardShare.add: heard {heard} of {expected}: expected 0 <= heard "
+                             "<= expected")
+        self._rows.append((int(step), int(expected), int(heard)))
+        floor = int(step) - self.max_steps
+        while self._rows and (self._rows[0][0] <= floor or self._over(self._rows[1:])):
+            del self._rows[0]
+
+    def _over(self, rows: list[tuple[int, int, int]]) -> bool:
+        return sum(e for _, e, _ in rows) >= self.max_samples
+
+    def share(self) -> float | None:
+        expected = sum(e for _, e, _ in self._rows)
+        if expected < self.min_samples:
+            return None
+        return sum(h for _, _, h in self._rows) / expected
+
+    def clear(self) -> None:
+        self._rows.clear()
+
+
 @dataclass
 class _Update:
     """The scratch state of the update in progress."""
@@ -272,6 +326,10 @@ class AgentCore:
         self.command_seq = 0
         self.command_kind = ""
         self.held = False  # hold (or land): brake and keep a hold point until resumed
+        # the radio hold (see HeardShare): held for want of hearing the vehicles in reach
+        self.radio_held = False
+        self.heard_share = HeardShare()
+        self._newest_state_t: dict[int, float] = {}  # the newest state's t_s of each vehicle
         self.landing = False  # land: the driver hands over to the autopilot's land mode
         self.hold_point_m: np.ndarray | None = None
         # while held: j -> (own hold point - j's), the formation the vehicles brake into
@@ -381,6 +439,16 @@ class AgentCore:
         u.alive_raw = set(alive) - {self.id}
         used = [j for j in sorted(states) if j in u.alive_raw]
         u.states_used = tuple((j, float(states[j].t_s)) for j in used)
+        if world is None:
+            u.obstacles = self._start_obstacles
+            self.health |= wire.HEALTH_NO_WORLD
+        else:
+            u.obstacles, u.world_t_s = world.obstacles, world.t_s
+            self.health &= ~wire.HEALTH_NO_WORLD
+        # judged on what this vehicle knew before this update's states
+        memory_s = RADIO_WINDOW_STEPS * self.cfg.ts_s
+        expected = ({j for j in u.alive_raw if self._in_reach(u, j, memory_s)}
+                    if self.cfg.radio_hold_share > 0.0 else set())
         for j in used:
             if states[j].t_s >= self.heard_at.get(j, -np.inf):
                 self.last_positions[j] = np.asarray(states[j].pos_m, dtype=float)
@@ -395,6 +463,14 @@ class AgentCore:
                     self.out_of_control.discard(j)
         # a vehicle its autopilot took over counts as gone (its process may live on)
         u.alive = u.alive_raw - self.out_of_control
+        # a state newer than any before (of this step, or one that came late): one message per
+        # vehicle and update, so the share heard is one minus the loss
+        fresh = {j for j in used if j in expected
+                 and states[j].t_s > self._newest_state_t.get(j, -np.inf)}
+        for j in used:
+            self._newest_state_t[j] = max(float(states[j].t_s),
+                                          self._newest_state_t.get(j, -np.inf))
+        self._judge_radio(u, len(expected), len(fresh))
         self.heard = {j for j in u.alive if j in self.heard_at and self._recent(self.heard_at[j])}
         # vehicles whose process died: keep clear of where their autopilot takes them from where
         # they were last heard (on at their last velocity until its offboard failsafe, then
@@ -413,12 +489,6 @@ class AgentCore:
         self._update_group(u, {j: states[j].report for j in used})
         if self._hold_started:
             self._set_hold_offsets(u)
-        if world is None:
-            u.obstacles = self._start_obstacles
-            self.health |= wire.HEALTH_NO_WORLD
-        else:
-            u.obstacles, u.world_t_s = world.obstacles, world.t_s
-            self.health &= ~wire.HEALTH_NO_WORLD
         others: dict[int, np.ndarray] = {}
         ages: dict[int, float] = {}
         for j in self.heard:
@@ -431,6 +501,19 @@ class AgentCore:
             steps = max(1, self._plan_age_steps(j, u.t_s))
             others[j] = shift_plan(plan, steps)
             ages[j] = (steps - 1) * self.cfg.ts_s
+        # alive, unheard beyond the window, yet in reach by what is known: lost messages, not
+        # distance or a blocker, keep it quiet; avoided where its newest plan takes it
+        for j in sorted(u.alive - self.heard - set(self.lost_agents)):
+            if not self._in_reach(u, j, self.cfg.unheard_avoid_s):
+                continue
+            plan = self.last_plans.get(j)
+            if plan is None:
+                others[j] = self.last_positions[j]
+                ages[j] = u.t_s - self.heard_at[j]
+            else:
+                steps = max(1, self._plan_age_steps(j, u.t_s))
+                others[j] = shift_plan(plan, steps)
+                ages[j] = (steps - 1) * self.cfg.ts_s
         for j in self.lost_agents:
             others[j] = self._lost_path(j, u.t_s)
         u.proposal = self._propose_neighbours(u.pos_m, set(self.group_members))
@@ -659,6 +742,68 @@ class AgentCore:
         return coast_then_brake_m(pos, vel, times, coast_s=self.cfg.lost_vehicle_coast_s,
                                   decel_mps2=self.scenario.vehicles.max_accel_mps2)
 
+    def _in_reach(self, u: _Update, j: int, memory_s: float) -> bool:
+        """True iff vehicle ``j``, heard at most ``memory_s`` ago, is within radio range and
+        line of sight of this vehicle now, where its newest known plan (else its last known
+        position) puts it."""
+        heard = self.heard_at.get(j)
+        if heard is None or j == self.id or u.t_s - heard > memory_s:
+            return False
+        plan = self.last_plans.get(j)
+        times = self.plan_times.get(j)
+        if plan is not None and len(plan) and times is not None:  # its row of now
+            age = round((u.t_s - times[0]) / self.cfg.ts_s)
+            where = plan[min(max(0, age), len(plan) - 1)]
+        else:
+            where = self.last_positions[j]
+        # plain floats: this runs for every live vehicle at every update
+        if math.hypot(float(where[0]) - float(u.pos_m[0]),
+                      float(where[1]) - float(u.pos_m[1])) > self.scenario.radio.range_m:
+            return False
+        return geometry.line_of_sight(u.pos_m, where, u.obstacles, u.t_s)
+
+    def _judge_radio(self, u: _Update, expected: int, heard: int) -> None:
+        """The radio hold: brake to a hold when the share of the expected vehicles heard falls
+        below ``radio_hold_share`` (planning on knowledge seconds old flew vehicles into each
+        other), fly on once it is back at ``radio_resume_share`` (unless the operator holds)."""
+        self.heard_share.add(u.step, expected, heard)
+        if self.cfg.radio_hold_share <= 0.0:
+            return
+        share = self.heard_share.share()
+        if share is None:
+            return
+        if not self.radio_held and share < self.cfg.radio_hold_share:
+            self.radio_held = True
+            self.health |= wire.HEALTH_RADIO_HOLD
+            log.warning("agent %d step %d: heard %.0f %% of the vehicles in radio reach lately: "
+                        "braking to a hold until the radio is back", self.id, u.step, 100 * share)
+            if not self.held:
+                self.hold_point_m = self._stop_point(u.pos_m, u.vel_mps)
+                self._hold_started = True
+                self.held = True
+                if self.mode in ("flying", "arrived"):
+                    self.mode = "holding"
+                self.planner.set_goal(self._goal_m())
+        elif self.radio_held and share >= self.cfg.radio_resume_share:
+            log.warning("agent %d step %d: heard %.0f %% of the vehicles in radio reach again: "
+                        "flying on", self.id, u.step, 100 * share)
+            self._end_radio_hold()
+            if self.command_kind not in ("hold", "land"):
+                self._release_hold()
+                self.planner.set_goal(self._goal_m())
+
+    def _end_radio_hold(self) -> None:
+        self.radio_held = False
+        self.health &= ~wire.HEALTH_RADIO_HOLD
+
+    def _release_hold(self) -> None:
+        self.held = False
+        self.hold_point_m = None
+        self.hold_offsets = {}
+        self._hold_started = False
+        if self.mode == "holding":
+            self.mode = "flying"
+
     def _recent(self, t_s: float) -> bool:
         """True for information of time ``t_s`` at most ``keep_neighbour_steps`` periods
         older than the update in progress."""
@@ -761,12 +906,10 @@ class AgentCore:
                 if float(np.hypot(*(new - self.goal_center_m))) > 1e-6:
                     self.axis_m = new - self.goal_center_m
                 self.goal_center_m = new
-            self.held = False
-            self.hold_point_m = None
-            self.hold_offsets = {}
-            self._hold_started = False
-            if self.mode == "holding":
-                self.mode = "flying"
+            self._release_hold()
+            if self.radio_held:  # the operator's word: judged afresh from the next samples
+                self._end_radio_hold()
+                self.heard_share.clear()
         self.planner.set_goal(self._goal_m())
         log.info("agent %d step %d: command %d: %s%s", self.id, k, c.cmd_seq, c.kind,
                  f", holding at {np.round(self.hold_point_m, 2)}" if self.held else "")

@@ -161,6 +161,16 @@ class PlannerConfig:
     # a vehicle whose process died flies on at its last velocity this long (the autopilot's
     # offboard-loss failsafe; PX4's COM_OF_LOSS_T is 1 s by default) before it brakes to a hold
     lost_vehicle_coast_s: float = 1.0
+    # an alive vehicle whose newest known plan (or position) puts it within radio reach now, but
+    # unheard beyond keep_neighbour_steps: its silence is loss, not distance or a blocker, so it is
+    # still avoided where that plan takes it, for up to this long after it was last heard [s]
+    unheard_avoid_s: float = 5.0
+    # the radio hold: a vehicle that heard less than this share of the vehicles it expected to
+    # hear (alive and, by what it knows, in radio reach), one sample per vehicle and update over
+    # its newest RADIO_WINDOW_SAMPLES, brakes to a hold; it flies on from radio_resume_share.
+    # 0 turns the hold off
+    radio_hold_share: float = 0.15
+    radio_resume_share: float = 0.3
 
 
 @dataclass(frozen=True)
@@ -432,6 +442,12 @@ def validate(s: Scenario) -> None:
          "an integer in [0, 50] control periods")
     need(0.0 <= p.lost_vehicle_coast_s <= 30.0, "planner.lost_vehicle_coast_s",
          p.lost_vehicle_coast_s, "a time in [0, 30] s")
+    need(0.0 <= p.unheard_avoid_s <= 60.0, "planner.unheard_avoid_s", p.unheard_avoid_s,
+         "a time in [0, 60] s")
+    need(0.0 <= p.radio_hold_share < 1.0, "planner.radio_hold_share", p.radio_hold_share,
+         "a share in [0, 1) (0: no radio hold)")
+    need(p.radio_hold_share < p.radio_resume_share <= 1.0, "planner.radio_resume_share",
+         p.radio_resume_share, "a share above planner.radio_hold_share and at most 1")
     need(0.0 <= p.stale_margin_max_m <= 10.0, "planner.stale_margin_max_m", p.stale_margin_max_m,
          "a distance in [0, 10] m")
     need(0 <= p.assignment_delay_steps <= 50, "planner.assignment_delay_steps",

@@ -94,6 +94,9 @@ HEALTH_AUTOPILOT_LOST = 8
 # the autopilot left the mode that takes the companion's setpoints (offboard / guided) in flight:
 # a failsafe or the pilot; the vehicle no longer flies its plans, the others avoid it as lost
 HEALTH_NOT_IN_CONTROL = 16
+# the radio hold: it heard too few of the vehicles in radio reach lately, and brakes to a hold
+# until it hears them again (onboard.core.HeardShare)
+HEALTH_RADIO_HOLD = 32
 
 
 @dataclass(frozen=True)

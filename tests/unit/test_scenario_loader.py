@@ -129,6 +129,10 @@ def test_radio_and_start_jitter_fields_load_and_default_to_off():
     ("radio.duplicate_probability=1.0", "radio.duplicate_probability"),
     ("radio.duplicate_probability=-0.5", "radio.duplicate_probability"),
     ("radio.jitter_s=\"much\"", "radio.jitter_s"),
+    ("planner.radio_hold_share=1.0", "planner.radio_hold_share"),
+    ("planner.radio_resume_share=0.1", "planner.radio_resume_share"),
+    ("planner.radio_resume_share=1.5", "planner.radio_resume_share"),
+    ("planner.unheard_avoid_s=-1", "planner.unheard_avoid_s"),
     ("vehicles.start_jitter_m=-0.1", "vehicles.start_jitter_m"),
     ("vehicles.start_jitter_m=nan", "vehicles.start_jitter_m"),
 ])

@@ -1,0 +1,122 @@
+"""The radio hold: a vehicle that hears too few of the vehicles in its radio reach brakes to a
+hold and flies on when it hears them again; one whose messages stop coming but that should be
+in reach is still avoided. Three real cores (real planner) over the in-memory swarm of
+``test_agent_core``."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from onboard import wire
+from onboard.core import RADIO_MIN_SAMPLES, HeardShare
+from onboard.replay import verify
+
+from .test_agent_core import SC, Swarm, _assert_plan_ok, _recording
+
+pytestmark = pytest.mark.unit
+
+
+def test_heard_share_judges_the_newest_samples_of_recent_updates() -> None:
+    hs = HeardShare(max_samples=10, min_samples=4, max_steps=5)
+    hs.add(0, 2, 2)
+    assert hs.share() is None  # 2 samples: no verdict
+    hs.add(1, 2, 0)
+    assert hs.share() == pytest.approx(0.5)
+    for k in range(2, 6):
+        hs.add(k, 2, 0)
+    # the newest 10 samples (steps 1..5) only: step 0's two heard ones are gone
+    assert hs.share() == 0.0
+    hs.add(6, 0, 0)
+    hs.add(12, 3, 3)  # steps up to 7 are older than max_steps: forgotten
+    assert hs.share() is None
+    hs.add(13, 3, 0)
+    assert hs.share() == pytest.approx(0.5)
+    hs.clear()
+    assert hs.share() is None
+    with pytest.raises(ValueError, match="heard 3 of 2"):
+        hs.add(14, 2, 3)
+    with pytest.raises(ValueError, match="min_samples"):
+        HeardShare(max_samples=3, min_samples=4)
+
+
+def _deaf(first: int, end: int):
+    """Vehicle 0 and the others stop hearing each other (every kind) at steps first..end-1."""
+    def drop(_kind: str, s: int, r: int, k: int, _it: int) -> bool:
+        return first <= k < end and (s == 0) != (r == 0) and wire.GROUND_ID not in (s, r)
+    return drop
+
+
+def _flying(sw: Swarm) -> Swarm:
+    for c in sw.cores:
+        c.took_control()
+    return sw
+
+
+def test_a_vehicle_that_hears_none_in_reach_brakes_to_a_hold_and_flies_on_when_it_hears_again():
+    deaf_from, deaf_to = 2, 20
+    sw = _flying(Swarm(drop=_deaf(deaf_from, deaf_to)))
+    # vehicle 0 expects 1 and 2 (two samples an update) and hears neither from step 2 on
+    hold_step = None
+    for k in range(deaf_to):
+        sw.update(k)
+        if hold_step is None and sw.cores[0].radio_held:
+            hold_step = k
+    # the share falls below radio_hold_share once the window has its samples
+    heard = 2 * (deaf_from - 1)  # steps 1 .. deaf_from - 1 (nothing was expected at step 0)
+    first = next(k for k in range(deaf_from, deaf_to)
+                 if 2 * k >= RADIO_MIN_SAMPLES and heard / (2 * k) < SC.planner.radio_hold_share)
+    assert hold_step == first
+    core = sw.cores[0]
+    assert core.held and core.mode == "holding"
+    assert sw.states[deaf_to - 1][0].health & wire.HEALTH_RADIO_HOLD
+    plan = core.plan
+    assert plan is not None and np.all(np.isfinite(plan.positions_m))
+    assert np.linalg.norm(plan.velocities_mps[-1]) < 1e-6  # braking to rest
+    # the others hear each other: half of what they expect, no hold
+    for i in (1, 2):
+        assert not sw.cores[i].radio_held and sw.cores[i].mode == "flying"
+    # the radio is back: it flies on once the share reaches radio_resume_share
+    resumed = None
+    for k in range(deaf_to, deaf_to + 40):
+        sw.update(k)
+        if resumed is None and not core.radio_held:
+            resumed = k
+    assert resumed is not None and resumed > deaf_to
+    assert not core.held and core.mode == "flying"
+    assert not sw.states[deaf_to + 39][0].health & wire.HEALTH_RADIO_HOLD
+    for i in range(3):
+        _assert_plan_ok(SC, sw.telemetry[deaf_to + 39][i])
+    # the decisions follow from the recorded inputs: replay reproduces the updates (all but
+    # the last, as in test_agent_core)
+    assert verify(SC, _recording(sw, 0), tol=0.0) == (deaf_to + 39, None)
+
+
+def test_a_silent_vehicle_that_should_be_in_reach_is_still_avoided_where_its_plan_goes():
+    keep = SC.planner.keep_neighbour_steps
+    sw = Swarm(drop=_deaf(2, 40))
+    sw.run(2 + keep + 3)
+    core = sw.cores[1]
+    assert 0 not in core.heard  # unheard beyond the window ...
+    assert 0 in core.planner._others  # ... and still in its separation rows
+    # with the memory set to nothing, it is dropped as before
+    import dataclasses
+    sc = dataclasses.replace(SC, planner=dataclasses.replace(SC.planner, unheard_avoid_s=0.0))
+    sw0 = Swarm(sc, drop=_deaf(2, 40)).run(2 + keep + 3)
+    assert 0 not in sw0.cores[1].heard and 0 not in sw0.cores[1].planner._others
+
+
+def test_an_operator_resume_ends_a_radio_hold() -> None:
+    sw = _flying(Swarm(drop=_deaf(2, 60)))
+    k = 0
+    while not sw.cores[0].radio_held:
+        sw.update(k)
+        k += 1
+        assert k < 40
+    core = sw.cores[0]
+    resume = wire.Command(sender=wire.GROUND_ID, t_s=k * SC.planner.ts_s, cmd_seq=1,
+                          kind="resume", targets=(), goal_m=np.zeros(2), formation="",
+                          apply_step=k)
+    core.begin_update(k, k * SC.planner.ts_s, sw.pos[0].copy(), sw.vel[0].copy(), None, resume)
+    assert not core.radio_held and not core.held and core.mode == "flying"
+    assert core.heard_share.share() is None  # judged afresh

@@ -491,29 +491,12 @@ class AgentCore:
             self._set_hold_offsets(u)
         others: dict[int, np.ndarray] = {}
         ages: dict[int, float] = {}
-        for j in self.heard:
-            plan = self.last_plans.get(j)
-            if plan is None:
-                others[j] = self.last_positions[j]
-                ages[j] = u.t_s - self.heard_at[j]
-                continue
-            # the previous step's plan is the first prediction's usual input; older is stale
-            steps = max(1, self._plan_age_steps(j, u.t_s))
-            others[j] = shift_plan(plan, steps)
-            ages[j] = (steps - 1) * self.cfg.ts_s
-        # alive, unheard beyond the window, yet in reach by what is known: lost messages, not
-        # distance or a blocker, keep it quiet; avoided where its newest plan takes it
-        for j in sorted(u.alive - self.heard - set(self.lost_agents)):
-            if not self._in_reach(u, j, self.cfg.unheard_avoid_s):
-                continue
-            plan = self.last_plans.get(j)
-            if plan is None:
-                others[j] = self.last_positions[j]
-                ages[j] = u.t_s - self.heard_at[j]
-            else:
-                steps = max(1, self._plan_age_steps(j, u.t_s))
-                others[j] = shift_plan(plan, steps)
-                ages[j] = (steps - 1) * self.cfg.ts_s
+        # and the alive ones unheard beyond the window yet in reach by what is known: lost
+        # messages, not distance or a blocker, keep them quiet
+        silent = [j for j in sorted(u.alive - self.heard - set(self.lost_agents))
+                  if self._in_reach(u, j, self.cfg.unheard_avoid_s)]
+        for j in [*self.heard, *silent]:
+            others[j], ages[j] = self._newest_path(u, j)
         for j in self.lost_agents:
             others[j] = self._lost_path(j, u.t_s)
         u.proposal = self._propose_neighbours(u.pos_m, set(self.group_members))
@@ -741,6 +724,16 @@ class AgentCore:
         times = t_s - t0 + self.cfg.ts_s * np.arange(self.cfg.horizon + 1)
         return coast_then_brake_m(pos, vel, times, coast_s=self.cfg.lost_vehicle_coast_s,
                                   decel_mps2=self.scenario.vehicles.max_accel_mps2)
+
+    def _newest_path(self, u: _Update, j: int) -> tuple[np.ndarray, float]:
+        """Vehicle ``j``'s newest plan time-shifted to now (H, 2) [m] and how old it is [s]
+        beyond the usual one period (the previous step's plan is the first prediction's usual
+        input; older is stale), or its last known position (2,) and that one's age."""
+        plan = self.last_plans.get(j)
+        if plan is None:
+            return self.last_positions[j], u.t_s - self.heard_at[j]
+        steps = max(1, self._plan_age_steps(j, u.t_s))
+        return shift_plan(plan, steps), (steps - 1) * self.cfg.ts_s
 
     def _in_reach(self, u: _Update, j: int, memory_s: float) -> bool:
         """True iff vehicle ``j``, heard at most ``memory_s`` ago, is within radio range and

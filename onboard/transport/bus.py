@@ -145,6 +145,12 @@ class SwarmBus:
         # per (message type, sender): a wait need not run into its deadline for a message the
         # emulated radio is known to have lost or to deliver only after this update
         self._link_dropped: dict[tuple[type, int], tuple[int, int]] = {}
+        # the same for the ADMM messages, one entry per message (type, sender, step, iteration):
+        # they come on more than one key (the first x to every vehicle, the later x and the duals
+        # addressed), each key on a callback thread of its own, so a later x dropped says nothing
+        # of an earlier one still on its way; "a later one" made which x a wait took depend on
+        # thread timing, and lockstep flights at 90 % loss on the load of the machine
+        self._dropped_rounds: set[tuple[type, int, int, int]] = set()
         # messages held back until the AgentStates of their step are known (link emulation)
         self._pending: list[tuple[float, wire.Decoded, object]] = []
         self._pending_lock = threading.Lock()
@@ -545,21 +551,30 @@ class SwarmBus:
             return
         mark = (int(step), int(getattr(msg, "iteration", 0)))
         with self._cv:
-            k = (type(msg), msg.sender)
-            if mark > self._link_dropped.get(k, (-1, -1)):
-                self._link_dropped[k] = mark
+            if isinstance(msg, (AdmmX, AdmmDuals)):
+                if mark[0] > self._newest_step:  # the window moves on with drops too
+                    self._newest_step = mark[0]
+                    self._prune()
+                if mark[0] >= self._newest_step - KEEP_STEPS:
+                    self._dropped_rounds.add((type(msg), msg.sender, *mark))
+            else:  # one key per sender (its states, its reports): in order
+                k = (type(msg), msg.sender)
+                if mark > self._link_dropped.get(k, (-1, -1)):
+                    self._link_dropped[k] = mark
             self._wake()
 
     def _lost(self, cls: type, j: int, step: int, iteration: int = 0) -> bool:
         """True if ``j``'s message of this (step, iteration) will not come: the link filter
-        dropped it or a later one, or holds it or a later one until it is due (lockstep
-        delay), or ``j``'s liveliness token went (its process is gone), or (ADMM messages) the
-        emulated radio cuts the link at that step, so that ``j`` did not address it here or
-        the link filter would drop it."""
-        if j in self._gone or self._link_dropped.get((cls, j), (-1, -1)) >= (step, iteration):
+        dropped it, or holds it until it is due (lockstep delay), or (a state or report) did so
+        with a later one of the same key, or ``j``'s liveliness token went (its process is
+        gone), or (ADMM messages) the emulated radio cuts the link at that step, so that ``j``
+        did not address it here or the link filter would drop it."""
+        if j in self._gone:
             return True
-        return (cls is AdmmX or cls is AdmmDuals) and self.link is not None and self.link.cut(
-            j, step, outbound=False)
+        if cls is AdmmX or cls is AdmmDuals:
+            return (cls, j, step, iteration) in self._dropped_rounds or (
+                self.link is not None and self.link.cut(j, step, outbound=False))
+        return self._link_dropped.get((cls, j), (-1, -1)) >= (step, iteration)
 
     def _store_assignment(self, msg: Assignment) -> None:
         mine = msg.receiver == self.self_id or self.self_id in wire.SERVICE_IDS
@@ -583,6 +598,7 @@ class SwarmBus:
         for buf in (self._x, self._dual):
             for k in [k for k in buf if k[0] < floor]:
                 del buf[k]
+        self._dropped_rounds = {r for r in self._dropped_rounds if r[2] >= floor}
 
     def _on_alive(self, key: str, alive: bool) -> None:
         try:

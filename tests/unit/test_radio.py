@@ -214,6 +214,41 @@ def test_lockstep_delay_counts_in_simulated_time_and_waits_end_at_once() -> None
     bus.close()
 
 
+def test_a_later_x_dropped_does_not_make_an_earlier_one_count_as_lost() -> None:
+    """The first x (to every vehicle) and the later ones (addressed) come on different keys,
+    each on a callback thread of its own, so a later one can be handled first. Its drop says
+    nothing of the earlier one: the wait still takes that one when it comes. (It counted as
+    lost, and which x a lockstep wait took depended on thread timing.)"""
+    t, bus = _bus(True, loss_probability=0.5)
+    radio = bus.link.model if bus.link is not None else None
+    assert radio is not None
+    step = next(k for k in range(1, 500)
+                if radio.lost(1, 0, (X, k, 1)) and not radio.lost(1, 0, (X, k, 0)))
+    t_s = 0.2 * step
+    bus.publish(_state(0, step, t_s))
+    _send(t, _state(1, step, t_s), 1)
+    result: dict[str, object] = {}
+    waiter = threading.Thread(target=lambda: result.update(
+        zip(("got", "missed"), bus.wait_admm_x(step, 0, {1}, 10.0), strict=True)))
+    waiter.start()
+    deadline = time.monotonic() + 5.0
+    while not bus._waiters and time.monotonic() < deadline:  # the wait has begun
+        time.sleep(0.001)
+    _send(t, wire.AdmmX(1, t_s, step, 1, np.ones((3, 2)), recipients=(0,)), 3)  # dropped
+    assert bus.counters["dropped_link.loss"] == 1
+    waiter.join(0.5)  # (it returned within microseconds when the drop counted for it0 too)
+    assert waiter.is_alive()
+    _send(t, wire.AdmmX(1, t_s, step, 0, np.ones((3, 2))), 2)
+    waiter.join(5.0)
+    assert not waiter.is_alive()
+    assert set(result["got"]) == {1} and result["missed"] == set()  # type: ignore[arg-type]
+    # the dropped one itself counts as not coming: its wait ends at once
+    t0 = time.monotonic()
+    assert bus.wait_admm_x(step, 1, {1}, 10.0)[1] == {1}
+    assert time.monotonic() - t0 < 1.0
+    bus.close()
+
+
 def test_lockstep_release_order_is_by_due_time_not_arrival() -> None:
     t, bus = _bus(True, jitter_s=0.05)
     bus.publish(_state(0, 0, 0.0))

@@ -11,7 +11,8 @@ wait (bounded) for the answers of the senders they name, hand what came to the n
 1. ``begin_update`` (newer assignment, own state) -> publish the state, wait for the states of
    this step of every live vehicle -> ``states_arrived`` (with the newest world message);
 2. per ADMM iteration: ``predict`` -> publish x, wait for x -> ``x_arrived`` -> publish the
-   duals, wait for duals -> ``duals_arrived``;
+   duals, wait for duals -> ``duals_arrived`` (with ``planner.duals_in_state`` nothing to
+   publish or wait for at the last iteration: those duals go with the next state);
 3. ``classify`` -> publish the group report for the ground tools (the other vehicles take it
    from this vehicle's next state; nothing to wait for);
 4. ``finish`` -> publish the telemetry; fly ``core.plan``.
@@ -571,8 +572,11 @@ class OnboardAgent:
             tm.waiting_ms += ms
             out, ms = timed_ms(core.x_arrived, xs)
             tm.coordination_ms += ms
-            (ds, _), ms = timed_ms(bus.wait_admm_duals, k, it, self._send(out), budget.wait_s())
-            tm.waiting_ms += ms
+            ds: dict[int, wire.AdmmDuals] = {}
+            if out.messages or out.expect:  # (none: the duals go with the next state)
+                (ds, _), ms = timed_ms(bus.wait_admm_duals, k, it, self._send(out),
+                                       budget.wait_s())
+                tm.waiting_ms += ms
             core.duals_arrived(ds)
         # the group report goes to the ground tools now, to the vehicles with the next state
         out, tm.hsignature_ms = timed_ms(core.classify)

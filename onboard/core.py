@@ -22,6 +22,16 @@ the next update's neighbours and formation), without a message and a wait of its
 report also goes out alone at :meth:`AgentCore.classify` for the ground tools (the ground
 station assigns from it at once); no vehicle subscribes to that key.
 
+With ``planner.duals_in_state`` the duals of an update's last ADMM iteration travel the same
+way (``AgentState.duals``): they enter nothing of that update (the plan flown is the last
+prediction's), only the warm start of the next, so :meth:`AgentCore.x_arrived` of the last
+iteration sends and expects nothing, and :meth:`AgentCore.states_arrived` hands the neighbours'
+carried duals to the planner before its step begins, where the last iteration's
+``duals_arrived`` does otherwise. A vehicle receives and waits for one message per neighbour
+and update less; the flight is the same unless a link goes down between two updates (the duals
+then go missing with the state), and every state carries up to ``max_neighbours`` entries to
+every vehicle (off by default for those bytes).
+
 Calling a phase out of turn raises RuntimeError. What an update consumed (every message passed
 in, named by sender and step or time; the world's t_s; the epoch flown) goes out in
 ``Telemetry.inputs``, so that ``swarm-onboard replay --verify`` can feed exactly those again.
@@ -299,6 +309,9 @@ class AgentCore:
         self.heard: set[int] = set()
         self.last_plans: dict[int, np.ndarray] = {}  # j -> its newest plan (H, 2) ...
         self.plan_times: dict[int, tuple[float, int]] = {}  # ... (t_s, iteration) it began at
+        # per neighbour the (t_s, iteration) of the newest duals handed to the planner: an older
+        # bundle standing in for a lost one is not handed over (it would undo newer duals)
+        self.dual_times: dict[int, tuple[float, int]] = {}
         self.last_positions: dict[int, np.ndarray] = {}
         # j -> t_s of its newest state used, or of its newest first x when that is newer (an
         # x of the first iteration begins where j was then: a vehicle whose x come while its
@@ -315,6 +328,8 @@ class AgentCore:
         # class relation it was made with (the group view's pairwise class test), and the
         # vehicles heard then and their positions (where the plans of those reports began)
         self.report: wire.GroupReport | None = None
+        # the duals of the last ADMM iteration of the newest update: they go with the next state
+        self.last_duals: wire.AdmmDuals | None = None
         self._relation: hsignature.ClassRelation | None = None
         self._report_heard: frozenset[int] = frozenset()
         self._report_where: dict[int, np.ndarray] = {}
@@ -344,12 +359,13 @@ class AgentCore:
     # ------------------------------------------------------------ outside an update
 
     def state_message(self, step: int, t_s: float, pos_m: np.ndarray, vel_mps: np.ndarray,
-                      report: wire.GroupReport | None = None) -> wire.AgentState:
+                      report: wire.GroupReport | None = None,
+                      duals: wire.AdmmDuals | None = None) -> wire.AgentState:
         """The vehicle's state to publish (at an update, with the previous update's group
-        ``report``, and between updates)."""
+        ``report`` and last ``duals``, and between updates)."""
         return wire.AgentState(sender=self.id, t_s=float(t_s), pos_m=pos_m, vel_mps=vel_mps,
                                mode=self.mode, health=int(self.health), step=int(step),
-                               report=report)
+                               report=report, duals=duals)
 
     def took_control(self) -> None:
         """The driver has taken control of the autopilot: the vehicle flies."""
@@ -425,7 +441,9 @@ class AgentCore:
             self.hold_point_m = self._stop_point(pos_m, vel_mps)
             self.planner.set_goal(self.hold_point_m)
         report = self.report if self.report is not None and self.report.step < step else None
-        return self.state_message(step, t_s, pos_m, vel_mps, report)
+        duals = self.last_duals if self.last_duals is not None and self.last_duals.step < step \
+            else None
+        return self.state_message(step, t_s, pos_m, vel_mps, report, duals)
 
     def states_arrived(self, states: Mapping[int, wire.AgentState], alive: Iterable[int],
                        world: wire.WorldMsg | None) -> None:
@@ -499,6 +517,13 @@ class AgentCore:
             others[j], ages[j] = self._newest_path(u, j)
         for j in self.lost_agents:
             others[j] = self._lost_path(j, u.t_s)
+        # the duals of the last iteration of the update before, carried by the neighbours'
+        # states: they enter the warm start before the planner's step shifts it
+        prev = self.planner.step
+        carried = {j: states[j].duals for j in used
+                   if j in self.neighbours and states[j].duals is not None
+                   and states[j].duals.step == prev}
+        self._hand_duals(carried)
         u.proposal = self._propose_neighbours(u.pos_m, set(self.group_members))
         self._proposals[u.step] = u.proposal
         for k in [k for k in self._proposals if k < u.step - self.cfg.keep_neighbour_steps]:
@@ -527,7 +552,8 @@ class AgentCore:
         """ADMM steps 2-4: the x of this round, or each sender's newest older one (a neighbour
         with neither keeps its last x); at the first iteration the neighbour relation. Send
         this vehicle's AdmmDuals (one message, its duals for every neighbour); collect the
-        AdmmDuals of ``expect``.
+        AdmmDuals of ``expect``. With ``planner.duals_in_state`` the last iteration's bundle is
+        kept for the next state (``last_duals``): nothing to send or collect.
 
         At the first iteration the x of a live vehicle not heard (its states of the window
         lost) counts as hearing it: its plan and where it began (the sender's position then)
@@ -553,10 +579,16 @@ class AgentCore:
             u.recipients = self._recipients(u, got)
         self.planner.receive_x({j: m for j, m in got.items() if j in self.neighbours})
         duals = self.planner.coordinate()
-        u.expect = frozenset(self.neighbours)
         bundle = wire.AdmmDuals(sender=self.id, t_s=u.t_s, step=u.step, iteration=u.iteration,
                                 duals=tuple(duals[j] for j in sorted(duals)),
                                 recipients=u.recipients)
+        if u.iteration + 1 >= u.iterations and self.cfg.duals_in_state:
+            # the last iteration's duals matter only to the next update's warm start: they go
+            # with this vehicle's next state (nothing to send or wait for now)
+            self.last_duals = bundle
+            u.expect = frozenset()
+            return Outgoing((), u.expect)
+        u.expect = frozenset(self.neighbours)
         return Outgoing((bundle,), u.expect)
 
     def duals_arrived(self, duals: Mapping[int, wire.AdmmDuals]) -> None:
@@ -567,9 +599,21 @@ class AgentCore:
         self._advance(_Phase.DUALS, _Phase.CLASSIFY if last else _Phase.PREDICT)
         got = {j: duals[j] for j in sorted(duals) if j in u.expect and self._recent(duals[j].t_s)}
         u.duals_used.append(tuple((j, int(b.step), int(b.iteration)) for j, b in got.items()))
-        mine = {j: b.for_receiver(self.id) for j, b in got.items()}
-        self.planner.receive_dual({j: d for j, d in mine.items() if d is not None})
+        self._hand_duals(got)
         u.iteration += 1
+
+    def _hand_duals(self, bundles: Mapping[int, wire.AdmmDuals]) -> None:
+        """The entries for this vehicle of ``bundles`` (sender -> bundle) to the planner, each
+        unless older than the sender's duals it has (with ``duals_in_state`` the stand-in for a
+        lost bundle, the newest on the duals key, can be older than the carried ones)."""
+        mine = {}
+        for j, b in bundles.items():
+            when = (float(b.t_s), int(b.iteration))
+            d = b.for_receiver(self.id)
+            if d is not None and when >= self.dual_times.get(j, (-np.inf, 0)):
+                mine[j] = d
+                self.dual_times[j] = when
+        self.planner.receive_dual(mine)
 
     def classify(self) -> Outgoing:
         """The plan to fly (the solver's, else a fallback), its homology class, and arrival.

@@ -121,6 +121,13 @@ class PlannerConfig:
     split_hysteresis: int = 3  # control periods a split must persist
     merge_hysteresis: int = 3  # control periods a merge must persist
     warm_start: bool = True
+    # true: the duals of an update's last ADMM iteration go with the vehicle's next state, not
+    # as a message of their own (one message and one wait per update and neighbour fewer; the
+    # same flight unless a link goes down between two updates, which then loses those duals with
+    # the state; and every state carries up to max_neighbours entries to every vehicle,
+    # which a broadcast radio sends once and a unicast fan-out, a Zenoh router's included, once
+    # per receiver: 3.3x the bytes received per vehicle at 48 vehicles)
+    duals_in_state: bool = False
     backend: str = "qp"  # "qp" | "ipopt"
     qp_solver: str = "piqp"
     hyperplane_updates: int = 1  # QP re-linearisations per prediction

@@ -25,8 +25,8 @@ A body is a msgpack array of the message's fields in a fixed order (sender and t
 the envelope). A field added later, with a default, is appended at the end and the decoder also
 accepts the shorter body of an older sender (AdmmX neighbour proposal and group, Telemetry
 members, the inputs of the update and the members of its assignment, and of the inputs the
-operator command flown, the recipients of AdmmX and AdmmDuals, the group report an AgentState
-carries). Operator commands (:class:`Command` on ``gs/cmd``, answered by
+operator command flown, the recipients of AdmmX and AdmmDuals, the group report and the duals
+an AgentState carries). Operator commands (:class:`Command` on ``gs/cmd``, answered by
 :class:`CommandAck` on ``agent/<i>/cmd_ack``) are judged by :mod:`onboard.commands`. ``encode`` refuses (EncodeError) anything ``decode`` would refuse: nothing non-finite
 or mis-shaped is ever sent.
 
@@ -74,7 +74,14 @@ class AgentState:
     the vehicles take the reports from the states, so a vehicle receives one message and waits
     one round less per update and vehicle heard (the report alone goes to the ground tools,
     on time for their assignments). A report older than the state only (``step``
-    below the state's): it is refused otherwise."""
+    below the state's): it is refused otherwise.
+
+    It carries ``duals`` too, the sender's :class:`AdmmDuals` of the last ADMM iteration of its
+    previous update (None at the first update and between updates). Those duals are consumed
+    only by the next update's warm start (:meth:`onboard.core.AgentCore.states_arrived`), so
+    they need no message and no wait of their own (with ``planner.duals_in_state``).
+    Of the same sender and a step before the state's; refused otherwise. A receiver decodes
+    only its own entry (see :func:`decode`)."""
 
     sender: int
     t_s: float
@@ -84,6 +91,7 @@ class AgentState:
     health: int = 0  # bit flags, see HEALTH_*
     step: int = -1  # control step this state belongs to (lockstep), -1 if none
     report: GroupReport | None = None  # the sender's group report of its previous update
+    duals: AdmmDuals | None = None  # its duals of the last iteration of its previous update
 
 
 HEALTH_OK = 0
@@ -742,6 +750,18 @@ def _enc_obstacle(o: Obstacle) -> list:
     ]
 
 
+def _enc_carried(state: AgentState, inner: object, cls: type, name: str) -> list | None:
+    """``[t_s, body]`` of a message an AgentState carries (its sender's, of an earlier step)."""
+    if inner is None:
+        return None
+    if not isinstance(inner, cls):
+        raise EncodeError(f"{name}: {type(inner).__name__}, expected {cls.__name__} or None")
+    if inner.sender != state.sender or not inner.step < state.step:  # type: ignore[attr-defined]
+        raise EncodeError(f"{name}: of sender {inner.sender} step {inner.step}, expected the "  # type: ignore[attr-defined]
+                          f"state's sender {state.sender} and a step before {state.step}")
+    return [_enc_float(inner.t_s, f"{name} t_s"), _body(inner)]  # type: ignore[attr-defined]
+
+
 def _body(msg: object) -> list:
     H = (1, MAX_HORIZON)
     H0 = (0, MAX_HORIZON)
@@ -753,15 +773,11 @@ def _body(msg: object) -> list:
             _enc_int(msg.health, "health", 0, 2**32 - 1),
             _enc_int(msg.step, "step", -1),
         ]
-        r = msg.report
-        if r is not None:
-            if not isinstance(r, GroupReport):
-                raise EncodeError(f"report: a GroupReport or None, not {type(r).__name__}")
-            if r.sender != msg.sender or not r.step < msg.step:
-                raise EncodeError(f"report: of sender {r.sender} step {r.step}, expected the "
-                                  f"state's sender {msg.sender} and a step before {msg.step}")
-            body.append([_enc_float(r.t_s, "report t_s"), _body(r)])
-        return body
+        carried = [_enc_carried(msg, msg.report, GroupReport, "report"),
+                   _enc_carried(msg, msg.duals, AdmmDuals, "duals")]
+        while carried and carried[-1] is None:  # the shorter body of an older sender
+            carried.pop()
+        return body + carried
     if isinstance(msg, AdmmX):
         return [
             _enc_int(msg.step, "step", 0),
@@ -1165,9 +1181,9 @@ def _decode_body(cls: type, sender: int, t_s: float, body: object,
     H0 = (0, MAX_HORIZON)
     name = cls.__name__
     if cls is AgentState:
-        if isinstance(body, list) and len(body) == 5:
-            body = [*body, None]  # without a group report
-        b = _d_list(body, name, 6)
+        if isinstance(body, list) and len(body) in (5, 6):
+            body = [*body, *[None] * (7 - len(body))]  # without a group report, or duals
+        b = _d_list(body, name, 7)
         step = _d_int(b[4], "step", -1)
         report = None
         if b[5] is not None:
@@ -1176,6 +1192,13 @@ def _decode_body(cls: type, sender: int, t_s: float, body: object,
             assert isinstance(report, GroupReport)
             if not report.step < step:
                 raise _bad(f"report of step {report.step}, not before the state's step {step}")
+        duals = None
+        if b[6] is not None:
+            d = _d_list(b[6], "duals", 2)
+            duals = _decode_body(AdmmDuals, sender, _d_float(d[0], "duals t_s"), d[1], receiver)
+            assert isinstance(duals, AdmmDuals)
+            if not duals.step < step:
+                raise _bad(f"duals of step {duals.step}, not before the state's step {step}")
         return AgentState(
             sender=sender,
             t_s=t_s,
@@ -1185,6 +1208,7 @@ def _decode_body(cls: type, sender: int, t_s: float, body: object,
             health=_d_int(b[3], "health", 0, 2**32 - 1),
             step=step,
             report=report,
+            duals=duals,
         )
     if cls is AdmmX:
         if isinstance(body, list) and len(body) == 3:
@@ -1387,10 +1411,10 @@ def decode(payload: bytes, *, key: SwarmKey | None = None, receiver: int | None 
     ``"bad_tag"``); without a key a checksum must match (reason ``"checksum"``), an HMAC tag is
     not checked and ``authenticated`` is False (see the module docstring).
 
-    ``receiver`` (a vehicle's id): an :class:`AdmmDuals` keeps only the entry addressed to it;
-    the other entries are checked for their receiver, shape and size but not decoded (nor
-    checked finite), as a vehicle uses its own entry only (a bundle carries two arrays per
-    neighbour of its sender).
+    ``receiver`` (a vehicle's id): an :class:`AdmmDuals` (alone, or carried by an AgentState)
+    keeps only the entry addressed to it; the other entries are checked for their receiver,
+    shape and size but not decoded (nor checked finite), as a vehicle uses its own entry only
+    (a bundle carries two arrays per neighbour of its sender).
     """
     try:
         return _decode(payload, key, receiver)

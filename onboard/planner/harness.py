@@ -199,7 +199,8 @@ class Harness:
                                 [_radio(heard[i], sent, xs[i].expect) for i in range(n)])
             for t, ms in zip(tm, took, strict=True):
                 t.coordination_ms += ms
-            sent = {j: out.messages[0] for j, out in enumerate(duals)}
+            # (none at the last iteration with planner.duals_in_state: they go with the states)
+            sent = {j: out.messages[0] for j, out in enumerate(duals) if out.messages}
             _each(tm, [c.duals_arrived for c in cores],
                   [_radio(heard[i], sent, duals[i].expect) for i in range(n)])
         _, took = _each(tm, [c.classify for c in cores])  # the reports go with the next states

@@ -53,7 +53,8 @@ def test_record_then_replay_onto_zenoh(tmp_path) -> None:
          "--out", str(out), "--zenoh-config", _cfg(tmp_path, "rec", PORT_RECORDER, PORT_SWARM)],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        assert swarm.t.wait_for_peers(1, 20.0), "the recorder never connected"
+        # (a process that starts Python and Zenoh: 20 s were once not enough at a load of 28)
+        assert swarm.t.wait_for_peers(1, 45.0), "the recorder never connected"
         # connected is not yet subscribed: the recorder declares its token after its
         # subscriptions, so once the swarm sees it every step published is recorded (in CI the
         # recording once began 9 of the 20 steps after the connection)

@@ -92,18 +92,25 @@ def test_garbage_in_lockstep_is_counted_and_costs_no_tick():
     target = ("127.0.0.1", sim.endpoints[1].local_port)
     payloads = _garbage(rng)
 
+    sent_all = threading.Event()
+
     def spray() -> None:  # about 500 datagrams a second, paced by a bounded wait
         k = 0
         while not stop.wait(0.002):
             with contextlib.suppress(OSError):
                 attacker.sendto(payloads[k % len(payloads)], target)
             k += 1
+            if k >= len(payloads):
+                sent_all.set()
 
     thread = threading.Thread(target=spray, daemon=True)
     try:
         arm_offboard(clients)
         assert wait_started(sim, clients)
         thread.start()
+        # every kind of garbage is on its way before the ticks run (a fast machine drives the
+        # 3 s below in less wall time than one pass of the list takes)
+        assert sent_all.wait(10.0)
         drive_lockstep(clients, lambda i, t: (1.0, 0.0), until_ms=3000, timeout_s=30.0)
         stop.set()
         thread.join(2.0)

@@ -29,6 +29,8 @@ M = TypeVar("M")
 SC = load_scenario("tower", count=3)
 N = SC.vehicles.count
 FIRST_ITERATIONS = SC.planner.admm_iterations + SC.planner.init_iterations
+#: the same with the last iteration's duals carried by the next state
+SC_CARRY = dataclasses.replace(SC, planner=dataclasses.replace(SC.planner, duals_in_state=True))
 
 #: drop(kind, sender, receiver, step, iteration) -> True if that message does not arrive
 Drop = Callable[[str, int, int, int, int], bool]
@@ -94,7 +96,8 @@ class Swarm:
             self.xs[(k, it)] = sent = {i: o.messages[0] for i, o in enumerate(outs)}
             outs = [c.x_arrived(self._deliver("x", k, it, i, outs[i].expect, sent))
                     for i, c in enumerate(cores)]
-            self.duals[(k, it)] = sent = {i: o.messages[0] for i, o in enumerate(outs)}
+            self.duals[(k, it)] = sent = {i: o.messages[0] for i, o in enumerate(outs)
+                                          if o.messages}  # none at the last iteration, carried
             for i, c in enumerate(cores):
                 c.duals_arrived(self._deliver("dual", k, it, i, outs[i].expect, sent))
         # each report goes out alone (to the ground tools) and with its vehicle's next state
@@ -189,6 +192,92 @@ def test_phases_out_of_turn_are_refused() -> None:
     core.begin_update(0, 0.0, SC.start_positions()[0], np.zeros(2), None)
     with pytest.raises(RuntimeError, match=r"classify\(\) called while states_arrived\(\)"):
         core.classify()
+
+
+# ---------------------------------------------------------------- the last duals in the state
+
+
+def _carried(sw: Swarm, k: int) -> dict[int, wire.AdmmDuals]:
+    """Each core's AdmmDuals of the last iteration of step ``k`` (planner.duals_in_state):
+    carried by its state of ``k + 1`` (of the last step flown, not sent yet: the core's)."""
+    if k + 1 in sw.states:
+        return {i: s.duals for i, s in enumerate(sw.states[k + 1])}
+    return {i: c.last_duals for i, c in enumerate(sw.cores)}
+
+
+def test_with_the_last_duals_in_the_next_state_the_flight_is_the_same(reference: Swarm) -> None:
+    """``planner.duals_in_state``: the last iteration sends no bundle and waits for none; the
+    next state carries it, the others take it before their warm start, and every plan is the
+    one of the default exchange to the last digit."""
+    carry = Swarm(SC_CARRY).run(4)
+    assert all(s.duals is None for k in reference.states for s in reference.states[k])
+    for k, tel in carry.telemetry.items():
+        last = len(tel[0].inputs.xs) - 1
+        assert not carry.duals[(k, last)]  # nothing sent
+        bundles = _carried(carry, k)
+        for i, t in enumerate(tel):
+            others = tuple(j for j in range(N) if j != i)
+            assert t.inputs.duals[last] == () and t.inputs.duals[:last] == tuple(
+                _refs(k, it, others) for it in range(last))
+            assert (bundles[i].sender, bundles[i].step, bundles[i].iteration) == (i, k, last)
+            assert [d.receiver for d in bundles[i].duals] == list(others)
+            assert carry.states[k][i].duals is None if k == 0 else carry.states[k][i].duals.step == k - 1
+            ref = reference.duals[(k, last)][i]
+            for j in others:
+                np.testing.assert_array_equal(bundles[i].for_receiver(j).lam, ref.for_receiver(j).lam)
+            np.testing.assert_array_equal(t.plan_m, reference.telemetry[k][i].plan_m)
+
+
+def _duals_at_warm_start(drop: Drop | None = None) -> tuple[Swarm, dict[int, np.ndarray]]:
+    """Steps 0-2 with the duals in the states; the lambda_{j->0} vehicle 0 holds for each
+    neighbour j when step 2's warm start begins (before its time shift)."""
+    sw = Swarm(SC_CARRY, drop=drop).run(2)
+    core, seen = sw.cores[0], {}
+    begin = core.planner.begin_step
+
+    def spy(*args, **kwargs):
+        seen.update({j: p.lam_ji.copy() for j, p in core.planner._peers.items()})
+        return begin(*args, **kwargs)
+
+    core.planner.begin_step = spy
+    sw.update(2)
+    return sw, seen
+
+
+def _lam_for_0(bundle: wire.AdmmDuals) -> np.ndarray:
+    lam = bundle.for_receiver(0).lam.copy()
+    lam[0] = 0.0  # row 0 carries no multiplier
+    return lam
+
+
+def test_the_carried_duals_enter_the_warm_start_and_a_lost_state_takes_them_along() -> None:
+    sw, seen = _duals_at_warm_start()
+    last = SC.planner.admm_iterations - 1
+    for j in (1, 2):
+        carried = sw.states[2][j].duals
+        assert (carried.sender, carried.step, carried.iteration) == (j, 1, last)
+        np.testing.assert_array_equal(seen[j], _lam_for_0(carried))
+    # a lost state takes its duals along: 0 keeps 2's of step 1's first iteration (the older
+    # state standing in carries step 0's, which are not taken)
+    sw, seen = _duals_at_warm_start(_lose("state", 2, 0, step=2))
+    np.testing.assert_array_equal(seen[2], _lam_for_0(sw.duals[(1, 0)][2]))
+    np.testing.assert_array_equal(seen[1], _lam_for_0(sw.states[2][1].duals))
+
+
+def test_with_the_duals_in_the_state_an_older_stand_in_does_not_undo_them() -> None:
+    """2's bundle of step 2, iteration 0, to 0 is lost. The newest one on the duals key, of
+    step 1's first iteration, stands in; it is older than the duals of step 1's last iteration
+    that came with 2's state of step 2, so 0 keeps those (time-shifted by the warm start)."""
+    sw = Swarm(SC_CARRY, drop=_lose("dual", 2, 0, step=2, iteration=0)).run(3)
+    ts = SC.planner.ts_s
+    assert sw.telemetry[2][0].inputs.duals == (((1, 2, 0), (2, 1, 0)), ())
+    assert sw.cores[0].dual_times[2] == (1 * ts, 1) and sw.cores[0].dual_times[1] == (2 * ts, 0)
+    clean = Swarm(SC_CARRY).run(3)
+    assert not np.array_equal(sw.xs[(2, 1)][0].positions_m, clean.xs[(2, 1)][0].positions_m)
+    for i in (1, 2):
+        np.testing.assert_array_equal(sw.xs[(2, 1)][i].positions_m, clean.xs[(2, 1)][i].positions_m)
+    for i in range(N):
+        _assert_plan_ok(SC, sw.telemetry[2][i], sw.cores[i])
 
 
 # ---------------------------------------------------------------- one message lost

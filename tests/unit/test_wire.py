@@ -51,6 +51,18 @@ def sample_messages() -> list[object]:
             report=wire.GroupReport(3, 1.25, 7, ((2, -1),), (0, 4), (3, 4), 3, 1,
                                     h_scalar=(0.5, 2.0)),
         ),
+        wire.AgentState(  # with the last duals of the update before, without a report
+            3, 1.45, rng.normal(size=2), rng.normal(size=2), "flying", step=8,
+            duals=wire.AdmmDuals(3, 1.25, 7, 1, tuple(
+                wire.AdmmDual(3, j, 1.25, 7, 1, z_m=rng.normal(size=(h, 2)),
+                              lam=rng.normal(size=(h, 2))) for j in (0, 4)),
+                recipients=(0, 4, 5)),
+        ),
+        wire.AgentState(  # with both
+            3, 1.45, rng.normal(size=2), rng.normal(size=2), "flying", step=8,
+            report=wire.GroupReport(3, 1.25, 7, (), (4,), (3, 4), 3, 1),
+            duals=wire.AdmmDuals(3, 1.25, 7, 1),  # it had no neighbour
+        ),
         wire.AdmmX(
             2,
             0.4,
@@ -169,6 +181,8 @@ def assert_same(a: object, b: object) -> None:
             assert len(va) == len(vb), f.name  # obstacles, the entries of AdmmDuals
             for oa, ob in zip(va, vb, strict=True):
                 assert_same(oa, ob)
+        elif dataclasses.is_dataclass(va):  # a state's report and duals
+            assert_same(va, vb)
         elif isinstance(va, float) and np.isnan(va):
             assert np.isnan(vb), f.name
         elif isinstance(va, tuple) and va and isinstance(va[0], float):
@@ -619,6 +633,57 @@ def test_a_vehicle_decodes_only_its_own_entry_of_a_duals_bundle() -> None:
             wire.decode(bad, receiver=receiver)
         assert e.value.reason == "nonfinite"
     assert [d.receiver for d in wire.decode(bad, receiver=4).msg.duals] == [4]
+
+
+def _state_with(duals: wire.AdmmDuals | None, step: int = 3) -> wire.AgentState:
+    return wire.AgentState(1, 0.6, np.ones(2), np.zeros(2), "flying", step=step, duals=duals)
+
+
+def test_a_state_carries_the_last_duals_and_a_vehicle_decodes_its_own_entry() -> None:
+    msg = _state_with(_bundle(_entry(4), _entry(0)))
+    payload = wire.encode(msg, seq=3, key=KEY)
+    assert_same(wire.decode(payload, key=KEY).msg, msg)
+    mine = wire.decode(payload, key=KEY, receiver=0).msg
+    assert [d.receiver for d in mine.duals.duals] == [0]
+    assert_same(mine.duals.for_receiver(0), msg.duals.for_receiver(0))
+    assert wire.decode(payload, key=KEY, receiver=5).msg.duals.duals == ()
+    # a body of before (with a report, or without either) decodes without duals
+    for body_len in (5, 6):
+        def cut(h: list, n: int = body_len) -> None:
+            h[5][:] = [*h[5][:5], None][:n]
+        assert wire.decode(_repack(payload, cut)).msg.duals is None
+
+
+@pytest.mark.parametrize(
+    ("duals", "match"),
+    [
+        (dataclasses.replace(_bundle(), sender=2), "sender"),
+        (_bundle(), "step before"),  # of the state's own step
+        (dataclasses.replace(_bundle(), step=5), "step before"),
+    ],
+    ids=["other sender", "same step", "later step"],
+)
+def test_encode_refuses_carried_duals_not_of_the_sender_before_the_state(duals, match) -> None:
+    with pytest.raises(wire.EncodeError, match=match):
+        wire.encode(_state_with(duals, step=2), seq=1)
+    with pytest.raises(wire.EncodeError, match="AdmmDual, expected AdmmDuals or None"):
+        wire.encode(dataclasses.replace(_state_with(None), duals=_entry(0)), seq=1)
+
+
+def test_decode_refuses_carried_duals_of_the_state_step_or_malformed() -> None:
+    payload = wire.encode(_state_with(_bundle(_entry(4)), step=3), seq=1)
+
+    def same_step(h: list) -> None:
+        h[5][6][1][0] = 3  # the bundle's step: the state's own
+
+    def nan_in(h: list) -> None:
+        h[5][6][1][2][0][1] = [[3, 2], np.full((3, 2), np.nan).astype("<f8").tobytes()]
+
+    for mutate, reason in ((same_step, "schema"), (nan_in, "nonfinite"),
+                           (_set((5, 6), [0.4]), "schema")):
+        with pytest.raises(DecodeError) as e:
+            wire.decode(_repack(payload, mutate), receiver=4)
+        assert e.value.reason == reason
 
 
 def test_the_retired_per_receiver_dual_is_not_decoded() -> None:

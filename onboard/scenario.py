@@ -126,7 +126,7 @@ class PlannerConfig:
     # same flight unless a link goes down between two updates, which then loses those duals with
     # the state; and every state carries up to max_neighbours entries to every vehicle,
     # which a broadcast radio sends once and a unicast fan-out, a Zenoh router's included, once
-    # per receiver: 3.3x the bytes received per vehicle at 48 vehicles)
+    # per receiver: 3.4x the bytes received per vehicle at 48 vehicles)
     duals_in_state: bool = False
     backend: str = "qp"  # "qp" | "ipopt"
     qp_solver: str = "piqp"

@@ -1175,6 +1175,19 @@ def _d_inputs(v: object) -> UpdateInputs:
     )
 
 
+def _d_carried(v: object, cls: type, name: str, sender: int, step: int,
+               receiver: int | None = None) -> object:
+    """The message an AgentState of ``step`` carries (``[t_s, body]`` or nil), of an earlier
+    step; the twin of :func:`_enc_carried`."""
+    if v is None:
+        return None
+    f = _d_list(v, name, 2)
+    inner = _decode_body(cls, sender, _d_float(f[0], f"{name} t_s"), f[1], receiver)
+    if not inner.step < step:  # type: ignore[attr-defined]
+        raise _bad(f"{name} of step {inner.step}, not before the state's step {step}")  # type: ignore[attr-defined]
+    return inner
+
+
 def _decode_body(cls: type, sender: int, t_s: float, body: object,
                  receiver: int | None = None) -> object:
     H = (1, MAX_HORIZON)
@@ -1185,20 +1198,8 @@ def _decode_body(cls: type, sender: int, t_s: float, body: object,
             body = [*body, *[None] * (7 - len(body))]  # without a group report, or duals
         b = _d_list(body, name, 7)
         step = _d_int(b[4], "step", -1)
-        report = None
-        if b[5] is not None:
-            r = _d_list(b[5], "report", 2)
-            report = _decode_body(GroupReport, sender, _d_float(r[0], "report t_s"), r[1])
-            assert isinstance(report, GroupReport)
-            if not report.step < step:
-                raise _bad(f"report of step {report.step}, not before the state's step {step}")
-        duals = None
-        if b[6] is not None:
-            d = _d_list(b[6], "duals", 2)
-            duals = _decode_body(AdmmDuals, sender, _d_float(d[0], "duals t_s"), d[1], receiver)
-            assert isinstance(duals, AdmmDuals)
-            if not duals.step < step:
-                raise _bad(f"duals of step {duals.step}, not before the state's step {step}")
+        report = _d_carried(b[5], GroupReport, "report", sender, step)
+        duals = _d_carried(b[6], AdmmDuals, "duals", sender, step, receiver)
         return AgentState(
             sender=sender,
             t_s=t_s,

@@ -47,6 +47,7 @@ import json
 import logging
 import threading
 import time
+from collections import OrderedDict
 from collections.abc import Callable, Sequence
 
 import zenoh
@@ -62,6 +63,11 @@ DEFAULT_LEASE_MS = 1000  # in flight: a dead or unreachable peer is noticed with
 # them) with the 1 s lease when the machine was heavily loaded
 LOSSLESS_LEASE_MS = 20000
 MAX_MESH_AGENTS = 100
+# publishers (see _Publishers): declared at a key's 8th put (a declaration costs the router
+# about as much as 17 puts), at most 64 kept (a vehicle puts on some 8 keys per control update)
+DECLARE_AFTER_PUTS = 8
+MAX_PUBLISHERS = 64
+MAX_COUNTED_KEYS = 4096
 ROLE_OFFSETS = {"gs": 100, "ground": 100, "sim": 101, "recorder": 102, "monitor": 103}
 
 
@@ -192,7 +198,7 @@ class ZenohTransport:
         # the endpoints the session was configured to connect to (from the file or given)
         self.connect_endpoints: tuple[str, ...] = tuple(connect)
         self._lock = threading.Lock()
-        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._publishers = _Publishers()
         self._entities: list[Closer] = []
         self._closed = False
         self.publish_errors = 0
@@ -265,23 +271,40 @@ class ZenohTransport:
     # ------------------------------------------------------------ Transport
 
     def publish(self, key: str, payload: bytes) -> None:
+        """Put ``payload`` on ``key`` with the key's QoS (:func:`_qos`); never raises. A key's
+        first DECLARE_AFTER_PUTS puts go through the session, later ones through a declared
+        publisher (see :class:`_Publishers`)."""
         if self._closed:
             return
         try:
-            pub = self._publishers.get(key)
-            if pub is None:
-                with self._lock:
-                    pub = self._publishers.get(key)
-                    if pub is None:
-                        pub = self._session.declare_publisher(
-                            key, **_qos(key, lossless=self.lossless), **self._destination())
-                        self._publishers[key] = pub
-            pub.put(payload)
+            with self._lock:
+                pub, evicted = self._publishers.take(key, self._declare)
+            for old in evicted:
+                _quiet(old.undeclare)
+            if pub is not None:
+                try:
+                    pub.put(payload)
+                    return
+                except Exception:  # evicted and undeclared by another thread since: the session
+                    if self._closed:
+                        return
+            self._session.put(key, payload, **_qos(key, lossless=self.lossless),
+                              **self._destination())
         except Exception as e:  # closed session, bad key: count and log, never raise into loops
             self.publish_errors += 1
             if self._closed:
                 return
             log.warning("zenoh publish on %s failed: %s", key, e)
+
+    def _declare(self, key: str) -> zenoh.Publisher:
+        return self._session.declare_publisher(
+            key, **_qos(key, lossless=self.lossless), **self._destination())
+
+    @property
+    def declared_publishers(self) -> int:
+        """How many publishers this session holds declared now (at most MAX_PUBLISHERS)."""
+        with self._lock:
+            return len(self._publishers)
 
     def subscribe(self, key_expr: str, callback: DataCallback) -> Subscription:
         def on_sample(sample: zenoh.Sample) -> None:
@@ -319,7 +342,7 @@ class ZenohTransport:
                 return
             self._closed = True
             entities, self._entities = self._entities, []
-            pubs, self._publishers = list(self._publishers.values()), {}
+            pubs = self._publishers.clear()
         for ent in entities:
             _quiet(ent.close)
         for pub in pubs:
@@ -360,6 +383,61 @@ class ZenohTransport:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+class _Publishers:
+    """The publishers a session keeps declared: a key gets one at its DECLARE_AFTER_PUTS-th
+    put and puts through it from the next one on, and at most MAX_PUBLISHERS stay declared (the
+    least recently used is undeclared). Until then a key's puts go through the session.
+
+    Declaring a publisher for every key ever put made a vehicle declare one per recipient set
+    of its addressed ADMM messages (``onboard.transport.bus``): some 57 keys per vehicle in a
+    30 s flight of 48 vehicles, 1155 of the 2755 used once, never undeclared, so a vehicle and
+    the router held ever more of them over a mission. A declaration cost the publishing thread
+    0.43-0.47 ms and the router about 3.5 ms of CPU (against 0.03 ms for a put, measured with a
+    client session of a router and 192 subscriptions like the 48 vehicles'); a put through the
+    session costs a little more than one through a declared publisher (0.04-0.06 against
+    0.02-0.03 ms, and more in the router), so a key used often still gets one. Not thread-safe:
+    the caller holds its lock."""
+
+    def __init__(self) -> None:
+        self._declared: OrderedDict[str, zenoh.Publisher] = OrderedDict()
+        self._puts: dict[str, int] = {}  # puts so far of the keys not declared
+
+    def __len__(self) -> int:
+        return len(self._declared)
+
+    def take(self, key: str, declare: Callable[[str], zenoh.Publisher]
+             ) -> tuple[zenoh.Publisher | None, list[zenoh.Publisher]]:
+        """(the publisher to put ``key`` through, or None for a put through the session; the
+        publishers evicted now, for the caller to undeclare outside its lock)."""
+        pub = self._declared.get(key)
+        if pub is not None:
+            self._declared.move_to_end(key)
+            return pub, []
+        n = self._puts.get(key, 0) + 1
+        if n < DECLARE_AFTER_PUTS:
+            if len(self._puts) >= MAX_COUNTED_KEYS:
+                self._puts.clear()  # a bounded memory of one-off keys; a busy key counts anew
+            self._puts[key] = n
+            return None, []
+        # declared now, used from the next put on: this one goes through the session. The one
+        # message lost in about 30 lockstep missions through the router was the first put on a
+        # publisher declared just then (docs/ARCHITECTURE.md); a declared publisher filters on
+        # the writer's side by the subscribers the router tells it of, which takes a round trip
+        self._puts.pop(key, None)
+        self._declared[key] = declare(key)
+        evicted = []
+        while len(self._declared) > MAX_PUBLISHERS:
+            evicted.append(self._declared.popitem(last=False)[1])
+        return None, evicted
+
+    def clear(self) -> list[zenoh.Publisher]:
+        """Forget every key; the publishers that were declared (to undeclare)."""
+        pubs = list(self._declared.values())
+        self._declared.clear()
+        self._puts.clear()
+        return pubs
 
 
 def open_transport(

@@ -63,8 +63,8 @@ DEFAULT_LEASE_MS = 1000  # in flight: a dead or unreachable peer is noticed with
 # them) with the 1 s lease when the machine was heavily loaded
 LOSSLESS_LEASE_MS = 20000
 MAX_MESH_AGENTS = 100
-# publishers (see _Publishers): declared at a key's 8th put (a declaration costs the router
-# about as much as 17 puts), at most 64 kept (a vehicle puts on some 8 keys per control update)
+# publishers (see _Publishers): declared at a key's 8th put (a declaration cost about as much
+# as 15 puts in a microbench), at most 64 kept (a vehicle puts on some 8 keys per update)
 DECLARE_AFTER_PUTS = 8
 MAX_PUBLISHERS = 64
 MAX_COUNTED_KEYS = 4096
@@ -393,12 +393,12 @@ class _Publishers:
     Declaring a publisher for every key ever put made a vehicle declare one per recipient set
     of its addressed ADMM messages (``onboard.transport.bus``): some 57 keys per vehicle in a
     30 s flight of 48 vehicles, 1155 of the 2755 used once, never undeclared, so a vehicle and
-    the router held ever more of them over a mission. A declaration cost the publishing thread
-    0.43-0.47 ms and the router about 3.5 ms of CPU (against 0.03 ms for a put, measured with a
-    client session of a router and 192 subscriptions like the 48 vehicles'); a put through the
-    session costs a little more than one through a declared publisher (0.04-0.06 against
-    0.02-0.03 ms, and more in the router), so a key used often still gets one. Not thread-safe:
-    the caller holds its lock."""
+    the router held ever more of them over a mission (5000 grew a client by 19.9 MB and the
+    router by 4.8 MB). In a microbench (a client of a router, 192 subscriptions like the 48
+    vehicles') a declaration cost the publishing thread 0.43-0.47 ms of CPU against 0.03 ms for a
+    put, and a put through the session a little more than one through a declared publisher
+    (0.04-0.06 against 0.02-0.03 ms), so a key used often still gets one; in a 48-vehicle flight
+    the CPU did not change either way. Not thread-safe: the caller holds its lock."""
 
     def __init__(self) -> None:
         self._declared: OrderedDict[str, zenoh.Publisher] = OrderedDict()
@@ -426,7 +426,11 @@ class _Publishers:
         # publisher declared just then (docs/ARCHITECTURE.md); a declared publisher filters on
         # the writer's side by the subscribers the router tells it of, which takes a round trip
         self._puts.pop(key, None)
-        self._declared[key] = declare(key)
+        try:
+            self._declared[key] = declare(key)
+        except Exception as e:  # (a closing session): this put through the session, counted anew
+            log.debug("zenoh publisher for %s not declared: %s", key, e)
+            return None, []
         evicted = []
         while len(self._declared) > MAX_PUBLISHERS:
             evicted.append(self._declared.popitem(last=False)[1])

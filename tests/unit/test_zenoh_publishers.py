@@ -61,3 +61,18 @@ def test_at_most_max_publishers_stay_declared_the_least_recently_used_goes() -> 
     assert _take(pubs, "k/0", made)[0].key == "k/0"
     assert _take(pubs, "k/1", made) == (None, [])  # evicted: counted anew
     assert len(pubs.clear()) == zt.MAX_PUBLISHERS and len(pubs) == 0
+
+
+def test_a_declaration_that_fails_leaves_the_put_to_the_session_and_counts_anew() -> None:
+    pubs = zt._Publishers()
+
+    def refuse(key: str) -> object:
+        raise RuntimeError("session closing")
+
+    for _ in range(zt.DECLARE_AFTER_PUTS):
+        assert pubs.take("a/x", refuse) == (None, [])  # type: ignore[arg-type]
+    assert len(pubs) == 0
+    made: list[str] = []
+    for _ in range(zt.DECLARE_AFTER_PUTS):
+        _take(pubs, "a/x", made)
+    assert made == ["a/x"] and len(pubs) == 1

@@ -47,6 +47,7 @@ import numpy as np
 from onboard import wire
 from onboard.commands import CommandChannel
 from onboard.core import AgentCore, Outgoing, UpdateTimings
+from onboard.cpu import CpuAccount, summary_line
 from onboard.errors import AutopilotError
 from onboard.protocols import AgentBus, AutopilotLink, PositionSample
 from onboard.scenario import PlannerConfig, Scenario
@@ -268,6 +269,9 @@ class OnboardAgent:
         self._wall = wall_time
         self.budget = WaitBudget.for_planner(self.cfg, lockstep=lockstep)
         self.timings = TimingLog()
+        # the control thread's CPU by part, from the first control step on (onboard.cpu)
+        self.cpu = CpuAccount()
+        self.cpu_report: dict | None = None  # set on the way out (_shutdown)
         self._step = -1  # the step of the latest control update
         self._last_state_pub = -1.0
         self._last_state_wall = wall_time()
@@ -429,8 +433,7 @@ class OnboardAgent:
     def _loop(self) -> None:
         started = False
         while not self.stop_event.is_set():
-            self.autopilot.send_heartbeat_if_due()
-            pos = self.autopilot.next_position(timeout_s=0.5)
+            pos = self.cpu.measure("mavlink.position", self._next_position)
             if pos is None:
                 if self.lockstep:  # the tick does not come: a peer may lack one of ours
                     self.bus.resend_if_stalled()
@@ -451,6 +454,7 @@ class OnboardAgent:
                     self.autopilot.send_velocity(np.zeros(2), time_boot_ms=pos.time_boot_ms)
                     continue
                 started = True
+                self.cpu.start()
                 self._step = self._step_of(t_s) - 1
             k = self._step_of(t_s)
             if k > self._step:
@@ -465,8 +469,7 @@ class OnboardAgent:
                         self.control_update(k, t_s, p, v)
             elif t_s - self._last_state_pub >= self._state_period:
                 self._publish_state(self.core.state_message(k, t_s, p, v), between=True)
-            sp = self._setpoint(t_s, p)
-            self.autopilot.send_velocity(sp, time_boot_ms=pos.time_boot_ms)
+            self.cpu.measure("mavlink.setpoint", self._answer_position, t_s, p, pos.time_boot_ms)
             if (self.core.landing and not self._land_sent
                     and float(np.hypot(*v)) < LAND_BELOW_MPS):
                 self._land()
@@ -495,6 +498,13 @@ class OnboardAgent:
         except AutopilotError as e:  # keep answering: the simulator starts without this one
             log.error("agent %d: cannot take control again: %s", self.id, e)
 
+    def _next_position(self) -> PositionSample | None:
+        self.autopilot.send_heartbeat_if_due()
+        return self.autopilot.next_position(timeout_s=0.5)
+
+    def _answer_position(self, t_s: float, p: np.ndarray, time_boot_ms: int) -> None:
+        self.autopilot.send_velocity(self._setpoint(t_s, p), time_boot_ms=time_boot_ms)
+
     def _answer(self, pos: PositionSample) -> np.ndarray:
         """The setpoint answering ``pos`` (the keeper's, during an update)."""
         return self._setpoint(self._time_s(pos), np.asarray(pos.pos_m, dtype=float))
@@ -517,6 +527,8 @@ class OnboardAgent:
 
     def _shutdown(self) -> None:
         log.info("agent %d: stopping: hold", self.id)
+        self.cpu_report = self.cpu.report()  # the flight's, before the way out
+        log.info("agent %d: %s", self.id, summary_line(self.cpu_report))
         if self.commands is not None:
             self.commands.close()
         self.core.stopping()
@@ -544,46 +556,63 @@ class OnboardAgent:
     def _publish_state(self, msg: wire.AgentState, *, between: bool = False) -> None:
         self._last_state_pub = msg.t_s
         self._last_state_wall = self._wall()
-        self.bus.publish(msg, between=between)
+        self.cpu.measure("publish", self.bus.publish, msg, between=between)
 
     def _send(self, out: Outgoing) -> frozenset[int]:
         for msg in out.messages:
-            self.bus.publish(msg)
+            self.cpu.measure("publish", self.bus.publish, msg)
         return out.expect
+
+    def _timed(self, part: str, fn: Callable[_P, _R], *args: _P.args,
+               **kwargs: _P.kwargs) -> tuple[_R, float]:
+        """``fn(*args, **kwargs)`` and its wall time [ms]; its CPU charged to ``part`` of the
+        vehicle's :class:`~onboard.cpu.CpuAccount`."""
+        t0 = time.perf_counter()
+        out = self.cpu.measure(part, fn, *args, **kwargs)
+        return out, (time.perf_counter() - t0) * 1e3
 
     def control_update(self, k: int, t_s: float, p: np.ndarray, v: np.ndarray) -> None:
         """One control update at step ``k`` from the vehicle's position ``p`` and velocity
-        ``v`` at ``t_s``: the core's phases, the exchanges they ask for, their wall times."""
-        core, bus, budget = self.core, self.bus, self.budget
+        ``v`` at ``t_s``: the core's phases, the exchanges they ask for, their wall times (and
+        the CPU of each, :attr:`cpu`)."""
+        self.cpu.measure("update", self._control_update, k, t_s, p, v)
+        self.cpu.update_done()
+
+    def _control_update(self, k: int, t_s: float, p: np.ndarray, v: np.ndarray) -> None:
+        core, bus, budget, cpu = self.core, self.bus, self.budget, self.cpu
         tm = UpdateTimings()
         t_start = time.perf_counter()
         budget.start()
         bus.set_own_position(p)
         self._step_t_s = t_s
         command = self.commands.due(k) if self.commands is not None else None
-        self._publish_state(core.begin_update(k, t_s, p, v, bus.latest_assignment(), command))
+        self._publish_state(cpu.measure("core.begin_update", core.begin_update, k, t_s, p, v,
+                                        bus.latest_assignment(), command))
         alive = bus.alive() - {self.id}
-        (states, _), tm.waiting_ms = timed_ms(bus.wait_states, k, alive, budget.wait_s())
-        core.states_arrived(states, alive, bus.latest_world())
+        (states, _), tm.waiting_ms = self._timed("wait.states", bus.wait_states, k, alive,
+                                                 budget.wait_s())
+        cpu.measure("core.states_arrived", core.states_arrived, states, alive, bus.latest_world())
         for it in range(core.iterations):
-            out, ms = timed_ms(core.predict)
+            out, ms = self._timed("core.predict", core.predict)
             tm.prediction_ms += ms
-            (xs, _), ms = timed_ms(bus.wait_admm_x, k, it, self._send(out), budget.wait_s())
+            expect = self._send(out)
+            (xs, _), ms = self._timed("wait.x", bus.wait_admm_x, k, it, expect, budget.wait_s())
             tm.waiting_ms += ms
-            out, ms = timed_ms(core.x_arrived, xs)
+            out, ms = self._timed("core.x_arrived", core.x_arrived, xs)
             tm.coordination_ms += ms
             ds: dict[int, wire.AdmmDuals] = {}
             if out.messages or out.expect:  # (none: the duals go with the next state)
-                (ds, _), ms = timed_ms(bus.wait_admm_duals, k, it, self._send(out),
-                                       budget.wait_s())
+                expect = self._send(out)
+                (ds, _), ms = self._timed("wait.duals", bus.wait_admm_duals, k, it, expect,
+                                          budget.wait_s())
                 tm.waiting_ms += ms
-            core.duals_arrived(ds)
+            cpu.measure("core.duals_arrived", core.duals_arrived, ds)
         # the group report goes to the ground tools now, to the vehicles with the next state
-        out, tm.hsignature_ms = timed_ms(core.classify)
+        out, tm.hsignature_ms = self._timed("core.classify", core.classify)
         self._send(out)
         tm.total_ms = (time.perf_counter() - t_start) * 1e3
         self.timings.add(tm)
         counters = bus.counters
         if self.commands is not None:
             counters = {**counters, **self.commands.counters}
-        bus.publish(core.finish(tm, counters))
+        cpu.measure("publish", bus.publish, cpu.measure("core.finish", core.finish, tm, counters))

@@ -25,6 +25,7 @@ from collections.abc import Sequence
 from onboard import wire
 from onboard.agent import OnboardAgent
 from onboard.auth import INSECURE_FLAG, SwarmKey
+from onboard.cpu import write_report
 from onboard.errors import ConfigError
 from onboard.geo import GeoPoint
 from onboard.mavlink_adapter import SETPOINT_GAP_WARN_S, Autopilot
@@ -80,6 +81,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="fault injection (tests, the fault campaign): lose this share of the "
                         "vehicle's control-update states and ADMM messages on their way out, "
                         "for every receiver (seeded by sim.seed and --id)")
+    p.add_argument("--cpu-report", default=None, metavar="FILE",
+                   help="on exit, write where the control thread's CPU went during the flight, "
+                        "per part and control update, as JSON (onboard/cpu.py)")
     return p
 
 
@@ -188,6 +192,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         return agent.run()
     finally:
+        if args.cpu_report and agent.cpu_report is not None:
+            write_report(agent.cpu_report, args.cpu_report)
         bus.close()
         autopilot.close()
         transport.close()

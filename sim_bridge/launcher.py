@@ -52,6 +52,8 @@ from groundstation.report import render_report
 from onboard import wire
 from onboard.auth import INSECURE_FLAG, SwarmKey, write_key_file
 from onboard.core import initial_mission
+from onboard.cpu import median_per_update
+from onboard.cpu import read_report as read_cpu_report
 from onboard.errors import ConfigError
 from onboard.mavlink_signing import SigningKey, write_signing_key
 from onboard.planner.grouping import Partition, agreed_partition, group_changes
@@ -622,7 +624,7 @@ class Launcher:
                                *(["--lossless"] if opts.lockstep else [])]))
         for i in range(self.n):
             argv = [py, "-m", "onboard.cli", "--id", str(i), *common,
-                    *zenoh, *auth]
+                    *zenoh, *auth, "--cpu-report", str(self._cpu_report_path(i))]
             if opts.lockstep:
                 argv.append("--lockstep")
             if opts.transport_loss:
@@ -946,6 +948,17 @@ class Launcher:
             return not c.alive()
         return bus.is_gone(i)
 
+    def _cpu_report_path(self, i: int) -> Path:
+        return self.out / "cpu" / f"vehicle{i}.json"
+
+    def _cpu_by_part(self) -> dict:
+        """Where each vehicle's control thread spent its CPU (the reports the onboard processes
+        wrote on exit, onboard/cpu.py): the median over vehicles per part and control update."""
+        reports = [r for r in (read_cpu_report(self._cpu_report_path(i)) for i in range(self.n))
+                   if r is not None]
+        return {"vehicles": sum(1 for r in reports if r.get("updates")),
+                "median_ms_per_update": median_per_update(reports)}
+
     def _cpu_summary(self, sim_s: float) -> dict:
         """CPU seconds per kind of process over the run, and the cores a real-time run needs."""
         me = resource.getrusage(resource.RUSAGE_SELF)
@@ -1136,6 +1149,7 @@ class Launcher:
                                    "p95": _percentile(compute_ms, 0.95)},
             "realtime_factor": sim_s / sim_wall_s if sim_wall_s > 0 else None,
             "cpu_s": self._cpu_summary(sim_s),
+            "cpu_by_part": self._cpu_by_part(),
             "wall_s": wall_s,
             "sim_s": sim_s,
             "metrics_until_s": t_end,

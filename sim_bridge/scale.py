@@ -199,7 +199,36 @@ def size_row(n: int, summary: Mapping, *, wall_s: float,
         "late_ticks": sum(summary.get("late_ticks") or []),
         "processes_exited": len(summary.get("problems") or []),  # unexpectedly (see its logs)
         "vehicles_flying": sum(1 for c in flight if c),  # used CPU after the clock started
+        # the control thread's CPU by part, median over vehicles (onboard/cpu.py)
+        "cpu_by_part_ms": cpu_parts(summary.get("cpu_by_part") or {}),
     }
+
+
+# the parts of onboard/cpu.py's report, grouped for the table: (title, parts)
+CPU_GROUPS: tuple[tuple[str, tuple[str, ...]], ...] = (
+    ("planner: prediction (QP)", ("core.predict",)),
+    ("planner: the other phases (states, coordination, duals, class key, telemetry)",
+     ("core.begin_update", "core.states_arrived", "core.x_arrived", "core.duals_arrived",
+      "core.classify", "core.finish")),
+    ("publishing (encode, sign, Zenoh put)", ("publish",)),
+    ("waiting for messages (the wait's own CPU)", ("wait.states", "wait.x", "wait.duals")),
+    ("MAVLink: positions in, setpoints out", ("mavlink.position", "mavlink.setpoint")),
+    ("the rest of the control thread", ("update", "control_thread_other")),
+    ("other threads: receiving (Zenoh, zenoh-python callbacks, decode, link filter)",
+     ("other_threads",)),
+)
+
+
+def cpu_parts(by_part: Mapping) -> dict[str, float] | None:
+    """The grouped parts of a summary's ``cpu_by_part`` [ms per vehicle and update], and the
+    process's total (``process``); None without reports (pure)."""
+    med = by_part.get("median_ms_per_update") or {}
+    if not by_part.get("vehicles") or not med:
+        return None
+    out = {title: round(sum(float(med.get(k) or 0.0) for k in parts), 4)
+           for title, parts in CPU_GROUPS}
+    out["process"] = float(med.get("process") or 0.0)
+    return out
 
 
 def planner_cpu_ms(scenario_path: Path, steps: int = PLANNER_STEPS) -> float:
@@ -275,6 +304,19 @@ def render_markdown(result: Mapping) -> str:
     ]
     for key, title, digits in ROWS:
         lines.append(f"| {title} | " + " | ".join(_f(r.get(key), digits) for r in sizes) + " |")
+    with_parts = [r for r in sizes if r.get("cpu_by_part_ms")]
+    if with_parts:
+        lines += ["", "Where one vehicle's CPU goes, per control update [ms] (each part the "
+                  "median over the vehicles, from the thread CPU clocks each onboard process "
+                  "reads around the parts of its control loop, onboard/cpu.py; the parts' "
+                  "medians need not add up to the process's):", "",
+                  "| | " + " | ".join(f"N = {r['n']}" for r in with_parts) + " |",
+                  "|---|" + "---|" * len(with_parts)]
+        for title, _ in CPU_GROUPS:
+            lines.append(f"| {title} | " + " | ".join(
+                _f(r["cpu_by_part_ms"].get(title), 2) for r in with_parts) + " |")
+        lines.append("| the whole process | " + " | ".join(
+            _f(r["cpu_by_part_ms"].get("process"), 2) for r in with_parts) + " |")
     flat = result.get("cpu_growth")
     if flat:
         lines += ["", f"CPU per vehicle and update at N = {flat['n']} is {flat['ratio']:.2f}x "

@@ -95,6 +95,11 @@ def test_paper_experiment(tmp_path):
     assert len(split["groups"]) == 2 and all(len(g) >= 2 for g in split["groups"])
     assert s["messages"]["dropped_link"] > 0  # the tower cut links
     assert s["realtime_factor"] > 0 and s["cpu_s"]["total"] > 0
+    # every vehicle reported where its CPU went; the planner's prediction is among the parts
+    parts = s["cpu_by_part"]
+    assert parts["vehicles"] == 12
+    med = parts["median_ms_per_update"]
+    assert 0 < med["core.predict"] < med["process"] and med["other_threads"] > 0
     # the crossing obstacle was met (some vehicle came within 2 m of its edge) and never touched
     from groundstation.allocator import point_rect_distance_m
     from onboard.scenario import load_scenario

@@ -64,6 +64,19 @@ def test_size_row_per_vehicle_and_update():
     assert row["router_cpu_ms_per_update"] == pytest.approx(5.0)  # 2 CPU-s over 400 updates
 
 
+def test_cpu_parts_are_grouped_for_the_table():
+    assert scale.size_row(4, _summary(4), wall_s=60.0)["cpu_by_part_ms"] is None  # no reports
+    s = _summary(4)
+    s["cpu_by_part"] = {"vehicles": 4, "median_ms_per_update": {
+        "core.predict": 4.0, "core.states_arrived": 1.0, "core.x_arrived": 0.5, "publish": 2.0,
+        "wait.x": 0.25, "wait.duals": 0.25, "mavlink.position": 1.0, "mavlink.setpoint": 0.5,
+        "update": 0.1, "control_thread_other": 0.2, "other_threads": 9.0, "process": 19.0}}
+    parts = scale.size_row(4, s, wall_s=60.0)["cpu_by_part_ms"]
+    by = dict(zip((t for t, _ in scale.CPU_GROUPS), parts.values(), strict=False))
+    assert list(by.values())[:7] == pytest.approx([4.0, 1.5, 2.0, 0.5, 1.5, 0.3, 9.0])
+    assert parts["process"] == 19.0
+
+
 def test_documents(tmp_path):
     opts = scale.ScaleOptions(counts=(12, 24), out=tmp_path)
     flown = {12: (_summary(12), 50.0, 10.0), 24: (_summary(24), 90.0, 11.0)}
@@ -74,6 +87,15 @@ def test_documents(tmp_path):
     assert json.loads((tmp_path / "scale.json").read_text())["sizes"][1]["n"] == 24
     assert (tmp_path / "scale.png").stat().st_size > 0
     assert result["cpu_growth"]["ratio"] == pytest.approx(1.0)
+    assert "Where one vehicle's CPU goes" not in md  # no CPU reports in these summaries
+    with_parts = {n: (dict(s, cpu_by_part={"vehicles": n, "median_ms_per_update": {
+        "core.predict": 3.0, "other_threads": 7.0, "process": 15.0}}), w, p)
+        for n, (s, w, p) in flown.items()}
+    result = scale.scale_result(opts, with_parts, command="swarm-bench scale --counts 12,24")
+    md = scale.render_markdown(result)
+    assert "Where one vehicle's CPU goes" in md
+    assert "| planner: prediction (QP) | 3.00 | 3.00 |" in md
+    assert "| the whole process | 15.00 | 15.00 |" in md
 
 
 def test_each_size_flies_through_its_router_unless_mesh():

@@ -189,6 +189,7 @@ def run(args: argparse.Namespace) -> int:
                      for w in args.wait_for)
     agent = OnboardAgent(args.id, scenario, autopilot, bus, lockstep=args.lockstep,
                          clock=args.clock, stop_event=stop, wait_for=wait_for)
+    bus.cpu = agent.cpu  # the inbound dispatch's CPU too, on the transport's threads
     try:
         return agent.run()
     finally:

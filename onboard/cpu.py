@@ -59,6 +59,10 @@ class CpuAccount:
         self._depth_inner_s: list[float] = []  # per open part: CPU its inner parts used
         self._t0: tuple[float, float] | None = None
         self.updates = 0
+        # parts measured on other threads (measure_shared): one table per thread, each written
+        # by its own thread only; the lock guards adding a thread's table
+        self._shared: dict[int, dict[str, list[float]]] = {}
+        self._shared_lock = threading.Lock()
 
     @property
     def started(self) -> bool:
@@ -98,28 +102,69 @@ class CpuAccount:
                 entry[0] += 1
                 entry[1] += used - inner
 
+    def measure_shared(self, part: str, fn: Callable[..., _R], *args: Any, **kwargs: Any) -> _R:
+        """``fn(*args, **kwargs)`` on any thread, its CPU on that thread charged to ``part``
+        (the inbound dispatch, on the transport's threads). On the owner's thread it is
+        :meth:`measure`. Other threads' parts are taken out of ``other_threads``."""
+        ident = threading.get_ident()
+        if ident == self._owner:
+            return self.measure(part, fn, *args, **kwargs)
+        if self._t0 is None:
+            return fn(*args, **kwargs)
+        table = self._shared.get(ident)
+        if table is None:
+            with self._shared_lock:
+                table = self._shared.setdefault(ident, {})
+        clock = self._thread_clock
+        t0 = clock()
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            used = clock() - t0
+            entry = table.get(part)
+            if entry is None:
+                table[part] = [1, used]
+            else:
+                entry[0] += 1
+                entry[1] += used
+
     def parts(self) -> dict[str, CpuPart]:
         return {k: CpuPart(int(v[0]), float(v[1])) for k, v in self._parts.items()}
 
+    def shared_parts(self) -> dict[str, CpuPart]:
+        """The parts measured on other threads than the owner's, summed over those threads."""
+        with self._shared_lock:
+            tables = list(self._shared.values())
+        out: dict[str, list[float]] = {}
+        for table in tables:
+            for k, (calls, cpu_s) in list(table.items()):
+                e = out.setdefault(k, [0, 0.0])
+                e[0] += calls
+                e[1] += cpu_s
+        return {k: CpuPart(int(v[0]), float(v[1])) for k, v in out.items()}
+
     def report(self) -> dict[str, Any]:
-        """The account as a JSON-able dict: per part the calls and CPU seconds, the control
-        thread's and the process's CPU since :meth:`start`, and per control update [ms] each
-        part, ``control_thread_other`` (the control thread outside every part) and
-        ``other_threads`` (the process less the control thread)."""
+        """The account as a JSON-able dict: per part the calls and CPU seconds (those of other
+        threads apart), the control thread's and the process's CPU since :meth:`start`, and per
+        control update [ms] each part, ``control_thread_other`` (the control thread outside
+        every part) and ``other_threads`` (the process less the control thread and less the
+        parts measured on other threads)."""
         if self._t0 is None:
             return {"version": REPORT_VERSION, "updates": 0, "started": False}
         thread_s = self._thread_clock() - self._t0[0]
         process_s = self._process_clock() - self._t0[1]
         parts = self.parts()
         in_parts = sum(p.cpu_s for p in parts.values())
+        shared = {k: p for k, p in self.shared_parts().items() if k not in parts}
+        in_shared = sum(p.cpu_s for p in shared.values())
         n = self.updates
 
         def per_update_ms(s: float) -> float | None:
             return round(s / n * 1e3, 4) if n else None
 
-        per_update = {k: per_update_ms(p.cpu_s) for k, p in sorted(parts.items())}
+        per_update = {k: per_update_ms(p.cpu_s) for k, p in sorted({**parts, **shared}.items())}
         per_update["control_thread_other"] = per_update_ms(max(0.0, thread_s - in_parts))
-        per_update["other_threads"] = per_update_ms(max(0.0, process_s - thread_s))
+        per_update["other_threads"] = per_update_ms(max(0.0, process_s - thread_s - in_shared))
         per_update["process"] = per_update_ms(process_s)
         return {
             "version": REPORT_VERSION,
@@ -129,6 +174,8 @@ class CpuAccount:
             "process_cpu_s": round(process_s, 6),
             "parts": {k: {"calls": p.calls, "cpu_s": round(p.cpu_s, 6)}
                       for k, p in sorted(parts.items())},
+            "other_thread_parts": {k: {"calls": p.calls, "cpu_s": round(p.cpu_s, 6)}
+                                   for k, p in sorted(shared.items())},
             "per_update_ms": per_update,
         }
 

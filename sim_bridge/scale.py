@@ -214,8 +214,9 @@ CPU_GROUPS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("waiting for messages (the wait's own CPU)", ("wait.states", "wait.x", "wait.duals")),
     ("MAVLink: positions in, setpoints out", ("mavlink.position", "mavlink.setpoint")),
     ("the rest of the control thread", ("update", "control_thread_other")),
-    ("other threads: receiving (Zenoh, zenoh-python callbacks, decode, link filter)",
-     ("other_threads",)),
+    ("receiving: the bus's dispatch (decode, authentication, link filter, storage, wake-up)",
+     ("receive.dispatch",)),
+    ("receiving: Zenoh and zenoh-python (the rest of the other threads)", ("other_threads",)),
 )
 
 

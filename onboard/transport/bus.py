@@ -64,6 +64,7 @@ import numpy as np
 
 from onboard import wire
 from onboard.auth import ReplayGuard, SwarmKey
+from onboard.cpu import CpuAccount
 from onboard.errors import DecodeError
 from onboard.transport.base import Subscription, Token, Transport
 from onboard.transport.linkfilter import DelayLine, LinkFilter
@@ -163,6 +164,8 @@ class SwarmBus:
         self._token: Token | None = None
         self._started = False
         self._closed = False
+        # a vehicle's CPU account (onboard/cpu.py): the inbound dispatch's CPU, per thread
+        self.cpu: CpuAccount | None = None
         self._counters: dict[str, object] = {
             "sent": 0,
             "received": 0,
@@ -361,7 +364,11 @@ class SwarmBus:
 
     def _on_sample(self, key: str, payload: bytes) -> None:
         try:
-            self._handle(key, payload)
+            cpu = self.cpu
+            if cpu is None:
+                self._handle(key, payload)
+            else:
+                cpu.measure_shared("receive.dispatch", self._handle, key, payload)
         except Exception:  # never into the transport's thread
             log.exception("inbound sample on %s could not be handled", key)
             self._count("malformed", "internal")

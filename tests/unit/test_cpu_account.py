@@ -12,19 +12,23 @@ pytestmark = pytest.mark.unit
 
 
 class _Clocks:
-    """A thread clock and a process clock that the test advances by hand."""
+    """Per-thread clocks and a process clock that the test advances by hand."""
 
     def __init__(self) -> None:
-        self.thread_s = 0.0
+        self.threads_s: dict[int, float] = {}
         self.process_s = 0.0
 
+    def thread_s(self) -> float:
+        return self.threads_s.get(threading.get_ident(), 0.0)
+
     def spend(self, s: float, *, other_threads_s: float = 0.0) -> None:
-        self.thread_s += s
+        """``s`` on the calling thread, ``other_threads_s`` on threads the account never sees."""
+        me = threading.get_ident()
+        self.threads_s[me] = self.threads_s.get(me, 0.0) + s
         self.process_s += s + other_threads_s
 
     def account(self) -> cpu.CpuAccount:
-        return cpu.CpuAccount(thread_clock=lambda: self.thread_s,
-                              process_clock=lambda: self.process_s)
+        return cpu.CpuAccount(thread_clock=self.thread_s, process_clock=lambda: self.process_s)
 
 
 def test_parts_per_update_and_the_rest():
@@ -90,6 +94,39 @@ def test_parts_measured_on_another_thread_are_left_to_other_threads():
     t.start()
     t.join(timeout=5.0)
     assert seen == [7] and "publish" not in acc.parts()
+
+
+def test_parts_of_other_threads_come_out_of_other_threads():
+    c = _Clocks()
+    acc = c.account()
+    acc.measure_shared("receive.dispatch", c.spend, 1.0)  # before start, on the owner: nothing
+    t = threading.Thread(target=acc.measure_shared, args=("receive.dispatch", c.spend, 1.0))
+    t.start()
+    t.join(timeout=5.0)  # before start, on another thread: nothing either
+    acc.start()
+    acc.measure_shared("publish", c.spend, 0.001)  # on the owner's thread: an own part
+    got = []
+
+    def receiver() -> None:
+        for _ in range(3):
+            got.append(acc.measure_shared("receive.dispatch", c.spend, 0.002))
+        c.spend(0.004)  # the transport's own work on that thread, outside the part
+
+    threads = [threading.Thread(target=receiver) for _ in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=5.0)
+    acc.update_done()
+    r = acc.report()
+    assert got == [None] * 6
+    assert r["parts"] == {"publish": {"calls": 1, "cpu_s": pytest.approx(0.001)}}
+    assert r["other_thread_parts"]["receive.dispatch"] == {"calls": 6,
+                                                           "cpu_s": pytest.approx(0.012)}
+    per = r["per_update_ms"]
+    assert per["receive.dispatch"] == pytest.approx(12.0)
+    assert per["other_threads"] == pytest.approx(8.0)  # 2 x 4 ms outside the part
+    assert per["process"] == pytest.approx(21.0)
 
 
 def test_not_started_reports_no_update():

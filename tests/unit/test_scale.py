@@ -70,10 +70,11 @@ def test_cpu_parts_are_grouped_for_the_table():
     s["cpu_by_part"] = {"vehicles": 4, "median_ms_per_update": {
         "core.predict": 4.0, "core.states_arrived": 1.0, "core.x_arrived": 0.5, "publish": 2.0,
         "wait.x": 0.25, "wait.duals": 0.25, "mavlink.position": 1.0, "mavlink.setpoint": 0.5,
-        "update": 0.1, "control_thread_other": 0.2, "other_threads": 9.0, "process": 19.0}}
+        "update": 0.1, "control_thread_other": 0.2, "receive.dispatch": 2.5,
+        "other_threads": 6.5, "process": 19.0}}
     parts = scale.size_row(4, s, wall_s=60.0)["cpu_by_part_ms"]
     by = dict(zip((t for t, _ in scale.CPU_GROUPS), parts.values(), strict=False))
-    assert list(by.values())[:7] == pytest.approx([4.0, 1.5, 2.0, 0.5, 1.5, 0.3, 9.0])
+    assert list(by.values()) == pytest.approx([4.0, 1.5, 2.0, 0.5, 1.5, 0.3, 2.5, 6.5])
     assert parts["process"] == 19.0
 
 

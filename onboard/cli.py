@@ -164,7 +164,8 @@ def run(args: argparse.Namespace) -> int:
     # recorder): not subscribing saves decoding the largest message of every peer every step
     bus = SwarmBus(transport, scenario.swarm_id, args.id, key=key, link=link,
                    subscribe_telemetry=False, fleet_size=scenario.vehicles.count,
-                   resend_after_s=scenario.planner.lockstep_resend_s if args.lockstep else None)
+                   resend_after_s=scenario.planner.lockstep_resend_s if args.lockstep else None,
+                   burst=scenario.planner.burst_receive)
     url = args.mavlink or f"udpin:0.0.0.0:{scenario.sim.base_port + args.id}"
     # a lockstep simulator starved of CPU may fall silent for seconds: that is no lost autopilot
     mavlink_key = SigningKey.from_file(args.mavlink_key) if args.mavlink_key else None

@@ -155,14 +155,19 @@ class CpuAccount:
         process_s = self._process_clock() - self._t0[1]
         parts = self.parts()
         in_parts = sum(p.cpu_s for p in parts.values())
-        shared = {k: p for k, p in self.shared_parts().items() if k not in parts}
+        shared = self.shared_parts()
         in_shared = sum(p.cpu_s for p in shared.values())
         n = self.updates
 
         def per_update_ms(s: float) -> float | None:
             return round(s / n * 1e3, 4) if n else None
 
-        per_update = {k: per_update_ms(p.cpu_s) for k, p in sorted({**parts, **shared}.items())}
+        # a part measured on both (the dispatch, by the waits' drains and the transport's
+        # threads) adds up
+        both = {k: (parts[k].cpu_s if k in parts else 0.0) + (shared[k].cpu_s if k in shared
+                                                              else 0.0)
+                for k in {*parts, *shared}}
+        per_update = {k: per_update_ms(v) for k, v in sorted(both.items())}
         per_update["control_thread_other"] = per_update_ms(max(0.0, thread_s - in_parts))
         per_update["other_threads"] = per_update_ms(max(0.0, process_s - thread_s - in_shared))
         per_update["process"] = per_update_ms(process_s)

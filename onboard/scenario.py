@@ -128,6 +128,10 @@ class PlannerConfig:
     # which a broadcast radio sends once and a unicast fan-out, a Zenoh router's included, once
     # per receiver: 3.4x the bytes received per vehicle at 48 vehicles)
     duals_in_state: bool = False
+    # true: the vehicle's transport threads only queue its states and ADMM messages, and a wait
+    # handles them in one burst once all it misses may be in (SwarmBus burst): a message
+    # handled alone costs about five times one handled right after another (docs/scale.md)
+    burst_receive: bool = False
     backend: str = "qp"  # "qp" | "ipopt"
     qp_solver: str = "piqp"
     hyperplane_updates: int = 1  # QP re-linearisations per prediction

@@ -55,6 +55,7 @@ from __future__ import annotations
 import heapq
 import itertools
 import logging
+import math
 import threading
 import time
 from collections import defaultdict
@@ -103,10 +104,13 @@ class SwarmBus:
         seq_start: int | None = None,
         resend_after_s: float | None = None,
         fleet_size: int | None = None,
+        burst: bool = False,
     ) -> None:
         """``fleet_size``: the vehicles of the swarm (ids 0..n-1), with ``link``: the ADMM
         messages of a control update go only to the vehicles the emulated radio does not
-        certainly cut off (see the module docstring)."""
+        certainly cut off (see the module docstring). ``burst``: the transport's threads only
+        queue each state and ADMM message; they are handled in one burst once a wait's
+        missing messages may all be in (see :meth:`_drain`)."""
         if resend_after_s is not None and not resend_after_s > 0.0:
             raise ValueError(f"SwarmBus resend_after_s {resend_after_s!r}: expected > 0 s or None")
         self.transport = transport
@@ -123,6 +127,15 @@ class SwarmBus:
         self._seq = int(time.time() * 1e6) if seq_start is None else int(seq_start)
         self._seq_lock = threading.Lock()
         self._cv = threading.Condition()
+        # burst handling: states and ADMM messages queued by the transport's threads, handled
+        # in arrival order (one drain at a time) once the queue holds as many as the waits in
+        # progress miss (their smallest count; none in progress: they wait for the next wait)
+        self.burst = bool(burst)
+        self._inbox: list[tuple[str, bytes]] = []
+        self._inbox_lock = threading.Lock()
+        self._drain_lock = threading.Lock()
+        self._drain_needs: dict[int, Callable[[], int] | None] = {}
+        self._drain_at: float = math.inf
         # the waits in progress: their predicate, or None for a caller's own (see _wake)
         self._waiters: dict[int, Callable[[], bool] | None] = {}
         self._waiter_ids = itertools.count()
@@ -239,6 +252,8 @@ class SwarmBus:
             self._delay.close()
         with self._pending_lock:
             self._held.clear()
+        with self._inbox_lock:
+            self._inbox = []
         with self._cv:
             self._cv.notify_all()
 
@@ -363,6 +378,51 @@ class SwarmBus:
             self._counters[group][reason] += 1  # type: ignore[index]
 
     def _on_sample(self, key: str, payload: bytes) -> None:
+        if self.burst and _queued_kind(key):
+            with self._inbox_lock:
+                self._inbox.append((key, payload))
+                go = len(self._inbox) >= self._drain_at
+            if go:
+                self._drain()
+            return
+        self._dispatch(key, payload)
+
+    def _drain(self) -> None:
+        """Handle every queued message, in arrival order, one drain at a time. A message that
+        arrives alone finds the dispatch's code and data out of the caches and costs about five
+        times one handled right after another (docs/scale.md): a round's messages handled
+        together cost the cold start once."""
+        with self._drain_lock:
+            drained = False
+            while True:
+                with self._inbox_lock:
+                    if not self._inbox:
+                        break
+                    batch, self._inbox = self._inbox, []
+                for key, payload in batch:
+                    self._dispatch(key, payload)
+                drained = True
+            if drained:  # the waits now miss fewer: the next drain comes sooner
+                with self._cv:
+                    self._set_need(None, None)
+
+    def _set_need(self, token: int | None, need: Callable[[], int] | None, *,
+                  done: bool = False) -> bool:
+        """With ``_cv`` held: a wait's count of missing messages (``need``; None: every message
+        counts) or, ``done``, its end; recomputes the queue length that starts a drain from
+        every wait in progress. True if the queue already holds that many (the waiter drains
+        rather than sleep)."""
+        with self._inbox_lock:
+            if token is not None:
+                if done:
+                    self._drain_needs.pop(token, None)
+                else:
+                    self._drain_needs[token] = need
+            self._drain_at = min((1 if f is None else max(1, f())
+                                  for f in self._drain_needs.values()), default=math.inf)
+            return len(self._inbox) >= self._drain_at
+
+    def _dispatch(self, key: str, payload: bytes) -> None:
         try:
             cpu = self.cpu
             if cpu is None:
@@ -728,10 +788,13 @@ class SwarmBus:
                 self._cv.notify_all()
                 return
 
-    def _wait(self, ready: Callable[[], bool], timeout_s: float, *, own: bool = True) -> None:
+    def _wait(self, ready: Callable[[], bool], timeout_s: float, *, own: bool = True,
+              need: Callable[[], int] | None = None) -> None:
         """Wait until ``ready()`` holds, the bus is closed or ``timeout_s`` passes. ``own``:
         ``ready`` is one of the bus's predicates (reads bus state only, cheap), which inbound
-        threads may evaluate (see :meth:`_wake`); a caller's predicate is evaluated here only."""
+        threads may evaluate (see :meth:`_wake`); a caller's predicate is evaluated here only.
+        ``need`` (burst handling): how many messages the wait still misses; the queue is
+        drained once it holds that many (without ``need``: at every message)."""
         deadline = time.monotonic() + max(0.0, float(timeout_s))
         token = next(self._waiter_ids)
         with self._cv:
@@ -739,6 +802,8 @@ class SwarmBus:
         resend = self._resend_after_s is not None
         try:
             while True:
+                if self.burst:
+                    self._drain()  # what came meanwhile, in one burst on this thread
                 self._release_pending()  # held-back messages past their own deadline
                 if resend:
                     self.resend_if_stalled()
@@ -748,7 +813,11 @@ class SwarmBus:
                     now = time.monotonic()
                     remaining = deadline - now
                     if remaining <= 0.0:
+                        if self.burst and self._set_need(token, None):
+                            continue  # at the deadline: what has come, then a last look
                         return
+                    if self.burst and self._set_need(token, need):
+                        continue  # already queued: drain rather than sleep
                     # while messages are held back, look again soon: they may time out meanwhile
                     wait_s = min(remaining, 0.05) if self._pending else remaining
                     if resend:  # wake for the next resend
@@ -757,6 +826,8 @@ class SwarmBus:
         finally:
             with self._cv:
                 self._waiters.pop(token, None)
+                if self.burst:
+                    self._set_need(token, None, done=True)
 
     def _wait_latest(self, cls: type, table: dict, step: int, peers: Iterable[int],
                      timeout_s: float) -> tuple[dict, set[int]]:
@@ -768,7 +839,8 @@ class SwarmBus:
         def fresh(j: int) -> bool:
             return j in table and table[j].step >= step
 
-        self._wait(lambda: all(fresh(j) or self._lost(cls, j, step) for j in want), timeout_s)
+        self._wait(lambda: all(fresh(j) or self._lost(cls, j, step) for j in want), timeout_s,
+                   need=lambda: sum(1 for j in want if not (fresh(j) or self._lost(cls, j, step))))
         with self._cv:
             got = {j: table[j] for j in want if j in table}
             missed = {j for j in want if not fresh(j)}
@@ -806,11 +878,15 @@ class SwarmBus:
     ) -> tuple[dict, set[int]]:
         want = set(peers)
 
+        def missing() -> int:
+            have = buf.get((step, iteration), {})
+            return sum(1 for j in want if not (j in have or self._lost(cls, j, step, iteration)))
+
         def ready() -> bool:
             have = buf.get((step, iteration), {})
             return all(j in have or self._lost(cls, j, step, iteration) for j in want)
 
-        self._wait(ready, timeout_s)
+        self._wait(ready, timeout_s, need=missing)
         with self._cv:
             have = buf.get((step, iteration), {})
             missed = {j for j in want if j not in have}
@@ -869,6 +945,12 @@ class SwarmBus:
         self._wait(predicate, timeout_s, own=False)
         with self._cv:
             return bool(predicate())
+
+
+def _queued_kind(key: str) -> bool:
+    """A key whose messages a vehicle waits for in rounds (its states and the ADMM messages),
+    which burst handling queues; anything else (world, assignments, commands) goes at once."""
+    return key.endswith("/state") or "/admm/" in key
 
 
 COUNTER_GROUPS = ("malformed", "rejected_auth", "dropped_link", "radio")

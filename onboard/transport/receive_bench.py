@@ -13,6 +13,9 @@ The flight is fed ``repeat`` times, each through a new bus; the table gives the 
 (the least disturbed by other work on the machine) and the median of the passes. What the
 numbers leave out: Zenoh's own threads (receiving and framing), the hand-over of each sample to a
 Python thread and its wake-up, and the lock contention with the control loop of a live process.
+Fed one after another, the messages find the dispatch's code and data in the caches; in a live
+vehicle most arrive alone, after the control thread's work, and cost four to five times as
+much: ``--evict-mb 32`` reads through 32 MB before each message (untimed) to measure that case.
 """
 
 from __future__ import annotations
@@ -20,12 +23,14 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import statistics
 import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
+import numpy as np
 import zenoh
 
 from onboard import wire
@@ -144,8 +149,24 @@ def _items(samples: Sequence[RecordedSample], swarm_id: str, me: int,
     return items
 
 
+class _Evictor:
+    """Reads through a buffer of ``mb`` megabytes, untimed, before each inbound message, so that
+    the dispatch finds its code and data out of the caches, as in a live vehicle, where most
+    messages arrive alone, after the control thread's work (docs/scale.md). 0: nothing."""
+
+    def __init__(self, mb: float) -> None:
+        if not (math.isfinite(mb) and 0.0 <= mb <= 1024.0):
+            raise ConfigError(f"--evict-mb {mb!r}: expected megabytes in [0, 1024]")
+        self._buf = np.ones(int(mb * (1 << 20)) // 8) if mb > 0 else None
+
+    def __call__(self) -> None:
+        if self._buf is not None:
+            float(self._buf.sum())
+
+
 def _one_pass(scenario: Scenario, me: int, key: SwarmKey | None, items: Sequence[_Item],
-              *, lockstep: bool) -> tuple[float, dict[str, list[float]], dict[str, object]]:
+              *, lockstep: bool, evict: _Evictor | None = None
+              ) -> tuple[float, dict[str, list[float]], dict[str, object]]:
     transport = _CaptureTransport()
     link = LinkFilter(me, scenario.radio, seed=scenario.sim.seed, lockstep=lockstep,
                       iterations=scenario.planner.admm_iterations) if scenario.radio.emulate else None
@@ -170,6 +191,8 @@ def _one_pass(scenario: Scenario, me: int, key: SwarmKey | None, items: Sequence
         if cbs is None:
             ke = zenoh.KeyExpr(it.key)
             cbs = routes[it.key] = [cb for expr, cb in transport.data if expr.intersects(ke)]
+        if evict is not None:
+            evict()
         t0 = clock()
         for cb in cbs:
             cb(it.key, it.payload)
@@ -183,10 +206,14 @@ def _one_pass(scenario: Scenario, me: int, key: SwarmKey | None, items: Sequence
 
 def bench_receive(samples: Sequence[RecordedSample], scenario: Scenario, me: int, *,
                   key: SwarmKey | None, repeat: int = 5, lockstep: bool = True,
+                  evict_mb: float = 0.0,
                   progress: Callable[[int, int], None] | None = None) -> ReceiveResult:
-    """Time vehicle ``me``'s receive path on ``samples`` (a recording, in log-time order)."""
+    """Time vehicle ``me``'s receive path on ``samples`` (a recording, in log-time order);
+    with ``evict_mb`` the caches are flushed by reading that many megabytes before each
+    inbound message (untimed)."""
     if repeat < 1:
         raise ConfigError(f"--repeat {repeat}: expected at least 1")
+    evict = _Evictor(evict_mb)
     probe = _CaptureTransport()
     SwarmBus(probe, scenario.swarm_id, me, key=key, subscribe_telemetry=False).start()
     exprs = [e for e, _ in probe.data]
@@ -200,7 +227,8 @@ def bench_receive(samples: Sequence[RecordedSample], scenario: Scenario, me: int
                            messages=inbound)
     best = None
     for k in range(repeat):
-        total, by_kind, counters = _one_pass(scenario, me, key, items, lockstep=lockstep)
+        total, by_kind, counters = _one_pass(scenario, me, key, items, lockstep=lockstep,
+                                             evict=evict)
         result.passes_s.append(total)
         if best is None or total < best:
             best = total
@@ -236,6 +264,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="swarm key file (default: swarm.key beside the recording, if any)")
     p.add_argument("--real-time", action="store_true",
                    help="the flight was not in lockstep (radio delays in wall time)")
+    p.add_argument("--evict-mb", type=float, default=0.0, metavar="MB",
+                   help="read through MB megabytes before each inbound message (untimed), so "
+                        "that each dispatch starts with cold caches as in a live vehicle "
+                        "(32: about this machine's L3; default 0, one message after another)")
     p.add_argument("--json", default=None, help="also write the numbers to this file")
     return p
 
@@ -254,7 +286,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         samples = list(read_recording(args.recording))
         result = bench_receive(
             samples, scenario, args.vehicle, key=key, repeat=args.repeat,
-            lockstep=not args.real_time,
+            lockstep=not args.real_time, evict_mb=args.evict_mb,
             progress=lambda k, n: log.info("pass %d of %d done", k, n))
     except (SwarmError, ValueError) as e:
         sys.stderr.write(f"swarm-bench receive: {e}\n")

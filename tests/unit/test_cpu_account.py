@@ -105,6 +105,7 @@ def test_parts_of_other_threads_come_out_of_other_threads():
     t.join(timeout=5.0)  # before start, on another thread: nothing either
     acc.start()
     acc.measure_shared("publish", c.spend, 0.001)  # on the owner's thread: an own part
+    acc.measure_shared("receive.dispatch", c.spend, 0.003)  # both sides: the two add up
     got = []
 
     def receiver() -> None:
@@ -120,13 +121,15 @@ def test_parts_of_other_threads_come_out_of_other_threads():
     acc.update_done()
     r = acc.report()
     assert got == [None] * 6
-    assert r["parts"] == {"publish": {"calls": 1, "cpu_s": pytest.approx(0.001)}}
+    assert r["parts"]["publish"] == {"calls": 1, "cpu_s": pytest.approx(0.001)}
+    assert r["parts"]["receive.dispatch"] == {"calls": 1, "cpu_s": pytest.approx(0.003)}
     assert r["other_thread_parts"]["receive.dispatch"] == {"calls": 6,
                                                            "cpu_s": pytest.approx(0.012)}
     per = r["per_update_ms"]
-    assert per["receive.dispatch"] == pytest.approx(12.0)
+    assert per["receive.dispatch"] == pytest.approx(15.0)
     assert per["other_threads"] == pytest.approx(8.0)  # 2 x 4 ms outside the part
-    assert per["process"] == pytest.approx(21.0)
+    assert per["control_thread_other"] == pytest.approx(0.0)
+    assert per["process"] == pytest.approx(24.0)
 
 
 def test_not_started_reports_no_update():

@@ -82,6 +82,15 @@ def test_the_inbound_messages_of_one_vehicle_are_timed_and_counted() -> None:
     assert "state" in receive_bench.render(r)
 
 
+def test_cold_caches_change_the_timing_not_the_dispatch() -> None:
+    warm = receive_bench.bench_receive(_flight(), SC, 0, key=KEY, repeat=1)
+    cold = receive_bench.bench_receive(_flight(), SC, 0, key=KEY, repeat=1, evict_mb=1.0)
+    assert cold.counters == warm.counters and cold.messages == warm.messages
+    for bad in (-1.0, float("nan"), 2048.0):
+        with pytest.raises(ConfigError, match="--evict-mb"):
+            receive_bench.bench_receive(_flight(), SC, 0, key=KEY, evict_mb=bad)
+
+
 def test_a_recording_without_messages_to_the_vehicle_is_refused() -> None:
     with pytest.raises(ConfigError, match="no message to vehicle 0"):
         receive_bench.bench_receive(_flight()[:3], SC, 0, key=KEY)

@@ -18,6 +18,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import statistics
 import threading
 import time
 from collections.abc import Callable, Mapping
@@ -44,10 +45,10 @@ class CpuAccount:
     """CPU time of the thread that created it, by named part, from :meth:`start` on.
 
     ``thread_clock`` and ``process_clock`` [s] are injectable for tests; by default the calling
-    thread's and the whole process's CPU clocks. Parts measured on another thread than the
-    owner's are ignored (their CPU is in the process's figure, under ``other_threads``), and a
-    part measured inside another is not counted twice: the outer part is charged only what the
-    inner one did not use.
+    thread's and the whole process's CPU clocks. :meth:`measure` on another thread than the
+    owner's is ignored (its CPU stays in ``other_threads``); :meth:`measure_shared` charges any
+    thread's part. A part measured inside another is not counted twice: the outer part is
+    charged only what the inner one did not use.
     """
 
     def __init__(self, *, thread_clock: Callable[[], float] = time.thread_time,
@@ -63,10 +64,6 @@ class CpuAccount:
         # by its own thread only; the lock guards adding a thread's table
         self._shared: dict[int, dict[str, list[float]]] = {}
         self._shared_lock = threading.Lock()
-
-    @property
-    def started(self) -> bool:
-        return self._t0 is not None
 
     def start(self) -> None:
         """Begin the flight: the parts and the clocks count from now (a second call is
@@ -232,7 +229,6 @@ def median_per_update(reports: list[Mapping[str, Any]]) -> dict[str, float]:
     names = sorted({k for r in flown for k in (r.get("per_update_ms") or {})})
     out: dict[str, float] = {}
     for k in names:
-        vals = sorted(float((r.get("per_update_ms") or {}).get(k) or 0.0) for r in flown)
-        m = len(vals)
-        out[k] = round(vals[m // 2] if m % 2 else 0.5 * (vals[m // 2 - 1] + vals[m // 2]), 4)
+        out[k] = round(statistics.median(float((r.get("per_update_ms") or {}).get(k) or 0.0)
+                                         for r in flown), 4)
     return out

@@ -839,8 +839,11 @@ class SwarmBus:
         def fresh(j: int) -> bool:
             return j in table and table[j].step >= step
 
-        self._wait(lambda: all(fresh(j) or self._lost(cls, j, step) for j in want), timeout_s,
-                   need=lambda: sum(1 for j in want if not (fresh(j) or self._lost(cls, j, step))))
+        def settled(j: int) -> bool:  # come, or will not come
+            return fresh(j) or self._lost(cls, j, step)
+
+        self._wait(lambda: all(map(settled, want)), timeout_s,
+                   need=lambda: sum(1 for j in want if not settled(j)))
         with self._cv:
             got = {j: table[j] for j in want if j in table}
             missed = {j for j in want if not fresh(j)}
@@ -878,15 +881,11 @@ class SwarmBus:
     ) -> tuple[dict, set[int]]:
         want = set(peers)
 
-        def missing() -> int:
-            have = buf.get((step, iteration), {})
-            return sum(1 for j in want if not (j in have or self._lost(cls, j, step, iteration)))
+        def settled(j: int) -> bool:  # come, or will not come
+            return j in buf.get((step, iteration), ()) or self._lost(cls, j, step, iteration)
 
-        def ready() -> bool:
-            have = buf.get((step, iteration), {})
-            return all(j in have or self._lost(cls, j, step, iteration) for j in want)
-
-        self._wait(ready, timeout_s, need=missing)
+        self._wait(lambda: all(map(settled, want)), timeout_s,
+                   need=lambda: sum(1 for j in want if not settled(j)))
         with self._cv:
             have = buf.get((step, iteration), {})
             missed = {j for j in want if j not in have}

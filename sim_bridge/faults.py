@@ -176,6 +176,7 @@ class RunResult:
     reason: str | None  # why it failed; None: success
     summary: Mapping | None = field(default=None, repr=False)
     hostile: Mapping | None = None  # the hostile peer's result (HostileResult.to_dict)
+    overrides: tuple[str, ...] = ()  # the campaign's own --set overrides it was flown with
 
     def flown_to_end(self) -> bool:
         """Whether the mission ended by itself (arrived, failed or timed out in simulated
@@ -218,12 +219,13 @@ def failure_reason(summary: Mapping | None, exit_code: int | None, *, wall_timeo
 
 def mission_options(cell: Cell, seed: int, out: Path, *, mavlink_base: int, zenoh_base: int,
                     wall_timeout_s: float, key_file: Path | None,
-                    router: bool = True) -> LaunchOptions:
-    """The ``swarm-sim launch`` of one mission of ``cell``."""
+                    router: bool = True, extra: Sequence[str] = ()) -> LaunchOptions:
+    """The ``swarm-sim launch`` of one mission of ``cell``; ``extra`` are the campaign's own
+    ``--set`` overrides, applied after the cell's."""
     if cell.keyed and key_file is None:
         raise ValueError(f"cell {cell.name} needs a key file")
     return LaunchOptions(
-        scenario=cell.scenario, overrides=(*COMMON_OVERRIDES, *cell.overrides),
+        scenario=cell.scenario, overrides=(*COMMON_OVERRIDES, *cell.overrides, *extra),
         lockstep=cell.lockstep, out=out, seed=seed, kills=cell.kills, gs_kill=cell.gs_kill,
         wall_timeout_s=wall_timeout_s, report=False, zenoh_base_port=zenoh_base,
         base_port=mavlink_base, key=str(key_file) if cell.keyed else None,
@@ -283,7 +285,7 @@ def fly(cell: Cell, seed: int, out: Path, *, slot: int, opts: FaultsOptions,
     zenoh_base = opts.zenoh_base + 200 * slot
     mission = mission_options(cell, seed, out, mavlink_base=opts.mavlink_base + 20 * slot,
                               zenoh_base=zenoh_base, wall_timeout_s=opts.wall_timeout_s,
-                              key_file=key_file, router=opts.router)
+                              key_file=key_file, router=opts.router, extra=opts.overrides)
     t0 = time.monotonic()
     launch = _spawn([sys.executable, "-m", "sim_bridge.cli", "launch", *mission.to_argv()],
                     out / "launch.log")
@@ -311,7 +313,8 @@ def fly(cell: Cell, seed: int, out: Path, *, slot: int, opts: FaultsOptions,
     reason = failure_reason(summary, launch.returncode, wall_timeout_s=opts.wall_timeout_s,
                             killed_at_cap=killed_at_cap)
     res = RunResult(cell.name, seed, launch.returncode, wall_s, reason, summary,
-                    _read_json(out / "hostile.json") if cell.hostile else None)
+                    _read_json(out / "hostile.json") if cell.hostile else None,
+                    overrides=tuple(opts.overrides))
     (out / "run.json").write_text(json.dumps(res.record(), indent=2))
     return res
 
@@ -329,7 +332,8 @@ def load_run(cell: Cell, folder: Path, *, wall_timeout_s: float) -> RunResult | 
                "reason": failure_reason(summary, None, wall_timeout_s=wall_timeout_s),
                "hostile": _read_json(folder / "hostile.json")}
     return RunResult(cell.name, int(rec["seed"]), rec.get("exit_code"), float(rec["wall_s"]),
-                     rec.get("reason"), summary, rec.get("hostile"))
+                     rec.get("reason"), summary, rec.get("hostile"),
+                     overrides=tuple(rec.get("overrides") or ()))
 
 
 # ---------------------------------------------------------------- a cell's row
@@ -432,7 +436,10 @@ def render_markdown(result: Mapping) -> str:
         "not only the radio's random draws. Cells are in lockstep unless they say real time. A "
         f"mission is capped at {result['wall_timeout_s']:.0f} s of wall time; one that hits the "
         "cap fails. A success is what `swarm-sim launch` calls one: every vehicle not killed "
-        "arrived in formation, and no collision.",
+        "arrived in formation, and no collision."
+        + ("" if not result.get("overrides") else
+           " Every mission of this campaign also flew with "
+           + ", ".join(f"`--set {o}`" for o in result["overrides"]) + "."),
         "",
         "![The cells at a glance](faults.png)",
         "",
@@ -570,6 +577,7 @@ class FaultsOptions:
     hostile: HostileSettings = field(default_factory=HostileSettings)
     baseline: Path | None = None  # faults.json of an earlier campaign, shown beside this one
     router: bool = True  # every mission through its Zenoh router (False: swarm-sim launch --mesh)
+    overrides: tuple[str, ...] = ()  # --set KEY=VALUE for every mission, after the cell's own
 
     def __post_init__(self) -> None:
         if self.seeds < 1:
@@ -635,6 +643,11 @@ def run_campaign(todo: Sequence[Cell], opts: FaultsOptions) -> dict[str, list[Ru
     key_file = None
     if any(c.keyed for c in todo):
         key_file = write_key_file(root / "swarm.key")
+    for c in todo:  # a bad --set is refused before anything flies, not once per mission
+        try:
+            load_scenario(c.scenario, overrides=(*COMMON_OVERRIDES, *c.overrides, *opts.overrides))
+        except ConfigError as e:
+            raise ConfigError(f"--set {' '.join(opts.overrides)} on cell {c.name}: {e}") from e
     missions = [(c, s) for c in todo for s in opts.seed_list]
     results: dict[str, list[RunResult]] = {c.name: [] for c in todo}
     done = 0
@@ -642,7 +655,8 @@ def run_campaign(todo: Sequence[Cell], opts: FaultsOptions) -> dict[str, list[Ru
         kept = []
         for c, s in missions:
             old = load_run(c, root / c.name / f"seed{s}", wall_timeout_s=opts.wall_timeout_s)
-            if old is not None and old.seed == s and old.flown_to_end():
+            if (old is not None and old.seed == s and old.flown_to_end()
+                    and old.overrides == opts.overrides):
                 kept.append((c, s))
                 results[c.name].append(old)
         log.info("--resume: %d of %d missions already flown to their end are kept", len(kept),
@@ -718,6 +732,7 @@ def campaign_result(todo: Sequence[Cell], results: Mapping[str, Sequence[RunResu
         "wall_s": None if wall_s is None else round(wall_s, 1),
         "wall_timeout_s": opts.wall_timeout_s,
         "common_overrides": list(COMMON_OVERRIDES),
+        "overrides": list(opts.overrides),
         "hostile": asdict(opts.hostile),
         "cells": [cell_row(c, results[c.name]) for c in todo if c.name in results],
         "baseline": None if opts.baseline is None else baseline_summary(opts.baseline),
@@ -760,6 +775,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mesh", action="store_true",
                    help="fly every mission as a mesh of peers (swarm-sim launch --mesh), not "
                         "through the run's Zenoh router")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a scenario field in every mission, after the cell's own "
+                        "(repeatable), e.g. --set planner.burst_receive=true")
     return p
 
 
@@ -771,7 +789,7 @@ def parse_options(argv: Sequence[str]) -> tuple[FaultsOptions, bool]:
         cells=tuple(c.strip() for c in a.cells.split(",") if c.strip()), quick=a.quick,
         render_only=a.render_only, resume=a.resume, wall_timeout_s=a.wall_timeout, mavlink_base=a.mavlink_base,
         zenoh_base=a.zenoh_base, baseline=Path(a.baseline) if a.baseline else None,
-        router=not a.mesh, hostile=HostileSettings(rate_hz=a.hostile_rate, duration_s=a.hostile_duration))
+        router=not a.mesh, overrides=tuple(a.overrides), hostile=HostileSettings(rate_hz=a.hostile_rate, duration_s=a.hostile_duration))
     return opts, bool(a.list)
 
 

@@ -43,7 +43,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from onboard.errors import ConfigError
-from onboard.scenario import load_scenario
+from onboard.scenario import load_scenario, scenario_from_toml
 from sim_bridge.launcher import LaunchOptions
 
 log = logging.getLogger(__name__)
@@ -232,14 +232,15 @@ def cpu_parts(by_part: Mapping) -> dict[str, float] | None:
     return out
 
 
-def planner_cpu_ms(scenario_path: Path, steps: int = PLANNER_STEPS) -> float:
+def planner_cpu_ms(scenario_path: Path, steps: int = PLANNER_STEPS,
+                   overrides: Sequence[str] = ()) -> float:
     """The planner's own CPU per vehicle and control update [ms]: the mission's vehicles flown
     in this process by :class:`~onboard.planner.harness.Harness` (the same AgentCore as an
     onboard process, without transport, MAVLink or other processes) for ``steps`` updates;
     process CPU time, so robust to other load on the machine."""
     from onboard.planner.harness import Harness
 
-    sc = load_scenario(str(scenario_path))
+    sc = load_scenario(str(scenario_path), overrides=overrides)
     h = Harness(sc)
     t0 = time.process_time()
     res = h.run(steps, stop_on_arrival=False)
@@ -293,7 +294,10 @@ def render_markdown(result: Mapping) -> str:
         f"Written by `{result['command']}` on {result['date']} ({result['machine']}); "
         "every size a lockstep mission of the `swarm` family (sim_bridge/scale.py: formation "
         f"radius growing with N, slots {SLOT_SPACING_M} m apart, a wide corridor and two "
-        f"radio-blocking towers), seed {result['seed']}, one mission at a time.",
+        f"radio-blocking towers), seed {result['seed']}, one mission at a time."
+        + ("" if not result.get("overrides") else
+           " Every size flew with " + ", ".join(f"`--set {o}`" for o in result["overrides"])
+           + " (the planner in process too)."),
         "",
         "The machine is shared with other work while these run: the real-time factors and "
         "cores are measured under that load; the CPU-time figures (user + system time of each "
@@ -389,6 +393,7 @@ class ScaleOptions:
     render_only: bool = False
     router: bool = True  # each run through its Zenoh router (False: swarm-sim launch --mesh)
     notes: tuple[str, ...] = ()  # written under the table (what the numbers do not say)
+    overrides: tuple[str, ...] = ()  # --set KEY=VALUE for every size's mission and planner
 
     def __post_init__(self) -> None:
         if not self.counts or not all(isinstance(n, int) and 2 <= n <= 99 for n in self.counts):
@@ -422,6 +427,15 @@ def _last_progress(log_path: Path) -> str:
     return ""
 
 
+def size_launch(toml: Path, out: Path, opts: ScaleOptions) -> LaunchOptions:
+    """The ``swarm-sim launch`` of one size: its scenario file, lockstep, the options' ports,
+    router and ``--set`` overrides."""
+    return LaunchOptions(scenario=str(toml), lockstep=True, out=out, seed=opts.seed,
+                         wall_timeout_s=opts.wall_timeout_s, report=False,
+                         zenoh_base_port=opts.zenoh_base, base_port=opts.mavlink_base,
+                         log_level="INFO", router=opts.router, overrides=opts.overrides)
+
+
 def fly_size(n: int, opts: ScaleOptions) -> tuple[dict | None, float]:
     """Fly the ``swarm`` mission of ``n`` vehicles into RUNS/n<N>; (summary or None, wall s)."""
     out = opts.run_root / f"n{n}"
@@ -429,10 +443,7 @@ def fly_size(n: int, opts: ScaleOptions) -> tuple[dict | None, float]:
     for stale in ("summary.json", "ground_truth.csv"):
         (out / stale).unlink(missing_ok=True)
     toml = write_swarm_scenario(n, out / f"swarm-{n}.toml", seed=opts.seed)
-    launch = LaunchOptions(scenario=str(toml), lockstep=True, out=out, seed=opts.seed,
-                           wall_timeout_s=opts.wall_timeout_s, report=False,
-                           zenoh_base_port=opts.zenoh_base, base_port=opts.mavlink_base,
-                           log_level="INFO", router=opts.router)
+    launch = size_launch(toml, out, opts)
     argv = [sys.executable, "-m", "sim_bridge.cli", "launch", *launch.to_argv()]
     t0 = time.monotonic()
     with open(out / "launch.log", "wb") as fh:
@@ -479,6 +490,7 @@ def scale_result(opts: ScaleOptions, flown: Mapping[int, Flown], *, command: str
         "sizes": sizes,
         "missing": [n for n in opts.counts if flown.get(n, (None, 0.0, None))[0] is None],
         "notes": list(opts.notes),
+        "overrides": list(opts.overrides),
     }
     ref = next((r for r in sizes if r["n"] == 12), sizes[0] if sizes else None)
     top = sizes[-1] if sizes else None
@@ -498,6 +510,10 @@ def _read_float(path: Path) -> float | None:
 
 def run_scale(opts: ScaleOptions, *, command: str = "swarm-bench scale") -> dict:
     flown: dict[int, Flown] = {}
+    if opts.overrides and not opts.render_only:  # refused before anything flies
+        text = swarm_scenario(opts.counts[0], seed=opts.seed)
+        scenario_from_toml(text, source=f"swarm scenario of {opts.counts[0]}",
+                           overrides=opts.overrides)
     t0 = time.monotonic()
     for k, n in enumerate(opts.counts):
         folder = opts.run_root / f"n{n}"
@@ -515,7 +531,7 @@ def run_scale(opts: ScaleOptions, *, command: str = "swarm-bench scale") -> dict
             log.error("N = %d: no summary.json (see %s)", n, folder / "launch.log")
             continue
         log.info("N = %d: the planner's own CPU, %d updates in process", n, PLANNER_STEPS)
-        planner_ms = planner_cpu_ms(folder / f"swarm-{n}.toml")
+        planner_ms = planner_cpu_ms(folder / f"swarm-{n}.toml", overrides=opts.overrides)
         (folder / "planner_cpu_ms.txt").write_text(f"{planner_ms:.3f}\n")
         flown[n] = (summary, wall_s, planner_ms)
         row = size_row(n, summary, wall_s=wall_s, planner_cpu_ms=planner_ms)
@@ -557,6 +573,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="rebuild the documents from the run folders")
     p.add_argument("--note", action="append", default=[],
                    help="a paragraph written under the table (repeatable)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a scenario field for every size (repeatable), e.g. "
+                        "--set planner.burst_receive=true")
     p.add_argument("--write-scenario", type=int, default=None, metavar="N",
                    help="print the swarm scenario of N vehicles (TOML) and exit")
     return p
@@ -573,7 +592,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                             runs=Path(args.runs) if args.runs else None,
                             wall_timeout_s=args.wall_timeout, mavlink_base=args.mavlink_base,
                             zenoh_base=args.zenoh_base, render_only=args.render_only,
-                            router=not args.mesh, notes=tuple(args.note))
+                            router=not args.mesh, notes=tuple(args.note),
+                            overrides=tuple(args.overrides))
         words = list(argv if argv is not None else sys.argv[1:])
         shown = [w for k, w in enumerate(words)  # the notes are printed on their own
                  if w != "--note" and not (k > 0 and words[k - 1] == "--note")]

@@ -324,3 +324,49 @@ def test_resume_flies_only_the_missions_not_flown_to_their_end(tmp_path, monkeyp
                         faults.FaultsOptions(out=tmp_path / "docs", runs=runs, seeds=2, jobs=1))
     assert sorted(flown) == [("tower-kill1", 0), ("tower-kill1", 1)]
     assert faults.parse_options(["--resume"])[0].resume
+
+
+def test_set_overrides_every_mission_after_the_cells_own_and_is_recorded(tmp_path, monkeypatch):
+    opts = faults.parse_options(["--set", "planner.burst_receive=true",
+                                 "--set", "planner.max_iterations=4"])[0]
+    assert opts.overrides == ("planner.burst_receive=true", "planner.max_iterations=4")
+    cell = _cell("tower-transport1")
+    m = faults.mission_options(cell, 0, Path("/tmp/x"), mavlink_base=23000, zenoh_base=24000,
+                               wall_timeout_s=300.0, key_file=None, extra=opts.overrides)
+    assert m.overrides == (*faults.COMMON_OVERRIDES, *cell.overrides, *opts.overrides)
+    argv = m.to_argv()
+    assert argv[argv.index("planner.burst_receive=true") - 1] == "--set"
+    # a key no scenario has is refused before anything flies, naming the key
+    monkeypatch.setattr(faults, "ephemeral_port_range", lambda: None)
+    flown = []
+    monkeypatch.setattr(faults, "fly", lambda *a, **kw: flown.append(a))
+    bad = faults.FaultsOptions(out=tmp_path / "docs", runs=tmp_path / "runs", seeds=1, jobs=1,
+                               overrides=("planner.no_such_key=1",))
+    with pytest.raises(ConfigError, match="no_such_key"):
+        faults.run_campaign(faults.select_cells(["tower-loss0"]), bad)
+    assert flown == []
+    # --resume keeps only the missions flown with the same overrides
+    runs = tmp_path / "runs2"
+    folder = runs / "tower-loss0" / "seed0"
+    folder.mkdir(parents=True)
+    old = _run("tower-loss0", 0, _summary())
+    (folder / "summary.json").write_text(json.dumps(old.summary))
+    (folder / "run.json").write_text(json.dumps(old.record()))
+    assert faults.load_run(_cell("tower-loss0"), folder, wall_timeout_s=300.0).overrides == ()
+    refly = []
+
+    def fake_fly(cell, seed, out, **kw):
+        refly.append((cell.name, seed, kw["opts"].overrides))
+        return faults.RunResult(cell.name, seed, 0, 1.0, None, _summary(),
+                                overrides=kw["opts"].overrides)
+
+    monkeypatch.setattr(faults, "fly", fake_fly)
+    burst = faults.FaultsOptions(out=tmp_path / "docs", runs=runs, seeds=1, jobs=1, resume=True,
+                                 overrides=("planner.burst_receive=true",))
+    results = faults.run_campaign(faults.select_cells(["tower-loss0"]), burst)
+    assert refly == [("tower-loss0", 0, ("planner.burst_receive=true",))]
+    doc = faults.campaign_result(faults.select_cells(["tower-loss0"]), results, opts=burst,
+                                 command="swarm-bench faults --set planner.burst_receive=true",
+                                 wall_s=1.0)
+    assert doc["overrides"] == ["planner.burst_receive=true"]
+    assert "`--set planner.burst_receive=true`" in faults.render_markdown(doc)

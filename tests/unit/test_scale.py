@@ -110,3 +110,21 @@ def test_options_are_validated():
         scale.ScaleOptions(counts=())
     with pytest.raises(ConfigError):
         scale.ScaleOptions(counts=(6,), wall_timeout_s=0.0)
+
+
+def test_set_overrides_every_size_and_a_bad_one_is_refused_first(tmp_path, monkeypatch):
+    args = scale.build_parser().parse_args(["--set", "planner.burst_receive=true"])
+    assert args.overrides == ["planner.burst_receive=true"]
+    opts = scale.ScaleOptions(counts=(6,), out=tmp_path, overrides=("planner.burst_receive=true",))
+    launch = scale.size_launch(tmp_path / "swarm-6.toml", tmp_path, opts)
+    argv = launch.to_argv()
+    assert argv[argv.index("planner.burst_receive=true") - 1] == "--set" and launch.lockstep
+    result = scale.scale_result(opts, {6: (_summary(6), 20.0, 5.0)}, command="swarm-bench scale")
+    assert result["overrides"] == ["planner.burst_receive=true"]
+    assert "`--set planner.burst_receive=true`" in scale.render_markdown(result)
+    flown = []
+    monkeypatch.setattr(scale, "fly_size", lambda *a, **kw: flown.append(a))
+    bad = scale.ScaleOptions(counts=(6,), out=tmp_path, overrides=("planner.no_such_key=1",))
+    with pytest.raises(ConfigError, match="no_such_key"):
+        scale.run_scale(bad)
+    assert flown == []

@@ -82,6 +82,18 @@ Flavour = Literal["px4", "ardupilot", "unknown"]
 # (10) and yaw rate (11); use vx, vy, vz.
 VELOCITY_ONLY_TYPE_MASK = 0x0DC7
 
+# streams both autopilots send by default and this link never reads: silenced on it by
+# Autopilot.request_rates (SET_MESSAGE_INTERVAL -1), so that they cost neither the autopilot's
+# link nor the companion's CPU; GLOBAL_POSITION_INT (home's altitude only) is slowed down
+QUIET_STREAMS = (
+    mavlink.MAVLINK_MSG_ID_ATTITUDE,
+    mavlink.MAVLINK_MSG_ID_GPS_RAW_INT,
+    mavlink.MAVLINK_MSG_ID_SYS_STATUS,
+)
+GLOBAL_POSITION_HZ = 1.0
+QUIET_RETRY_S = 5.0  # a stream still arriving this long after it was asked to stop: ask again
+QUIET_ASKS = 3
+
 # PX4 custom_mode: main mode in bits 16-23, sub mode in bits 24-31.
 PX4_MAIN_MODES = {
     1: "MANUAL",
@@ -450,6 +462,9 @@ class Autopilot:
         self._last_position: LocalPosition | None = None
         self._last_time_boot_ms = 0
         self._interval_cmds: dict[int, float] = {}  # message id -> hz asked with SET_MESSAGE_INTERVAL
+        self._quiet = False  # request_rates(quiet=True): streams not read are turned off
+        # message id -> (asks, wall time of the last) to stop or slow a stream on this link
+        self._quieted: dict[int, tuple[int, float]] = {}
         self._fallback_streams_sent = False
 
         # our side
@@ -545,8 +560,17 @@ class Autopilot:
         self.send_heartbeat_if_due()
         return self._info
 
-    def request_rates(self, position_hz: float = 50.0) -> None:
+    def request_rates(self, position_hz: float = 50.0, *, quiet: bool = True) -> None:
         """Ask for LOCAL_POSITION_NED at ``position_hz`` and EXTENDED_SYS_STATE at 2 Hz.
+
+        ``quiet``: from now on, the first message of a stream this link does not read
+        (:data:`QUIET_STREAMS`: ATTITUDE, GPS_RAW_INT, SYS_STATUS) turns that stream off
+        (interval -1), and the first GLOBAL_POSITION_INT, read only for home's altitude, slows it
+        to :data:`GLOBAL_POSITION_HZ`. Only streams that do arrive are asked about, so an
+        autopilot is never asked to change one it does not send. Every message that arrives
+        wakes the control thread and is parsed in Python; on this simulator the three are about
+        a quarter of what the autopilot sends, and a PX4 in Onboard mode streams more. The
+        intervals apply to this link only.
 
         MAV_CMD_SET_MESSAGE_INTERVAL (param1 message id, param2 interval [us]); the ACK is handled
         as it arrives: an ArduPilot that refuses gets REQUEST_DATA_STREAM (POSITION and
@@ -563,7 +587,9 @@ class Autopilot:
             self._send_command(
                 mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, float(msg_id), 1e6 / hz
             )
-        log.info("requested LOCAL_POSITION_NED at %.0f Hz", position_hz)
+        self._quiet = quiet
+        log.info("requested LOCAL_POSITION_NED at %.0f Hz%s", position_hz,
+                 "; streams this link does not read are turned off as they arrive" if quiet else "")
 
     # ------------------------------------------------------------ taking control
 
@@ -1162,6 +1188,7 @@ class Autopilot:
         elif mtype == "GLOBAL_POSITION_INT":
             if msg.alt != 0 or msg.relative_alt != 0:
                 self._home_amsl_m = (int(msg.alt) - int(msg.relative_alt)) / 1000.0
+            self._quiet_down(msg.get_msgId(), 1e6 / GLOBAL_POSITION_HZ)
         elif mtype == "SYSTEM_TIME":
             self._last_time_boot_ms = int(msg.time_boot_ms)
         elif mtype == "GPS_GLOBAL_ORIGIN":
@@ -1173,7 +1200,23 @@ class Autopilot:
                             (float(msg.x), float(msg.y), float(msg.z)), "HOME_POSITION")
         else:
             self.counters["ignored"] += 1
+            if msg.get_msgId() in QUIET_STREAMS:
+                self._quiet_down(msg.get_msgId(), -1.0)
         return False
+
+    def _quiet_down(self, msg_id: int, interval_us: float) -> None:
+        """With ``quiet`` on: SET_MESSAGE_INTERVAL to ``interval_us`` (-1: off) for a stream
+        that arrives and is not (or seldom) read; asked again if it still arrives
+        QUIET_RETRY_S later (the command or its effect lost), at most QUIET_ASKS times (a
+        slowed stream, which goes on arriving, once)."""
+        if not self._quiet:
+            return
+        asks, last = self._quieted.get(msg_id, (0, -math.inf))
+        now = self._clock()
+        if asks >= (QUIET_ASKS if interval_us < 0 else 1) or now - last < QUIET_RETRY_S:
+            return
+        self._quieted[msg_id] = (asks + 1, now)
+        self._send_command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, float(msg_id), interval_us)
 
     def _on_heartbeat(self, msg: Any, src_sys: int, src_comp: int) -> bool:
         if self._info is None:

@@ -482,3 +482,27 @@ def test_telemetry_log_is_readable_by_pymavlink(rig, tmp_path):
     assert types.get("SET_POSITION_TARGET_LOCAL_NED", 0) >= 10
     assert types.get("COMMAND_LONG", 0) >= 2
     assert types.get("COMMAND_ACK", 0) >= 2
+
+
+def test_request_rates_silences_the_streams_the_link_does_not_read(rig, caplog):
+    """ATTITUDE, GPS_RAW_INT and SYS_STATUS (10 + 2 + 1 Hz from the simulator, never read) are
+    turned off on this link as they arrive, and no refusal comes back; quiet=False leaves them
+    on."""
+    caplog.set_level(logging.WARNING, logger="onboard.mavlink_adapter")
+    ignored = {}
+    for quiet in (True, False):
+        r = rig("px4")
+        ap = r.ap
+        ap.connect(5.0)
+        ap.request_rates(50.0, quiet=quiet)
+        ap.start_control(timeout_s=10.0, prestream_s=0.3)
+        fly(ap, [0.0, 0.0], sim_s=0.5)  # the new intervals take effect
+        before = ap.counters["ignored"]
+        fly(ap, [0.5, 0.0], sim_s=3.0)
+        ignored[quiet] = ap.counters["ignored"] - before
+        assert ap.status().in_control
+        r.close()
+    # left: HOME_POSITION and GPS_GLOBAL_ORIGIN (0.5 and 0.1 Hz), unread without a mission origin
+    assert ignored[True] <= 3
+    assert ignored[False] >= 30
+    assert "refused" not in caplog.text

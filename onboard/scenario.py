@@ -130,8 +130,9 @@ class PlannerConfig:
     duals_in_state: bool = False
     # true: the vehicle's transport threads only queue its states and ADMM messages, and a wait
     # handles them in one burst once all it misses may be in (SwarmBus burst): a message
-    # handled alone costs about five times one handled right after another (docs/scale.md)
-    burst_receive: bool = False
+    # handled alone costs about five times one handled right after another (docs/scale.md);
+    # false: each message is handled on the transport thread as it arrives
+    burst_receive: bool = True
     backend: str = "qp"  # "qp" | "ipopt"
     qp_solver: str = "piqp"
     hyperplane_updates: int = 1  # QP re-linearisations per prediction

@@ -326,6 +326,10 @@ def render_markdown(result: Mapping) -> str:
     if flat:
         lines += ["", f"CPU per vehicle and update at N = {flat['n']} is {flat['ratio']:.2f}x "
                   f"the figure at N = {flat['ref_n']}."]
+        if flat.get("per_prediction") is not None:
+            lines[-1] += (f" In units of each flight's own prediction CPU (nearly the same work "
+                          f"at every size, so a gauge of the machine's speed during that "
+                          f"flight): {flat['per_prediction']:.2f}x.")
     missing = result.get("missing") or []
     if missing:
         lines += ["", "Not flown (no result): " + ", ".join(f"N = {n}" for n in missing) + "."]
@@ -498,7 +502,26 @@ def scale_result(opts: ScaleOptions, flown: Mapping[int, Flown], *, command: str
             and ref["cpu_ms_per_update"] and top["cpu_ms_per_update"]):
         result["cpu_growth"] = {"n": top["n"], "ref_n": ref["n"],
                                 "ratio": top["cpu_ms_per_update"] / ref["cpu_ms_per_update"]}
+        per = per_prediction_growth(ref, top)
+        if per is not None:
+            result["cpu_growth"]["per_prediction"] = per
     return result
+
+
+PREDICTION_PART = CPU_GROUPS[0][0]
+
+
+def per_prediction_growth(ref: Mapping, top: Mapping) -> float | None:
+    """``top``'s process CPU over its own in-flight prediction CPU, against the same for
+    ``ref`` (size rows with ``cpu_by_part_ms``); None without both. The prediction is nearly
+    the same work at every size, so the ratio gauges each flight against the machine's speed
+    during that flight, which on a shared machine drifts within one campaign (pure)."""
+    parts = [r.get("cpu_by_part_ms") or {} for r in (ref, top)]
+    vals = [(p.get("process"), p.get(PREDICTION_PART)) for p in parts]
+    if not all(proc and pred for proc, pred in vals):
+        return None
+    (ref_proc, ref_pred), (top_proc, top_pred) = vals
+    return (top_proc / top_pred) / (ref_proc / ref_pred)
 
 
 def _read_float(path: Path) -> float | None:

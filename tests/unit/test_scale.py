@@ -128,3 +128,21 @@ def test_set_overrides_every_size_and_a_bad_one_is_refused_first(tmp_path, monke
     with pytest.raises(ConfigError, match="no_such_key"):
         scale.run_scale(bad)
     assert flown == []
+
+
+def test_growth_in_units_of_each_flights_own_prediction():
+    """A machine 1.25x slower during the 12-vehicle flight: its prediction and everything else
+    cost 1.25x, the raw ratio shrinks, the ratio per prediction does not."""
+    opts = scale.ScaleOptions(counts=(12, 48))
+    parts = {12: {"core.predict": 5.0, "other_threads": 5.0, "process": 25.0},
+             48: {"core.predict": 4.0, "other_threads": 13.0, "process": 40.0}}
+    flown = {n: (dict(_summary(n), cpu_by_part={"vehicles": n, "median_ms_per_update": p}),
+                 50.0, 6.0) for n, p in parts.items()}
+    result = scale.scale_result(opts, flown, command="swarm-bench scale --counts 12,48")
+    growth = result["cpu_growth"]
+    assert growth["ratio"] == pytest.approx(1.0)  # /proc's figure: _summary's 2 CPU-s each
+    assert growth["per_prediction"] == pytest.approx((40.0 / 4.0) / (25.0 / 5.0))
+    assert "In units of each flight's own prediction CPU" in scale.render_markdown(result)
+    no_parts = scale.scale_result(opts, {n: (_summary(n), 50.0, 6.0) for n in parts},
+                                  command="swarm-bench scale")
+    assert "per_prediction" not in no_parts["cpu_growth"]

@@ -41,6 +41,16 @@ class CpuPart:
     cpu_s: float
 
 
+def _charge(table: dict[str, list[float]], part: str, cpu_s: float, calls: int = 1) -> None:
+    """Add ``calls`` calls and ``cpu_s`` seconds to ``part``'s [calls, CPU s] in ``table``."""
+    entry = table.get(part)
+    if entry is None:
+        table[part] = [calls, cpu_s]
+    else:
+        entry[0] += calls
+        entry[1] += cpu_s
+
+
 class CpuAccount:
     """CPU time of the thread that created it, by named part, from :meth:`start` on.
 
@@ -92,12 +102,7 @@ class CpuAccount:
             inner = self._depth_inner_s.pop()
             if self._depth_inner_s:
                 self._depth_inner_s[-1] += used
-            entry = self._parts.get(part)
-            if entry is None:
-                self._parts[part] = [1, used - inner]
-            else:
-                entry[0] += 1
-                entry[1] += used - inner
+            _charge(self._parts, part, used - inner)
 
     def measure_shared(self, part: str, fn: Callable[..., _R], *args: Any, **kwargs: Any) -> _R:
         """``fn(*args, **kwargs)`` on any thread, its CPU on that thread charged to ``part``
@@ -117,13 +122,7 @@ class CpuAccount:
         try:
             return fn(*args, **kwargs)
         finally:
-            used = clock() - t0
-            entry = table.get(part)
-            if entry is None:
-                table[part] = [1, used]
-            else:
-                entry[0] += 1
-                entry[1] += used
+            _charge(table, part, clock() - t0)
 
     def parts(self) -> dict[str, CpuPart]:
         return {k: CpuPart(int(v[0]), float(v[1])) for k, v in self._parts.items()}
@@ -135,9 +134,7 @@ class CpuAccount:
         out: dict[str, list[float]] = {}
         for table in tables:
             for k, (calls, cpu_s) in list(table.items()):
-                e = out.setdefault(k, [0, 0.0])
-                e[0] += calls
-                e[1] += cpu_s
+                _charge(out, k, cpu_s, calls)
         return {k: CpuPart(int(v[0]), float(v[1])) for k, v in out.items()}
 
     def report(self) -> dict[str, Any]:
@@ -161,9 +158,7 @@ class CpuAccount:
 
         # a part measured on both (the dispatch, by the waits' drains and the transport's
         # threads) adds up
-        both = {k: (parts[k].cpu_s if k in parts else 0.0) + (shared[k].cpu_s if k in shared
-                                                              else 0.0)
-                for k in {*parts, *shared}}
+        both = {k: sum(p[k].cpu_s for p in (parts, shared) if k in p) for k in {*parts, *shared}}
         per_update = {k: per_update_ms(v) for k, v in sorted(both.items())}
         per_update["control_thread_other"] = per_update_ms(max(0.0, thread_s - in_parts))
         per_update["other_threads"] = per_update_ms(max(0.0, process_s - thread_s - in_shared))

@@ -1200,8 +1200,9 @@ class Autopilot:
                             (float(msg.x), float(msg.y), float(msg.z)), "HOME_POSITION")
         else:
             self.counters["ignored"] += 1
-            if msg.get_msgId() in QUIET_STREAMS:
-                self._quiet_down(msg.get_msgId(), -1.0)
+            msg_id = msg.get_msgId()
+            if msg_id in QUIET_STREAMS:
+                self._quiet_down(msg_id, -1.0)
         return False
 
     def _quiet_down(self, msg_id: int, interval_us: float) -> None:

@@ -643,7 +643,7 @@ def run_campaign(todo: Sequence[Cell], opts: FaultsOptions) -> dict[str, list[Ru
     key_file = None
     if any(c.keyed for c in todo):
         key_file = write_key_file(root / "swarm.key")
-    for c in todo:  # a bad --set is refused before anything flies, not once per mission
+    for c in todo if opts.overrides else ():  # a bad --set is refused before anything flies
         try:
             load_scenario(c.scenario, overrides=(*COMMON_OVERRIDES, *c.overrides, *opts.overrides))
         except ConfigError as e:

@@ -946,10 +946,19 @@ class SwarmBus:
             return bool(predicate())
 
 
+_QUEUED_KINDS = frozenset((wire.KIND_STATE, wire.KIND_ADMM_X, wire.KIND_ADMM_DUALS))
+
+
 def _queued_kind(key: str) -> bool:
     """A key whose messages a vehicle waits for in rounds (its states and the ADMM messages),
-    which burst handling queues; anything else (world, assignments, commands) goes at once."""
-    return key.endswith("/state") or "/admm/" in key
+    which burst handling queues; anything else (world, assignments, commands, a key that does
+    not parse) goes at once. ``wire.parse_key`` keeps the keys it parsed, so the dispatch's
+    own parse of the same key is a lookup."""
+    try:
+        parsed = wire.parse_key(key)
+    except DecodeError:
+        return False
+    return parsed.kind in _QUEUED_KINDS and not parsed.between
 
 
 COUNTER_GROUPS = ("malformed", "rejected_auth", "dropped_link", "radio")

@@ -777,7 +777,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "through the run's Zenoh router")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a scenario field in every mission, after the cell's own "
-                        "(repeatable), e.g. --set planner.burst_receive=false")
+                        "(repeatable), e.g. --set planner.burst_receive=true")
     return p
 
 

@@ -131,9 +131,8 @@ class PlannerConfig:
     # true: the vehicle's transport threads only queue its states and ADMM messages, and a wait
     # handles them in one burst once all it misses may be in (SwarmBus burst): a message
     # handled alone costs about five times one handled right after another (docs/scale.md);
-    # false: each message is handled on the transport thread as it arrives. Off by default:
-    # in CI one lossless lockstep `tower` flight stalled 3 s once with it (until the resend)
-    burst_receive: bool = False
+    # false: each message is handled on the transport thread as it arrives
+    burst_receive: bool = True
     backend: str = "qp"  # "qp" | "ipopt"
     qp_solver: str = "piqp"
     hyperplane_updates: int = 1  # QP re-linearisations per prediction

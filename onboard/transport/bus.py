@@ -136,6 +136,7 @@ class SwarmBus:
         self._drain_lock = threading.Lock()
         self._drain_needs: dict[int, Callable[[], int] | None] = {}
         self._drain_at: float = math.inf
+        self._draining = False  # a drain in progress (set under _drain_lock, cleared under _cv)
         # the waits in progress: their predicate, or None for a caller's own (see _wake)
         self._waiters: dict[int, Callable[[], bool] | None] = {}
         self._waiter_ids = itertools.count()
@@ -391,20 +392,37 @@ class SwarmBus:
         """Handle every queued message, in arrival order, one drain at a time. A message that
         arrives alone finds the dispatch's code and data out of the caches and costs about five
         times one handled right after another (docs/scale.md): a round's messages handled
-        together cost the cold start once."""
+        together cost the cold start once.
+
+        Once the queue is empty the waits' counts are taken again (they now miss fewer); if
+        what came meanwhile is already that many, the drain goes on. A message queued between
+        the last batch and that count found the old, higher count and started no drain: the
+        check is what hands it on (without it the wait slept to its deadline)."""
         with self._drain_lock:
-            drained = False
-            while True:
-                with self._inbox_lock:
-                    if not self._inbox:
-                        break
-                    batch, self._inbox = self._inbox, []
+            self._draining = True
+            try:
+                self._drain_all()
+            finally:
+                self._draining = False
+
+    def _drain_all(self) -> None:
+        """:meth:`_drain`'s loop, with ``_drain_lock`` held."""
+        drained = False
+        while True:
+            with self._inbox_lock:
+                batch = self._inbox
+                if batch:
+                    self._inbox = []
+            if batch:
                 for key, payload in batch:
                     self._dispatch(key, payload)
                 drained = True
-            if drained:  # the waits now miss fewer: the next drain comes sooner
-                with self._cv:
-                    self._set_need(None, None)
+                continue
+            with self._cv:
+                if not drained or not self._set_need(None, None):
+                    self._draining = False  # under _cv: see _wake
+                    return
+            drained = False
 
     def _set_need(self, token: int | None, need: Callable[[], int] | None, *,
                   done: bool = False) -> bool:
@@ -787,6 +805,12 @@ class SwarmBus:
             if done:
                 self._cv.notify_all()
                 return
+        # a change outside a drain (a message that is not queued, a peer gone, a held message
+        # released) may settle what a wait counted as missing: count again, and if the queue
+        # already holds that many, wake the waiter to drain it (a drain counts at its end)
+        if (self.burst and self._inbox and not self._draining
+                and self._set_need(None, None)):
+            self._cv.notify_all()
 
     def _wait(self, ready: Callable[[], bool], timeout_s: float, *, own: bool = True,
               need: Callable[[], int] | None = None) -> None:

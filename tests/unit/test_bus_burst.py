@@ -109,3 +109,44 @@ def test_world_and_assignments_are_not_queued_and_close_drops_the_queue() -> Non
     peers[1].publish(_state(1, 2))
     me.close()
     assert me.counters["received"] == 1  # the world; the queued state went with the bus
+
+
+def test_a_peer_gone_while_its_fellow_is_queued_ends_the_wait_at_once() -> None:
+    """Two missing; the first one's state is queued (one of two: no drain), then the other
+    peer's process goes. The count falls to one outside any drain: the queued state must be
+    handled then, not at the deadline."""
+    me, peers = _setup()
+    timer = _later(0.05, (peers[1], _state(1, 4)))
+    gone = threading.Timer(0.15, me._on_alive, args=(wire.key_alive("s", 2), False))
+    gone.start()
+    t0 = time.monotonic()
+    got, missed = me.wait_states(4, {1, 2}, 10.0)
+    assert set(got) == {1} and missed == {2}
+    assert time.monotonic() - t0 < 2.0
+    timer.join()
+    gone.join()
+
+
+def test_a_message_queued_as_a_drain_ends_is_handled_by_that_drain() -> None:
+    """The race of a message queued after a drain's last batch but before the counts are taken
+    again: it saw the old count (two) and started nothing. The drain's own recount must hand it
+    on; the wait would otherwise sleep to its deadline."""
+    me, peers = _setup()
+    sneaked = threading.Event()
+    real_set_need = me._set_need
+
+    def set_need(token, need, *, done=False):  # the drain's recount: sneak one in first
+        if token is None and not sneaked.is_set():
+            sneaked.set()
+            peers[2].publish(_x(2, 6, 0))  # queued, with the old count of two: no drain
+            assert me._inbox, "the message should wait in the queue"
+        return real_set_need(token, need, done=done)
+
+    me._set_need = set_need  # type: ignore[method-assign]
+    timer = _later(0.05, (peers[1], _x(1, 6, 0)), (peers[3], _duals(3, 6, 0)))
+    t0 = time.monotonic()
+    got, missed = me.wait_admm_x(6, 0, {1, 2}, 10.0)
+    assert sneaked.is_set()
+    assert set(got) == {1, 2} and not missed
+    assert time.monotonic() - t0 < 2.0
+    timer.join()

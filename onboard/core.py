@@ -345,6 +345,11 @@ class AgentCore:
         self.radio_held = False
         self.heard_share = HeardShare()
         self._newest_state_t: dict[int, float] = {}  # the newest state's t_s of each vehicle
+        # a radio dead from the start (see _unheard_at_start): the first update's time, the
+        # vehicles ever seen alive, and where the mission starts each vehicle [m]
+        self._first_t_s: float | None = None
+        self._ever_alive: set[int] = set()
+        self._start_m = self.scenario.start_positions()
         self.landing = False  # land: the driver hands over to the autopilot's land mode
         self.hold_point_m: np.ndarray | None = None
         # while held: j -> (own hold point - j's), the formation the vehicles brake into
@@ -465,8 +470,14 @@ class AgentCore:
             self.health &= ~wire.HEALTH_NO_WORLD
         # judged on what this vehicle knew before this update's states
         memory_s = RADIO_WINDOW_STEPS * self.cfg.ts_s
-        expected = ({j for j in u.alive_raw if self._in_reach(u, j, memory_s)}
-                    if self.cfg.radio_hold_share > 0.0 else set())
+        self._ever_alive |= u.alive_raw
+        if self._first_t_s is None:
+            self._first_t_s = u.t_s
+        expected = set()
+        if self.cfg.radio_hold_share > 0.0:
+            expected = {j for j in u.alive_raw if self._in_reach(u, j, memory_s)}
+            if u.t_s - self._first_t_s <= memory_s:
+                expected |= self._unheard_at_start(u)
         for j in used:
             if states[j].t_s >= self.heard_at.get(j, -np.inf):
                 self.last_positions[j] = np.asarray(states[j].pos_m, dtype=float)
@@ -798,6 +809,26 @@ class AgentCore:
                       float(where[1]) - float(u.pos_m[1])) > self.scenario.radio.range_m:
             return False
         return geometry.line_of_sight(u.pos_m, where, u.obstacles, u.t_s)
+
+    def _unheard_at_start(self, u: _Update) -> set[int]:
+        """The vehicles of the mission not heard yet, and not gone (seen alive, then not), whose
+        start position is in radio range and line of sight of this vehicle now. In the first
+        updates they count as expected by the radio hold: a vehicle that hears no one from the
+        start (its radio dead, the swarm's liveliness and states lost with it) would otherwise
+        expect no one, fly its plan blind and into the others (a `paper` flight at 99.9 % loss
+        from the start: 7 contacts)."""
+        out = set()
+        for j in range(self.scenario.vehicles.count):
+            if j == self.id or j in self.heard_at or (j in self._ever_alive
+                                                      and j not in u.alive_raw):
+                continue
+            where = self._start_m[j]
+            if math.hypot(float(where[0]) - float(u.pos_m[0]),
+                          float(where[1]) - float(u.pos_m[1])) > self.scenario.radio.range_m:
+                continue
+            if geometry.line_of_sight(u.pos_m, where, u.obstacles, u.t_s):
+                out.add(j)
+        return out
 
     def _judge_radio(self, u: _Update, expected: int, heard: int) -> None:
         """The radio hold: brake to a hold when the share of the expected vehicles heard falls

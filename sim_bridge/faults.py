@@ -66,6 +66,10 @@ COMMON_OVERRIDES = ("sim.disturbance_std_mps2=0.3", "vehicles.start_jitter_m=0.2
 # up to 0.5 the swarm flies its mission; 0.9 is where it stops being safe (contacts, no
 # arrival: docs/faults.md), the yardstick for flying on stale knowledge of the neighbours
 LOSSES = (0.0, 0.1, 0.3, 0.5, 0.9)
+# a radio dead from the start: nothing but the liveliness tokens (Zenoh's own) comes through,
+# so a vehicle never hears a state of another; until 2026-12-25 it then expected no one and flew
+# its plan blind (paper: 7 contacts), now it holds (AgentCore._unheard_at_start)
+DEAF_LOSS = 0.999
 BURST_OVERRIDES = ("radio.burst_loss_probability=0.1", "radio.mean_burst_length=5")
 LATENCIES_MS = (0, 50, 100, 200)
 JITTER_S = 0.02
@@ -105,6 +109,9 @@ def cells() -> tuple[Cell, ...]:
     for sc in ("tower", "paper"):
         out += [Cell(f"{sc}-loss{round(100 * p)}", "loss", sc, f"{100 * p:.0f} % independent loss",
                      (f"radio.loss_probability={p:g}",)) for p in LOSSES]
+        out.append(Cell(f"{sc}-deaf", "loss", sc,
+                        f"{100 * DEAF_LOSS:.1f} % independent loss from the start (a radio dead "
+                        "but for the liveliness tokens)", (f"radio.loss_probability={DEAF_LOSS:g}",)))
         out.append(Cell(f"{sc}-burst", "burst", sc,
                         "burst loss: 10 % of messages in bad periods, 5 messages long on average",
                         BURST_OVERRIDES))

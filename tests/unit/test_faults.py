@@ -32,7 +32,7 @@ def test_cells_cover_the_campaign():
     for sc in ("tower", "paper"):
         loss = [c for c in cs if c.scenario == sc and c.group == "loss"]
         assert [c.overrides for c in loss] == [(f"radio.loss_probability={p}",)
-                                               for p in ("0", "0.1", "0.3", "0.5", "0.9")]
+                                               for p in ("0", "0.1", "0.3", "0.5", "0.9", "0.999")]
         burst = _cell(f"{sc}-burst")
         assert set(burst.overrides) == {"radio.burst_loss_probability=0.1",
                                         "radio.mean_burst_length=5"}

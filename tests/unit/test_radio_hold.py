@@ -63,9 +63,10 @@ def test_a_vehicle_that_hears_none_in_reach_brakes_to_a_hold_and_flies_on_when_i
         if hold_step is None and sw.cores[0].radio_held:
             hold_step = k
     # the share falls below radio_hold_share once the window has its samples
-    heard = 2 * (deaf_from - 1)  # steps 1 .. deaf_from - 1 (nothing was expected at step 0)
+    heard = 2 * deaf_from  # steps 0 .. deaf_from - 1 (at step 0 as not heard yet, at start)
     first = next(k for k in range(deaf_from, deaf_to)
-                 if 2 * k >= RADIO_MIN_SAMPLES and heard / (2 * k) < SC.planner.radio_hold_share)
+                 if 2 * (k + 1) >= RADIO_MIN_SAMPLES
+                 and heard / (2 * (k + 1)) < SC.planner.radio_hold_share)
     assert hold_step == first
     core = sw.cores[0]
     assert core.held and core.mode == "holding"
@@ -90,6 +91,31 @@ def test_a_vehicle_that_hears_none_in_reach_brakes_to_a_hold_and_flies_on_when_i
     # the decisions follow from the recorded inputs: replay reproduces the updates (all but
     # the last, as in test_agent_core)
     assert verify(SC, _recording(sw, 0), tol=0.0) == (deaf_to + 39, None)
+
+
+def test_a_vehicle_deaf_from_the_start_holds_and_the_others_fly_on():
+    """Vehicle 0 hears no one from its first update: no vehicle was ever heard, yet it expects
+    those whose start position is in reach, and holds as soon as the window has its samples
+    (before, it expected no one and flew blind). The others miss only vehicle 0: no hold."""
+    sw = _flying(Swarm(drop=_deaf(0, 60)))
+    hold_step = None
+    for k in range(20):
+        sw.update(k)
+        if hold_step is None and sw.cores[0].radio_held:
+            hold_step = k
+    first = next(k for k in range(20) if 2 * (k + 1) >= RADIO_MIN_SAMPLES)
+    assert hold_step == first
+    core = sw.cores[0]
+    assert not core.heard_at and core.held and core.mode == "holding"
+    for i in (1, 2):
+        assert 0 not in sw.cores[i].heard_at
+        assert not sw.cores[i].radio_held and sw.cores[i].mode == "flying"
+    # past the first updates the expectation of the never-heard ends: the hold stays (no
+    # verdict on no samples), it is not judged over
+    for k in range(20, 60):
+        sw.update(k)
+    assert core.radio_held and core.held
+    assert verify(SC, _recording(sw, 0), tol=0.0) == (59, None)
 
 
 def test_a_silent_vehicle_that_should_be_in_reach_is_still_avoided_where_its_plan_goes():

@@ -45,6 +45,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import threading
 import time
 from collections import OrderedDict
@@ -122,6 +123,20 @@ def router_endpoint(base_port: int) -> str:
     """Where the one-machine router of a launched swarm listens: the simulator's port of the
     plan (the simulator is then a client like every other process)."""
     return endpoint(role_port(base_port, "sim"))
+
+
+ZENOH_RUNTIME_ENV = "ZENOH_RUNTIME"  # Zenoh's own thread pools, read once per process
+
+
+def _warn_runtime_env() -> None:
+    """Say so if the environment sets Zenoh's thread pools: nothing here was measured with
+    anything but the defaults, and a `paper` flight with every pool handed over to one
+    application thread delivered 15 messages in 150 s (2026-12-25): the vehicles flew deaf."""
+    value = os.environ.get(ZENOH_RUNTIME_ENV)
+    if value:
+        log.warning("%s=%r is set: Zenoh's thread pools differ from its defaults; handing them "
+                    "all to one thread stopped nearly every message in a test flight",
+                    ZENOH_RUNTIME_ENV, value)
 
 
 ZENOH_MODES = ("peer", "client", "router")
@@ -254,6 +269,7 @@ class ZenohTransport:
                 cfg = default_config(listen, connect, lease_ms)
         desc = (f"client of {router}" if router is not None
                 else f"listen={list(listen)} connect={len(connect)} endpoints")
+        _warn_runtime_env()
         try:
             session = zenoh.open(cfg)
         except Exception as e:

@@ -76,3 +76,17 @@ def test_a_declaration_that_fails_leaves_the_put_to_the_session_and_counts_anew(
     for _ in range(zt.DECLARE_AFTER_PUTS):
         _take(pubs, "a/x", made)
     assert made == ["a/x"] and len(pubs) == 1
+
+
+def test_a_zenoh_runtime_set_in_the_environment_is_named_in_a_warning(monkeypatch, caplog):
+    """Zenoh reads ZENOH_RUNTIME once per process; the software was measured only with the
+    defaults, so a session opened with it set says so (and with it unset says nothing)."""
+    monkeypatch.delenv(zt.ZENOH_RUNTIME_ENV, raising=False)
+    with caplog.at_level("WARNING", logger=zt.log.name):
+        zt._warn_runtime_env()
+    assert not caplog.records
+    monkeypatch.setenv(zt.ZENOH_RUNTIME_ENV, "(app: (worker_threads: 1))")
+    with caplog.at_level("WARNING", logger=zt.log.name):
+        zt._warn_runtime_env()
+    assert len(caplog.records) == 1
+    assert "ZENOH_RUNTIME='(app: (worker_threads: 1))' is set" in caplog.records[0].getMessage()

@@ -804,6 +804,10 @@ class AgentCore:
             where = plan[min(max(0, age), len(plan) - 1)]
         else:
             where = self.last_positions[j]
+        return self._reachable(u, where)
+
+    def _reachable(self, u: _Update, where: np.ndarray) -> bool:
+        """True iff ``where`` [m] is within radio range and line of sight of this vehicle now."""
         # plain floats: this runs for every live vehicle at every update
         if math.hypot(float(where[0]) - float(u.pos_m[0]),
                       float(where[1]) - float(u.pos_m[1])) > self.scenario.radio.range_m:
@@ -815,20 +819,12 @@ class AgentCore:
         start position is in radio range and line of sight of this vehicle now. In the first
         updates they count as expected by the radio hold: a vehicle that hears no one from the
         start (its radio dead, the swarm's liveliness and states lost with it) would otherwise
-        expect no one, fly its plan blind and into the others (a `paper` flight at 99.9 % loss
-        from the start: 7 contacts)."""
-        out = set()
-        for j in range(self.scenario.vehicles.count):
-            if j == self.id or j in self.heard_at or (j in self._ever_alive
-                                                      and j not in u.alive_raw):
-                continue
-            where = self._start_m[j]
-            if math.hypot(float(where[0]) - float(u.pos_m[0]),
-                          float(where[1]) - float(u.pos_m[1])) > self.scenario.radio.range_m:
-                continue
-            if geometry.line_of_sight(u.pos_m, where, u.obstacles, u.t_s):
-                out.add(j)
-        return out
+        expect no one, fly its plan blind and into the others (the `paper-deaf` fault cell,
+        99.9 % loss from the start: 25 contacts in 3 missions before)."""
+        gone = self._ever_alive - u.alive_raw
+        return {j for j in range(self.scenario.vehicles.count)
+                if j != self.id and j not in self.heard_at and j not in gone
+                and self._reachable(u, self._start_m[j])}
 
     def _judge_radio(self, u: _Update, expected: int, heard: int) -> None:
         """The radio hold: brake to a hold when the share of the expected vehicles heard falls

@@ -68,7 +68,7 @@ COMMON_OVERRIDES = ("sim.disturbance_std_mps2=0.3", "vehicles.start_jitter_m=0.2
 LOSSES = (0.0, 0.1, 0.3, 0.5, 0.9)
 # a radio dead from the start: nothing but the liveliness tokens (Zenoh's own) comes through,
 # so a vehicle never hears a state of another; until 2026-12-25 it then expected no one and flew
-# its plan blind (paper: 7 contacts), now it holds (AgentCore._unheard_at_start)
+# its plan blind (paper-deaf: 25 contacts in 3 missions), now it holds (AgentCore._unheard_at_start)
 DEAF_LOSS = 0.999
 BURST_OVERRIDES = ("radio.burst_loss_probability=0.1", "radio.mean_burst_length=5")
 LATENCIES_MS = (0, 50, 100, 200)
@@ -784,7 +784,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "through the run's Zenoh router")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a scenario field in every mission, after the cell's own "
-                        "(repeatable), e.g. --set planner.burst_receive=true")
+                        "(repeatable), e.g. --set planner.burst_receive=false")
     return p
 
 

@@ -598,7 +598,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a paragraph written under the table (repeatable)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a scenario field for every size (repeatable), e.g. "
-                        "--set planner.burst_receive=true")
+                        "--set planner.burst_receive=false")
     p.add_argument("--write-scenario", type=int, default=None, metavar="N",
                    help="print the swarm scenario of N vehicles (TOML) and exit")
     return p

@@ -273,6 +273,9 @@ class OnboardAgent:
         self.cpu = CpuAccount()
         self.cpu_report: dict | None = None  # set on the way out (_shutdown)
         self._step = -1  # the step of the latest control update
+        # real time: control steps that had no update (the update before overran the period)
+        self.steps_skipped = 0
+        self._skip_warn_at = 1  # the next count of skipped steps to warn at (then doubled)
         self._last_state_pub = -1.0
         self._last_state_wall = wall_time()
         self._state_period = 1.0 / 10.0
@@ -458,6 +461,7 @@ class OnboardAgent:
                 self._step = self._step_of(t_s) - 1
             k = self._step_of(t_s)
             if k > self._step:
+                self._count_skipped(k)
                 self._step = k
                 # a failsafe (or the pilot) that took the vehicle out of offboard in flight is
                 # not undone here; the others are told, and fly on without it
@@ -473,6 +477,21 @@ class OnboardAgent:
             if (self.core.landing and not self._land_sent
                     and float(np.hypot(*v)) < LAND_BELOW_MPS):
                 self._land()
+
+    def _count_skipped(self, k: int) -> None:
+        """Count the control steps between the latest update and step ``k`` that had none (the
+        update before ran past their start: in real time, a computer too slow or too loaded for
+        the mission). Warned about at 1, 2, 4, 8, ... skipped steps."""
+        missed = k - self._step - 1
+        if self._step < 0 or missed <= 0:
+            return
+        self.steps_skipped += missed
+        if self.steps_skipped >= self._skip_warn_at:
+            while self._skip_warn_at <= self.steps_skipped:
+                self._skip_warn_at *= 2
+            log.warning("agent %d: %d control steps skipped so far (step %d): its updates overran "
+                        "the %.0f ms control period; this computer cannot keep up with the mission "
+                        "in real time", self.id, self.steps_skipped, k, self.cfg.ts_s * 1e3)
 
     def _land(self) -> None:
         """Command ``land``, once held and slow: hand over to the autopilot's own land mode
@@ -612,7 +631,7 @@ class OnboardAgent:
         self._send(out)
         tm.total_ms = (time.perf_counter() - t_start) * 1e3
         self.timings.add(tm)
-        counters = bus.counters
+        counters = {**bus.counters, "steps_skipped": self.steps_skipped}
         if self.commands is not None:
             counters = {**counters, **self.commands.counters}
         cpu.measure("publish", bus.publish, cpu.measure("core.finish", core.finish, tm, counters))

@@ -40,7 +40,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -1097,6 +1097,9 @@ class Launcher:
                 "waiting_ms_median": _percentile([m.waiting_ms for m in msgs], 0.5),
                 "control_effort": float(cut.control_effort[i]),
                 "fallbacks": sum(1 for m in msgs if m.solver_status not in ("converged", "max_iterations")),
+                # real time: control steps without an update (the one before overran the period)
+                "steps_skipped": int(obs.last_telemetry[i].counters.get("steps_skipped", 0))
+                if i in obs.last_telemetry else 0,
             }
         counters: dict[str, int] = {}
         for m in obs.last_telemetry.values():
@@ -1143,6 +1146,7 @@ class Launcher:
                                   "p95": _percentile(update_ms, 0.95),
                                   "max": max(update_ms, default=None)},
             "wait_timeouts": self._wait_timeouts(obs),
+            "steps_skipped": self._steps_skipped(per_agent),
             "ground_station_fault": {"killed_at_s": self.gs_killed_at_s,
                                      "restarted_at_s": self.gs_restarted_at_s},
             "control_compute_ms": {"median": _percentile(compute_ms, 0.5),
@@ -1165,6 +1169,15 @@ class Launcher:
             "parameters": scenario_to_dict(self.scenario),
         }
 
+
+    @staticmethod
+    def _steps_skipped(per_agent: Mapping[str, Mapping]) -> dict:
+        """Control steps that had no update, over all vehicles and the whole run, and their
+        share of all steps (updates + skipped): in real time, how far the computer fell behind
+        the control period (lockstep: 0)."""
+        skipped = sum(int(a["steps_skipped"]) for a in per_agent.values())
+        updates = sum(int(a["control_updates_total"]) for a in per_agent.values())
+        return {"total": skipped, "share": skipped / (skipped + updates) if skipped else 0.0}
 
     def _wait_timeouts(self, obs: Observer) -> dict:
         """Control updates whose waits for other vehicles' messages took as long as one exchange

@@ -74,6 +74,8 @@ def test_lockstep_runs_are_repeatable(tower_mission, tower_mission_again):
     assert len(lost) == a["n_agents"] and sum(lost) > 0, lost
     assert a["messages"]["resent"] == 0 and b["messages"]["resent"] > 0
     assert b["wait_timeouts"]["timed_out"] == 0 and b["late_ticks"] == a["late_ticks"]
+    # lockstep: simulated time waits for every update, so no control step goes without one
+    assert a["steps_skipped"] == b["steps_skipped"] == {"total": 0, "share": 0.0}
 
 
 def test_corridor_squeezes_through(tmp_path):

@@ -4,6 +4,7 @@ memory, with a message of each kind going missing; the onboard driver runs the s
 from __future__ import annotations
 
 import dataclasses
+import logging
 import threading
 from collections.abc import Callable, Mapping
 from types import SimpleNamespace
@@ -748,3 +749,55 @@ def test_in_real_time_the_setpoint_stream_goes_on_while_an_update_runs() -> None
     assert agent.keeper is not None and agent.keeper.sent >= 3
     assert "MainThread" in ap.answers  # between updates, the loop itself
     assert OnboardAgent(0, sc, autopilot=ap, bus=bus, lockstep=True).keeper is None
+
+
+class _BusThatOverruns(SwarmBus):
+    """A bus whose wait for the states of a step lasts until the setpoint keeper has answered
+    ``polls`` positions (each 20 ms of autopilot time), so that every update runs past the start
+    of the next control period; it records each wait's step and the telemetry published."""
+
+    def __init__(self, *args, autopilot: _StreamingAutopilot, stop: threading.Event,
+                 updates: int, polls: int, **kw) -> None:
+        super().__init__(*args, **kw)
+        self.autopilot, self.stop, self.updates, self.polls = autopilot, stop, updates, polls
+        self.steps: list[int] = []
+        self.telemetry: list[wire.Telemetry] = []
+
+    def wait_states(self, step, peers, timeout_s):
+        self.steps.append(step)
+        ap = self.autopilot
+        with ap.cv:
+            before = len(ap.answers)
+            ap.cv.wait_for(lambda: ap.answers[before:].count("setpoint-keeper") >= self.polls,
+                           timeout=5.0)
+        if len(self.steps) >= self.updates:
+            self.stop.set()
+        return super().wait_states(step, peers, 0.0)
+
+    def publish(self, msg, **kw) -> None:
+        if isinstance(msg, wire.Telemetry):
+            self.telemetry.append(msg)
+        super().publish(msg, **kw)
+
+
+def test_in_real_time_an_update_past_its_period_counts_the_skipped_steps(caplog) -> None:
+    """An update that runs past the next period's start (a computer too slow for the mission in
+    real time) makes the loop skip control steps: they are counted, warned about and reported in
+    the telemetry."""
+    sc = load_scenario("tower", count=1)
+    ap = _StreamingAutopilot(np.array(sc.start_positions()[0], dtype=float))
+    stop = threading.Event()
+    bus = _BusThatOverruns(ReplayTransport(samples=[]), sc.swarm_id, 0,
+                           autopilot=ap, stop=stop, updates=6, polls=12)
+    agent = OnboardAgent(0, sc, autopilot=ap, bus=bus, lockstep=False, stop_event=stop)
+    with caplog.at_level(logging.WARNING, logger="onboard.agent"):
+        assert agent.run(connect_timeout_s=0.5) == 0
+    steps = bus.steps
+    assert len(steps) == 6 and steps == sorted(set(steps))
+    skipped = steps[-1] - steps[0] + 1 - len(steps)
+    assert skipped >= 5  # each update ran 240 ms or more of autopilot time: one skip at least
+    assert agent.steps_skipped == skipped
+    # the skips before an update are in its telemetry; the run stopped after the last update
+    assert bus.telemetry[-1].counters["steps_skipped"] == agent.steps_skipped
+    warned = [r.getMessage() for r in caplog.records if "control steps skipped" in r.getMessage()]
+    assert warned and len(warned) < agent.steps_skipped  # at 1, 2, 4, ... skipped steps

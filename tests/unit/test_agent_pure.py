@@ -188,3 +188,4 @@ def test_update_waits_share_one_budget_in_real_time(lockstep):
         assert spent == 0.0
     budget.start()  # the next update starts with the whole budget again
     assert budget.wait_s() == first
+

@@ -169,7 +169,8 @@ def test_failure_reasons():
 def test_cell_row_aggregates_the_runs_of_a_cell():
     cell = _cell("tower-loss30")
     runs = [
-        _run(cell.name, 0, _summary(sep=1.4, t=20.0, timed_out=2, worst_ms=300.0)),
+        _run(cell.name, 0, dict(_summary(sep=1.4, t=20.0, timed_out=2, worst_ms=300.0),
+                                steps_skipped={"total": 7, "share": 0.05})),
         _run(cell.name, 1, _summary(sep=0.9, clear=0.1, t=24.0, worst_ms=120.0)),
         _run(cell.name, 2, _summary(success=False, sep=1.1, t=None, timed_out=8,
                                     collisions=1, malformed=3)),
@@ -184,6 +185,7 @@ def test_cell_row_aggregates_the_runs_of_a_cell():
     assert row["time_to_destination_s"] == {"median": 22.0, "max": 24.0}
     assert row["worst_update_ms"] == 300.0
     assert row["timeout_share"] == pytest.approx(10 / 300)
+    assert row["steps_skipped"] == 7  # an older summary without the count: none
     assert row["splits"] == 1.0 and row["merges"] == pytest.approx(2 / 3)
     assert row["malformed"] == 3 and row["hostile_sent"] == {}
     assert [f["seed"] for f in row["failures"]] == [2, 3]

@@ -205,6 +205,10 @@ class _Phase(enum.Enum):
 RADIO_WINDOW_SAMPLES = 60  # the radio hold judges the newest this many (vehicle, update) samples
 RADIO_MIN_SAMPLES = 20  # fewer (the first updates, a group of two or three): no verdict
 RADIO_WINDOW_STEPS = 25  # samples of updates older than this are forgotten
+# vehicles whose liveliness went within this long of each other went "at once"; when at least
+# two did, and at least as many as are left, the radio hold takes this vehicle's own link for the
+# likelier cause than as many processes dying together (see AgentCore._isolated)
+VANISH_WINDOW_S = 1.0
 
 
 class HeardShare:
@@ -350,6 +354,10 @@ class AgentCore:
         self._first_t_s: float | None = None
         self._ever_alive: set[int] = set()
         self._start_m = self.scenario.start_positions()
+        # vehicles gone at once (see _isolated): the live set of the update before, and
+        # j -> t_s of the update that first missed it, for VANISH_WINDOW_S
+        self._alive_before: set[int] = set()
+        self._vanished: dict[int, float] = {}
         self.landing = False  # land: the driver hands over to the autopilot's land mode
         self.hold_point_m: np.ndarray | None = None
         # while held: j -> (own hold point - j's), the formation the vehicles brake into
@@ -499,7 +507,7 @@ class AgentCore:
         for j in used:
             self._newest_state_t[j] = max(float(states[j].t_s),
                                           self._newest_state_t.get(j, -np.inf))
-        self._judge_radio(u, len(expected), len(fresh))
+        self._judge_radio(u, len(expected), len(fresh), isolated=self._isolated(u))
         self.heard = {j for j in u.alive if j in self.heard_at and self._recent(self.heard_at[j])}
         # vehicles whose process died: keep clear of where their autopilot takes them from where
         # they were last heard (on at their last velocity until its offboard failsafe, then
@@ -826,28 +834,46 @@ class AgentCore:
                 if j != self.id and j not in self.heard_at and j not in gone
                 and self._reachable(u, self._start_m[j])}
 
-    def _judge_radio(self, u: _Update, expected: int, heard: int) -> None:
+    def _isolated(self, u: _Update) -> bool:
+        """True iff at least two vehicles, and at least as many as are still alive, went (their
+        liveliness tokens gone) within VANISH_WINDOW_S of each other: this vehicle's own link
+        (its radio, its connection to the router) is then the likelier cause. Zenoh drops a
+        link it cannot reach within its lease (1 s in flight), sooner than the share heard can
+        fall (about a second of silence at 11 peers), so a radio that dies shows as everyone
+        gone; the others see this one gone, and avoid it as a vehicle that brakes to a hold."""
+        for j in self._alive_before - u.alive_raw:
+            self._vanished.setdefault(j, u.t_s)
+        for j, t in list(self._vanished.items()):
+            if j in u.alive_raw or u.t_s - t > VANISH_WINDOW_S:
+                del self._vanished[j]
+        self._alive_before = set(u.alive_raw)
+        return len(self._vanished) >= max(2, len(u.alive_raw))
+
+    def _judge_radio(self, u: _Update, expected: int, heard: int, *,
+                     isolated: bool = False) -> None:
         """The radio hold: brake to a hold when the share of the expected vehicles heard falls
         below ``radio_hold_share`` (planning on knowledge seconds old flew vehicles into each
-        other), fly on once it is back at ``radio_resume_share`` (unless the operator holds)."""
+        other), or when ``isolated`` (most vehicles gone at once, see :meth:`_isolated`); fly on
+        once the share is back at ``radio_resume_share`` (unless the operator holds), after an
+        isolation judged only on what is heard after it."""
         self.heard_share.add(u.step, expected, heard)
         if self.cfg.radio_hold_share <= 0.0:
+            return
+        if isolated and not self.radio_held:
+            log.warning("agent %d step %d: %d vehicles gone at once (%s), %d left alive: more "
+                        "likely this vehicle's own link than theirs; braking to a hold until it "
+                        "hears them again", self.id, u.step, len(self._vanished),
+                        sorted(self._vanished), len(u.alive_raw))
+            self.heard_share.clear()
+            self._start_radio_hold(u)
             return
         share = self.heard_share.share()
         if share is None:
             return
         if not self.radio_held and share < self.cfg.radio_hold_share:
-            self.radio_held = True
-            self.health |= wire.HEALTH_RADIO_HOLD
             log.warning("agent %d step %d: heard %.0f %% of the vehicles in radio reach lately: "
                         "braking to a hold until the radio is back", self.id, u.step, 100 * share)
-            if not self.held:
-                self.hold_point_m = self._stop_point(u.pos_m, u.vel_mps)
-                self._hold_started = True
-                self.held = True
-                if self.mode in ("flying", "arrived"):
-                    self.mode = "holding"
-                self.planner.set_goal(self._goal_m())
+            self._start_radio_hold(u)
         elif self.radio_held and share >= self.cfg.radio_resume_share:
             log.warning("agent %d step %d: heard %.0f %% of the vehicles in radio reach again: "
                         "flying on", self.id, u.step, 100 * share)
@@ -855,6 +881,17 @@ class AgentCore:
             if self.command_kind not in ("hold", "land"):
                 self._release_hold()
                 self.planner.set_goal(self._goal_m())
+
+    def _start_radio_hold(self, u: _Update) -> None:
+        self.radio_held = True
+        self.health |= wire.HEALTH_RADIO_HOLD
+        if not self.held:
+            self.hold_point_m = self._stop_point(u.pos_m, u.vel_mps)
+            self._hold_started = True
+            self.held = True
+            if self.mode in ("flying", "arrived"):
+                self.mode = "holding"
+            self.planner.set_goal(self._goal_m())
 
     def _end_radio_hold(self) -> None:
         self.radio_held = False

@@ -37,6 +37,7 @@ from sim_bridge.launcher import (
     parse_kill,
     parse_kill_gs,
 )
+from sim_bridge.linkcut import parse_blackout
 from sim_bridge.simulator import Simulator
 
 log = logging.getLogger(__name__)
@@ -197,6 +198,11 @@ def add_launch_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=None, help="override sim.seed")
     p.add_argument("--kill", action="append", default=[], metavar="I@T",
                    help="SIGKILL onboard process I at simulated time T (repeatable)")
+    p.add_argument("--blackout", action="append", default=[], metavar="I@T+D[/silent]",
+                   help="cut vehicle I's link to the router at simulated time T for D s (its "
+                        "TCP connection through a relay, closed: liveliness goes too; /silent: "
+                        "no byte carried, nothing closed, Zenoh's lease runs out); repeatable, "
+                        "one per vehicle; not with --mesh")
     p.add_argument("--kill-gs", default=None, metavar="T[:R]",
                    help="SIGKILL the ground station at simulated time T, restart it R s later")
     p.add_argument("--timeout", type=float, default=None,
@@ -250,6 +256,7 @@ def launch_options(args: argparse.Namespace) -> LaunchOptions:
         scenario=args.scenario, count=args.count, overrides=tuple(args.overrides),
         lockstep=args.lockstep, speed=args.speed, out=Path(args.out) if args.out else None,
         seed=args.seed, kills=tuple(parse_kill(k) for k in args.kill), timeout_s=args.timeout,
+        blackouts=tuple(parse_blackout(b) for b in args.blackout),
         gs_kill=parse_kill_gs(args.kill_gs) if args.kill_gs else None,
         wall_timeout_s=args.wall_timeout, ground_station=not args.no_gs,
         report=not args.no_report, zenoh_base_port=args.zenoh_base_port,

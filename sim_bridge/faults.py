@@ -58,6 +58,7 @@ from sim_bridge.launcher import (
     ephemeral_port_range,
     meets_range,
 )
+from sim_bridge.linkcut import BlackoutSpec
 from sim_bridge.tables import default_jobs
 
 log = logging.getLogger(__name__)
@@ -95,6 +96,7 @@ class Cell:
     lockstep: bool = True
     kills: tuple[KillSpec, ...] = ()  # onboard processes SIGKILLed mid-mission
     gs_kill: GsKillSpec | None = None  # the ground station killed (and restarted)
+    blackouts: tuple[BlackoutSpec, ...] = ()  # vehicles' links to the router cut for a while
     hostile: bool = False  # a hostile peer on the mesh beside the launch
     keyed: bool = False  # every process uses the campaign's key file (else the run's own key)
     open_swarm: bool = False  # flown with --no-auth: no process has a key
@@ -141,6 +143,20 @@ def cells() -> tuple[Cell, ...]:
              kills=(KillSpec(3, 10.0),)),
         Cell("tower-kill2", "kill", "tower", "vehicles 1 and 4 SIGKILLed at 10 s",
              kills=(KillSpec(1, 10.0), KillSpec(4, 10.0))),
+        Cell("tower-blackout", "blackout", "tower",
+             "vehicle 3's link to the router cut at 10 s for 5 s (liveliness gone both ways)",
+             blackouts=(BlackoutSpec(3, 10.0, 5.0),)),
+        Cell("paper-blackout", "blackout", "paper",
+             "vehicle 5's link to the router cut at 12 s for 5 s (liveliness gone both ways)",
+             blackouts=(BlackoutSpec(5, 12.0, 5.0),)),
+        Cell("paper-blackout-silent", "blackout", "paper",
+             "vehicle 5's link to the router silent at 12 s for 5 s (nothing carried, nothing "
+             "closed; its first wait, 20 s of wall time, outlasts the lockstep lease)",
+             blackouts=(BlackoutSpec(5, 12.0, 5.0, silent=True),)),
+        Cell("tower-blackout-silent-rt", "blackout", "tower",
+             "vehicle 3's link to the router silent at 10 s for 5 s (Zenoh's 1 s lease drops "
+             "it), real time", blackouts=(BlackoutSpec(3, 10.0, 5.0, silent=True),),
+             lockstep=False),
         Cell("tower-gs-restart", "ground station", "tower",
              "ground station SIGKILLed at 8 s, restarted 3 s later",
              gs_kill=GsKillSpec(8.0, restart_after_s=3.0)),
@@ -234,9 +250,11 @@ def mission_options(cell: Cell, seed: int, out: Path, *, mavlink_base: int, zeno
     return LaunchOptions(
         scenario=cell.scenario, overrides=(*COMMON_OVERRIDES, *cell.overrides, *extra),
         lockstep=cell.lockstep, out=out, seed=seed, kills=cell.kills, gs_kill=cell.gs_kill,
+        blackouts=cell.blackouts,
         wall_timeout_s=wall_timeout_s, report=False, zenoh_base_port=zenoh_base,
         base_port=mavlink_base, key=str(key_file) if cell.keyed else None,
-        no_auth=cell.open_swarm, router=router, transport_loss=cell.transport_loss,
+        no_auth=cell.open_swarm, router=router or bool(cell.blackouts),
+        transport_loss=cell.transport_loss,
         log_level="WARNING", quiet=True)
 
 

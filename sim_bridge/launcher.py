@@ -70,6 +70,7 @@ from onboard.transport.zenoh_transport import (
     router_endpoint,
 )
 from sim_bridge import netns
+from sim_bridge.linkcut import BlackoutSpec, LinkRelay
 from sim_bridge.referee import Referee
 from sim_bridge.simulator import Simulator
 
@@ -222,6 +223,8 @@ class LaunchOptions:
     seed: int | None = None
     kills: tuple[KillSpec, ...] = ()
     gs_kill: GsKillSpec | None = None  # kill (and restart) the ground station mid-mission
+    # vehicles' links to the router cut mid-mission (sim_bridge.linkcut; needs the router)
+    blackouts: tuple[BlackoutSpec, ...] = ()
     timeout_s: float | None = None  # simulated seconds before giving up
     wall_timeout_s: float = 1800.0  # wall seconds cap
     ground_station: bool = True
@@ -269,6 +272,14 @@ class LaunchOptions:
         if self.gs_kill is not None and not (isinstance(self.gs_kill, GsKillSpec)
                                              and self.ground_station):
             raise _invalid("gs_kill", self.gs_kill, "a GsKillSpec (with the ground station) or None")
+        if not isinstance(self.blackouts, tuple) or not all(
+                isinstance(b, BlackoutSpec) for b in self.blackouts):
+            raise _invalid("blackouts", self.blackouts, "a tuple of BlackoutSpec")
+        if self.blackouts and not self.router:
+            raise _invalid("blackouts", self.blackouts, "none without the router (--router): "
+                           "the link cut is a relay between a vehicle and the router")
+        if len({b.agent_id for b in self.blackouts}) != len(self.blackouts):
+            raise _invalid("blackouts", self.blackouts, "at most one blackout per vehicle")
         if self.timeout_s is not None and not _is_seconds(self.timeout_s):
             raise _invalid("timeout_s", self.timeout_s, "a number of seconds > 0 or None")
         if not _is_seconds(self.wall_timeout_s):
@@ -330,6 +341,8 @@ class LaunchOptions:
             after = self.gs_kill.restart_after_s
             argv += ["--kill-gs", f"{float(self.gs_kill.t_s)!r}"
                      + ("" if after is None else f":{float(after)!r}")]
+        for b in self.blackouts:
+            argv += ["--blackout", str(b)]
         if self.timeout_s is not None:
             argv += ["--timeout", repr(float(self.timeout_s))]
         if self.wall_timeout_s != d.wall_timeout_s:
@@ -582,6 +595,16 @@ class Launcher:
                 raise ConfigError(f"--kill {k.agent_id}@{k.t_s}: no vehicle {k.agent_id} "
                                   f"(scenario has {self.n})")
         self.killed: set[int] = set()
+        for b in options.blackouts:
+            if b.agent_id >= self.n:
+                raise ConfigError(f"--blackout {b}: no vehicle "
+                                  f"{b.agent_id} (scenario has {self.n})")
+        if options.blackouts and (options.netns or scenario.radio.mode == "kernel"):
+            raise ConfigError("--blackout: not with network namespaces (--netns, radio.mode = "
+                              "'kernel'); the link cut is a relay on loopback")
+        self.blackouts = sorted(options.blackouts, key=lambda b: b.t_s)
+        self.relays: dict[int, LinkRelay] = {}  # vehicle -> the relay of its router link
+        self.blackout_log: list[dict] = []
         self.children: list[Child] = []
         self.onboard: dict[int, Child] = {}
         self.stop_requested = threading.Event()
@@ -623,8 +646,12 @@ class Launcher:
                                *zenoh, *auth,
                                *(["--lossless"] if opts.lockstep else [])]))
         for i in range(self.n):
+            own = zenoh
+            if i in self.relays:  # its router link goes through the relay that can cut it
+                own = ["--zenoh-base-port", str(self.zenoh_base),
+                       "--zenoh-router", self.relays[i].endpoint]
             argv = [py, "-m", "onboard.cli", "--id", str(i), *common,
-                    *zenoh, *auth, "--cpu-report", str(self._cpu_report_path(i))]
+                    *own, *auth, "--cpu-report", str(self._cpu_report_path(i))]
             if opts.lockstep:
                 argv.append("--lockstep")
             if opts.transport_loss:
@@ -700,6 +727,7 @@ class Launcher:
                     log.warning("%s did not stop on SIGTERM; SIGKILL", c.name)
                     c.signal(signal.SIGKILL)
                     c.proc.wait(timeout=5.0)
+        self._close_relays()
 
     def kill_agent(self, i: int) -> None:
         c = self.onboard[i]
@@ -779,6 +807,7 @@ class Launcher:
         key = self._swarm_key()
         if self.net is None and self.options.router:
             self._start_router()
+            self._start_relays()
         try:
             transport = open_transport(config_file=self.net_zenoh_config("sim"),
                                        base_port=self.zenoh_base, count=self.n,
@@ -982,6 +1011,39 @@ class Launcher:
             "cores": os.cpu_count(),
         }
 
+    def _start_relays(self) -> None:
+        """A relay per vehicle with a blackout, to the router's port (sim_bridge.linkcut)."""
+        upstream = ("127.0.0.1", role_port(self.zenoh_base, "sim"))
+        for b in self.blackouts:
+            self.relays[b.agent_id] = LinkRelay(upstream, name=f"link{b.agent_id}")
+
+    def _blackouts(self, t_s: float) -> None:
+        for b in self.blackouts:
+            relay = self.relays.get(b.agent_id)
+            if relay is None:
+                continue
+            cut = b.t_s <= t_s < b.end_s
+            started = relay.counters["cuts"] + relay.counters["silences"] > 0
+            if cut and not started:
+                log.info("blackout: vehicle %d's link %s at %.2f s (for %.1f s)", b.agent_id,
+                         "silenced" if b.silent else "cut", t_s, b.duration_s)
+                if b.silent:
+                    relay.silence()
+                else:
+                    relay.cut()
+                self.blackout_log.append({"agent": b.agent_id, "silent": b.silent,
+                                          "cut_at_s": t_s, "restored_at_s": None})
+            elif not cut and relay.is_cut:
+                log.info("blackout: vehicle %d's link restored at %.2f s", b.agent_id, t_s)
+                relay.restore()
+                for e in self.blackout_log:
+                    if e["agent"] == b.agent_id and e["restored_at_s"] is None:
+                        e["restored_at_s"] = t_s
+
+    def _close_relays(self) -> None:
+        for relay in self.relays.values():
+            relay.close()
+
     def _supervise(self, obs: Observer, wall0: float) -> list[str]:
         problems: list[str] = []
         last_progress = 0.0
@@ -996,6 +1058,7 @@ class Launcher:
                     c.cpu_at_clock_s = c.cpu_s
             while kills and t >= kills[0].t_s:
                 self.kill_agent(kills.pop(0).agent_id)
+            self._blackouts(t)
             self._gs_fault(t)
             live = set(range(self.n)) - self.killed
             self._scripted_commands(t, live)
@@ -1147,6 +1210,9 @@ class Launcher:
                                   "max": max(update_ms, default=None)},
             "wait_timeouts": self._wait_timeouts(obs),
             "steps_skipped": self._steps_skipped(per_agent),
+            "blackouts": [dict(e, **{"relayed_bytes": self.relays[e["agent"]].counters["bytes"],
+                                     "refused": self.relays[e["agent"]].counters["refused"]})
+                          for e in self.blackout_log],
             "ground_station_fault": {"killed_at_s": self.gs_killed_at_s,
                                      "restarted_at_s": self.gs_restarted_at_s},
             "control_compute_ms": {"median": _percentile(compute_ms, 0.5),

@@ -123,6 +123,29 @@ def test_kill_one_vehicle_mid_flight(tmp_path):
     assert s["success"] is True and m.exit_code == 0
 
 
+def test_a_vehicle_whose_link_is_cut_holds_and_flies_on_when_it_is_back(tmp_path):
+    """Vehicle 3's link to the router is cut at 10 s for 5 s (a TCP relay that closes it):
+    it sees every other vehicle gone at once, holds, and flies on once it hears them again;
+    the mission succeeds without contact."""
+    m = fly(tmp_path / "run", "tower", "--blackout", "3@10+5", "--no-report")
+    _check_flown(m)
+    s = m.summary
+    assert [b["agent"] for b in s["blackouts"]] == [3]
+    b = s["blackouts"][0]
+    assert 10.0 <= b["cut_at_s"] < 10.5 and 15.0 <= b["restored_at_s"] < 15.5
+    log3 = (m.out / "logs" / "onboard3.log").read_text()
+    held = re.search(r"step (\d+): 5 vehicles gone at once", log3)
+    back = re.search(r"step (\d+): heard \d+ % of the vehicles in radio reach again", log3)
+    assert held and back, m.log_tail()
+    ts = s["parameters"]["planner"]["ts_s"]
+    assert b["cut_at_s"] <= int(held.group(1)) * ts <= b["cut_at_s"] + 0.5
+    assert b["restored_at_s"] < int(back.group(1)) * ts < b["restored_at_s"] + 5.0
+    for i in (0, 1, 2, 4, 5):  # one vehicle gone of five: no hold (until the run stops them)
+        text = (m.out / "logs" / f"onboard{i}.log").read_text()
+        steps = [int(k) for k in re.findall(r"step (\d+): \d+ vehicles gone at once", text)]
+        assert all(k * ts > s["time_to_destination_s"] for k in steps), (i, steps)
+
+
 def test_onboard_replay_verify(tower_mission, tmp_path):
     """Every vehicle's flight replays exactly, and a lockstep recording lacks nothing that a
     vehicle sent or used, however loaded the machine was (the transports are lossless)."""

@@ -6,7 +6,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import threading
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from types import SimpleNamespace
 from typing import TypeVar
 
@@ -49,11 +49,14 @@ class Swarm:
     ``SwarmBus`` does: every message reaches every other core unless ``drop`` says it is
     lost, and a core is handed, per sender it expects, that sender's message of the round or,
     lost, the newest older one it got. The vehicles fly the first input of their plans
-    (double integrator)."""
+    (double integrator). ``alive(receiver, k)``, if given, is the live set a core is told at
+    step ``k`` (else every vehicle)."""
 
-    def __init__(self, sc=SC, drop: Drop | None = None) -> None:
+    def __init__(self, sc=SC, drop: Drop | None = None,
+                 alive: Callable[[int, int], Iterable[int]] | None = None) -> None:
         self.sc = sc
         self.drop: Drop = drop or (lambda *_: False)
+        self.alive = alive or (lambda _i, _k: range(self.n))
         self.n = n = sc.vehicles.count
         self.cores = [AgentCore(i, sc) for i in range(n)]
         self.pos = sc.start_positions().copy()
@@ -91,7 +94,7 @@ class Swarm:
         for i, c in enumerate(cores):
             world = None if self.drop("world", wire.SIM_ID, i, k, 0) else self.world
             c.states_arrived(self._deliver("state", k, 0, i, set(range(self.n)) - {i},
-                                           dict(enumerate(states))), range(self.n), world)
+                                           dict(enumerate(states))), self.alive(i, k), world)
         for it in range(cores[0].iterations):
             outs = [c.predict() for c in cores]
             self.xs[(k, it)] = sent = {i: o.messages[0] for i, o in enumerate(outs)}

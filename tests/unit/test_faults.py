@@ -12,6 +12,7 @@ from sim_bridge import faults
 from sim_bridge.cli import build_launch_parser, launch_options
 from sim_bridge.hostile import ATTACK_CLASSES
 from sim_bridge.launcher import GsKillSpec, KillSpec, LaunchOptions, parse_kill_gs
+from sim_bridge.linkcut import BlackoutSpec
 
 pytestmark = pytest.mark.unit
 
@@ -46,6 +47,11 @@ def test_cells_cover_the_campaign():
     assert _cell("tower-kill1").kills == (KillSpec(3, 10.0),)
     assert len(_cell("tower-kill2").kills) == 2
     assert _cell("tower-gs-restart").gs_kill == GsKillSpec(8.0, 3.0)
+    assert _cell("tower-blackout").blackouts == (BlackoutSpec(3, 10.0, 5.0),)
+    assert [c.name for c in cs if c.blackouts] == [
+        "tower-blackout", "paper-blackout", "paper-blackout-silent", "tower-blackout-silent-rt"]
+    assert _cell("tower-blackout-silent-rt").blackouts[0].silent
+    assert not _cell("tower-blackout-silent-rt").lockstep
     assert _cell("tower-hostile-open").hostile and not _cell("tower-hostile-open").keyed
     assert _cell("tower-hostile-key").hostile and _cell("tower-hostile-key").keyed
     # only the open swarm flies unauthenticated; the others with the run's own key or the
@@ -56,7 +62,7 @@ def test_cells_cover_the_campaign():
     h = faults.hostile_argv(_cell("tower-hostile-open-nf"), 1, Path("/tmp/x"), zenoh_base=24400,
                             settings=faults.HostileSettings())
     assert h[h.index("--classes") + 1] == "random,bitflip,truncated,oversized,replay"
-    assert all(c.lockstep for c in cs if c.group != "latency")
+    assert all(c.lockstep for c in cs if c.group != "latency" and not c.name.endswith("-rt"))
     for sc in ("tower", "paper"):  # loss inside the vehicles' own transports, resent
         t = _cell(f"{sc}-transport1")
         assert t.group == "transport" and t.transport_loss == 0.01 and t.lockstep
@@ -71,6 +77,7 @@ def test_every_mission_flies_in_wind_with_jittered_starts_on_its_own_ports():
         assert m.overrides == (*faults.COMMON_OVERRIDES, *c.overrides)
         assert m.seed == 2 and m.base_port == 23000 and m.zenoh_base_port == 24000
         assert m.lockstep == c.lockstep and m.kills == c.kills and m.gs_kill == c.gs_kill
+        assert m.blackouts == c.blackouts and (m.router or not c.blackouts)
         assert (m.key is not None) == c.keyed
         assert m.no_auth == c.open_swarm and ("--no-auth" in m.to_argv()) == c.open_swarm
         assert m.wall_timeout_s == 300.0 and m.quiet and not m.report

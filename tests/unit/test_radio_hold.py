@@ -146,3 +146,58 @@ def test_an_operator_resume_ends_a_radio_hold() -> None:
     core.begin_update(k, k * SC.planner.ts_s, sw.pos[0].copy(), sw.vel[0].copy(), None, resume)
     assert not core.radio_held and not core.held and core.mode == "flying"
     assert core.heard_share.share() is None  # judged afresh
+
+
+def test_a_vehicle_that_sees_everyone_gone_at_once_holds_and_flies_on_when_they_are_back():
+    """Vehicle 0's link is cut at steps 5..11: it hears no one, and the others' liveliness is
+    gone for it at once (as Zenoh drops a link it cannot reach within its lease, about as fast
+    as the share heard falls). With no one alive there is no one to expect, so the share heard
+    cannot judge it; two of two vehicles gone together is judged its own link: it holds at the
+    cut's first update. The others see only vehicle 0 gone (one of two: no hold) and avoid it
+    as a lost vehicle. Once the link is back it flies on on what it hears after the cut."""
+    cut_from, cut_to = 5, 12
+
+    def alive(i: int, k: int) -> set[int]:
+        if not cut_from <= k < cut_to:
+            return {0, 1, 2}
+        return {0} if i == 0 else {1, 2}
+
+    sw = _flying(Swarm(drop=_deaf(cut_from, cut_to), alive=alive))
+    core = sw.cores[0]
+    hold_step = None
+    for k in range(cut_to):
+        sw.update(k)
+        if hold_step is None and core.radio_held:
+            hold_step = k
+    assert hold_step == cut_from
+    assert core.held and core.mode == "holding"
+    assert sw.states[cut_to - 1][0].health & wire.HEALTH_RADIO_HOLD
+    assert np.linalg.norm(core.plan.velocities_mps[-1]) < 1e-6  # braking to rest
+    for i in (1, 2):
+        assert not sw.cores[i].radio_held and sw.cores[i].mode == "flying"
+        assert 0 in sw.cores[i].lost_agents
+    resumed = None
+    for k in range(cut_to, cut_to + 30):
+        sw.update(k)
+        if resumed is None and not core.radio_held:
+            resumed = k
+    # judged anew after the cut: the window's RADIO_MIN_SAMPLES (two samples an update)
+    assert resumed is not None and cut_to < resumed <= cut_to + RADIO_MIN_SAMPLES // 2 + 1
+    assert not core.held and core.mode == "flying"
+    for i in range(3):
+        _assert_plan_ok(SC, sw.telemetry[cut_to + 29][i])
+    assert verify(SC, _recording(sw, 0), tol=0.0) == (cut_to + 29, None)
+
+
+def test_a_few_vehicles_gone_is_not_taken_for_a_dead_link():
+    """One of two vehicles gone (a process that died): the remaining ones fly on."""
+    def alive(i: int, k: int) -> set[int]:
+        return {0, 1, 2} if k < 5 else {0, 1}
+
+    def drop(_kind: str, s: int, r: int, k: int, _it: int) -> bool:
+        return k >= 5 and 2 in (s, r)
+
+    sw = _flying(Swarm(drop=drop, alive=alive)).run(10)
+    for i in (0, 1):
+        assert not sw.cores[i].radio_held and sw.cores[i].mode == "flying"
+        assert 2 in sw.cores[i].lost_agents

@@ -420,7 +420,7 @@ def cell_row(cell: Cell, runs: Sequence[RunResult]) -> dict:
         "merges": _mean(_values(sums, "merges")),
         "worst_update_ms": max(worst, default=None),
         "timeout_share": sum(int(w["timed_out"]) for w in waits) / updates if updates else None,
-        # real time: the share of control steps without an update (the vehicles fell behind)
+        # real time: control steps without an update, over the runs (the vehicles fell behind)
         "steps_skipped": sum(int((s.get("steps_skipped") or {}).get("total", 0)) for s in sums),
         "malformed": sum(int((s.get("messages") or {}).get("malformed", 0)) for s in sums),
         "rejected_auth": sum(int((s.get("messages") or {}).get("rejected_auth", 0)) for s in sums),

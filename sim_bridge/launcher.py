@@ -604,7 +604,7 @@ class Launcher:
                               "'kernel'); the link cut is a relay on loopback")
         self.blackouts = sorted(options.blackouts, key=lambda b: b.t_s)
         self.relays: dict[int, LinkRelay] = {}  # vehicle -> the relay of its router link
-        self.blackout_log: list[dict] = []
+        self.blackout_log: dict[int, dict] = {}  # vehicle -> when its link was cut, restored
         self.children: list[Child] = []
         self.onboard: dict[int, Child] = {}
         self.stop_requested = threading.Event()
@@ -631,9 +631,11 @@ class Launcher:
         for o in self.overrides:
             common += ["--set", o]
         key = ["--key", str(self.key_file)] if self.key_file is not None else []
-        zenoh = ["--zenoh-base-port", str(self.zenoh_base)]
-        if self.router is not None:
-            zenoh += ["--zenoh-router", self.router]
+        def zenoh_args(router: str | None) -> list[str]:
+            return (["--zenoh-base-port", str(self.zenoh_base)]
+                    + ([] if router is None else ["--zenoh-router", router]))
+
+        zenoh = zenoh_args(self.router)
         # a process that publishes to the swarm runs without a key only when told so
         auth = key or [INSECURE_FLAG]
         # the recorder writes the scenario into the recording (self-describing)
@@ -646,10 +648,8 @@ class Launcher:
                                *zenoh, *auth,
                                *(["--lossless"] if opts.lockstep else [])]))
         for i in range(self.n):
-            own = zenoh
-            if i in self.relays:  # its router link goes through the relay that can cut it
-                own = ["--zenoh-base-port", str(self.zenoh_base),
-                       "--zenoh-router", self.relays[i].endpoint]
+            # a vehicle with a blackout reaches the router through the relay that can cut it
+            own = zenoh_args(self.relays[i].endpoint) if i in self.relays else zenoh
             argv = [py, "-m", "onboard.cli", "--id", str(i), *common,
                     *own, *auth, "--cpu-report", str(self._cpu_report_path(i))]
             if opts.lockstep:
@@ -1023,22 +1023,19 @@ class Launcher:
             if relay is None:
                 continue
             cut = b.t_s <= t_s < b.end_s
-            started = relay.counters["cuts"] + relay.counters["silences"] > 0
-            if cut and not started:
+            if cut and b.agent_id not in self.blackout_log:
                 log.info("blackout: vehicle %d's link %s at %.2f s (for %.1f s)", b.agent_id,
                          "silenced" if b.silent else "cut", t_s, b.duration_s)
                 if b.silent:
                     relay.silence()
                 else:
                     relay.cut()
-                self.blackout_log.append({"agent": b.agent_id, "silent": b.silent,
-                                          "cut_at_s": t_s, "restored_at_s": None})
+                self.blackout_log[b.agent_id] = {"agent": b.agent_id, "silent": b.silent,
+                                                 "cut_at_s": t_s, "restored_at_s": None}
             elif not cut and relay.is_cut:
                 log.info("blackout: vehicle %d's link restored at %.2f s", b.agent_id, t_s)
                 relay.restore()
-                for e in self.blackout_log:
-                    if e["agent"] == b.agent_id and e["restored_at_s"] is None:
-                        e["restored_at_s"] = t_s
+                self.blackout_log[b.agent_id]["restored_at_s"] = t_s
 
     def _close_relays(self) -> None:
         for relay in self.relays.values():
@@ -1212,7 +1209,7 @@ class Launcher:
             "steps_skipped": self._steps_skipped(per_agent),
             "blackouts": [dict(e, **{"relayed_bytes": self.relays[e["agent"]].counters["bytes"],
                                      "refused": self.relays[e["agent"]].counters["refused"]})
-                          for e in self.blackout_log],
+                          for e in self.blackout_log.values()],
             "ground_station_fault": {"killed_at_s": self.gs_killed_at_s,
                                      "restarted_at_s": self.gs_restarted_at_s},
             "control_compute_ms": {"median": _percentile(compute_ms, 0.5),
@@ -1234,7 +1231,6 @@ class Launcher:
             "per_agent": per_agent,
             "parameters": scenario_to_dict(self.scenario),
         }
-
 
     @staticmethod
     def _steps_skipped(per_agent: Mapping[str, Mapping]) -> dict:

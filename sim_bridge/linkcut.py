@@ -73,7 +73,8 @@ class LinkRelay:
     Every accepted connection gets its own upstream connection and two pumping threads.
     :meth:`cut` closes them all and makes new ones be closed on arrival until :meth:`restore`;
     :meth:`silence` stops carrying bytes (nothing is closed) until :meth:`restore`.
-    :attr:`counters`: connections accepted, refused while cut, cuts, silences, bytes relayed."""
+    :attr:`counters`: connections accepted, refused while cut, cuts, silences, and bytes taken
+    to be relayed (counted before they are sent, so whoever receives them finds them counted)."""
 
     def __init__(self, upstream: tuple[str, int], *, host: str = "127.0.0.1",
                  name: str = "relay") -> None:
@@ -180,9 +181,9 @@ class LinkRelay:
                 if not data:
                     break
                 self._flowing.wait()  # silenced while it waited: held back, not dropped
-                dst.sendall(data)
-                with self._lock:
+                with self._lock:  # counted before it is sent: whoever gets it sees it counted
                     self.counters["bytes"] += len(data)
+                dst.sendall(data)
         except OSError:
             pass
         finally:  # one side gone: the other goes too

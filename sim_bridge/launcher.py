@@ -40,7 +40,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -72,7 +72,7 @@ from onboard.transport.zenoh_transport import (
 from sim_bridge import netns
 from sim_bridge.linkcut import BlackoutSpec, LinkRelay
 from sim_bridge.referee import Referee
-from sim_bridge.simulator import Simulator
+from sim_bridge.simulator import Simulator, sample_at
 
 log = logging.getLogger(__name__)
 
@@ -456,25 +456,40 @@ def truth_fitness_deg(
 
     The telemetry's own ``fitness_deg`` uses where the vehicle believes its neighbours are: a
     neighbour's state of the update if it came, else an older one standing in. Under loss that
-    adds the staleness of those beliefs to the formation's error. Returns (fitness, number of
-    updates left out: no offsets known for their epoch, or a time off the ground truth)."""
+    adds the staleness of those beliefs to the formation's error. An update in real time falls
+    between two ticks: the positions are interpolated there (:func:`sample_at`). Returns
+    (fitness, number of updates left out: no offsets known for their epoch, or a time outside
+    the ground truth)."""
     total, missing = 0.0, 0
     n = positions_m.shape[1] if positions_m.ndim == 3 else 0
+    times = [float(t) for t in ticks_s]
     for m in telemetry:
         offs = offsets.get((m.sender, m.epoch))
-        k = int(np.searchsorted(ticks_s, m.t_s - 1e-6))
-        if offs is None or k >= len(ticks_s) or abs(float(ticks_s[k]) - m.t_s) > 1e-6:
+        pos = None if offs is None else sample_at(times, positions_m, m.t_s)
+        if pos is None:
             missing += 1
             continue
         nbrs = [j for j in m.neighbours if 0 <= j < n]
-        total += fitness_term_deg(positions_m[k][m.sender],
-                                  {j: positions_m[k][j] for j in nbrs}, offs)
+        total += fitness_term_deg(pos[m.sender], {j: pos[j] for j in nbrs}, offs)
     return total, missing
+
+
+# how far the simulator's ground truth may be from what a vehicle judged its arrival on (its
+# position and speed at the update, from its autopilot) for the claim to stand: a real-time
+# update's time is interpolated between two ticks, and a stamp has millisecond resolution
+ARRIVAL_POS_MARGIN_M = 0.1
+ARRIVAL_SPEED_MARGIN_MPS = 0.1
 
 
 @dataclass
 class Observer:
-    """Collects the vehicles' telemetry and group reports from Zenoh during the run."""
+    """Collects the vehicles' telemetry and group reports from Zenoh during the run.
+
+    A telemetry's ``arrived`` is a claim. With ``confirm`` (telemetry -> True: the ground truth
+    agrees, False: it refutes the claim, None: not known yet), a claim counts for
+    :meth:`arrived` and :meth:`arrival_time` only once confirmed, and the refuted ones are
+    counted per vehicle (``refuted``): on a swarm without a key anyone can send a vehicle's
+    telemetry, and a forged ``arrived`` once ended a campaign mission at 1 s."""
 
     n: int
     telemetry: dict[int, list[wire.Telemetry]] = field(default_factory=dict)
@@ -483,7 +498,41 @@ class Observer:
     _reports: dict[int, dict[int, wire.GroupReport]] = field(default_factory=dict)
     # (vehicle, epoch) -> its offsets j -> desired p_i - p_j [m], from the assignments
     offsets: dict[tuple[int, int], dict[int, np.ndarray]] = field(default_factory=dict)
+    # (vehicle, epoch) -> every destination [m] an assignment of that epoch gave it
+    destinations: dict[tuple[int, int], list[np.ndarray]] = field(default_factory=dict)
+    confirm: Callable[[wire.Telemetry], bool | None] | None = None
+    refuted: dict[int, int] = field(default_factory=dict)
+    _verdicts: dict[int, bool] = field(default_factory=dict)  # id(telemetry) -> final verdict
     lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def destinations_of(self, vehicle: int, epoch: int) -> list[np.ndarray]:
+        with self.lock:
+            return list(self.destinations.get((vehicle, epoch), ()))
+
+    def claims_arrival(self, m: wire.Telemetry) -> bool:
+        """``m`` says arrived and (with ``confirm``) the ground truth agrees. Call without
+        ``lock`` held: ``confirm`` reads the simulator."""
+        if not m.arrived or self.confirm is None:
+            return m.arrived
+        key = id(m)  # every message stays referenced by ``telemetry``: its id is its own
+        with self.lock:
+            done = self._verdicts.get(key)
+        if done is not None:
+            return done
+        verdict = self.confirm(m)
+        if verdict is None:
+            return False  # not yet known (the assignment or the tick not seen yet)
+        first = False
+        with self.lock:
+            self._verdicts[key] = verdict
+            if not verdict:
+                self.refuted[m.sender] = self.refuted.get(m.sender, 0) + 1
+                first = self.refuted[m.sender] == 1
+        if not verdict:
+            (log.warning if first else log.debug)(
+                "vehicle %d's telemetry of t=%.2f s (step %d) says arrived; the simulator's "
+                "ground truth does not agree: not counted", m.sender, m.t_s, m.step)
+        return verdict
 
     def on_telemetry(self, msg: wire.Telemetry) -> None:
         with self.lock:
@@ -491,10 +540,15 @@ class Observer:
             self.last_telemetry[msg.sender] = msg
 
     def on_assignment(self, msg: wire.Assignment) -> None:
-        """Keep each vehicle's formation offsets by epoch (for the true fitness)."""
+        """Keep each vehicle's formation offsets (for the true fitness) and destinations (for
+        its arrival) by epoch."""
         with self.lock:
             self.offsets.setdefault((msg.receiver, msg.epoch), {
                 int(j): np.asarray(v, dtype=float) for j, v in msg.offsets_m.items()})
+            dests = self.destinations.setdefault((msg.receiver, msg.epoch), [])
+            dest = np.asarray(msg.destination_m, dtype=float)
+            if not any(np.array_equal(dest, d) for d in dests):
+                dests.append(dest)
 
     def on_group(self, msg: wire.GroupReport) -> None:
         with self.lock:
@@ -523,20 +577,21 @@ class Observer:
 
     def arrived(self, until_s: float | None = None) -> set[int]:
         """Vehicles whose latest telemetry (up to ``until_s`` of simulated time, if given)
-        says arrived."""
+        claims arrival (:meth:`claims_arrival`)."""
         with self.lock:
             if until_s is None:
-                return {i for i, t in self.last_telemetry.items() if t.arrived}
-            out = set()
-            for i, msgs in self.telemetry.items():
-                upto = [m for m in msgs if m.t_s <= until_s + 1e-9]
-                if upto and max(upto, key=lambda m: m.t_s).arrived:
-                    out.add(i)
-            return out
+                latest = list(self.last_telemetry.values())
+            else:
+                latest = []
+                for msgs in self.telemetry.values():
+                    upto = [m for m in msgs if m.t_s <= until_s + 1e-9]
+                    if upto:
+                        latest.append(max(upto, key=lambda m: m.t_s))
+        return {m.sender for m in latest if self.claims_arrival(m)}
 
     def arrival_time(self, live: set[int]) -> float | None:
-        """The first control-update time at which every vehicle of ``live`` reported itself
-        arrived (each by its latest telemetry up to then); None if that never happened."""
+        """The first control-update time at which every vehicle of ``live`` claimed arrival
+        (each by its latest telemetry up to then); None if that never happened."""
         with self.lock:
             series = {i: sorted(self.telemetry.get(i, []), key=lambda m: m.t_s) for i in live}
         if not live or any(not v for v in series.values()):
@@ -547,7 +602,8 @@ class Observer:
             for i, v in series.items():
                 while idx[i] + 1 < len(v) and v[idx[i] + 1].t_s <= t:
                     idx[i] += 1
-            if all(idx[i] >= 0 and series[i][idx[i]].arrived for i in live):
+            if all(idx[i] >= 0 and series[i][idx[i]].arrived for i in live) and all(
+                    self.claims_arrival(series[i][idx[i]]) for i in live):
                 return float(t)
         return None
 
@@ -834,6 +890,8 @@ class Launcher:
                                  vehicle_alive=self._vehicle_alive,
                                  vehicle_hosts=self.net_vehicle_hosts(),
                                  mavlink_keys=self._mavlink_keys())
+            # arrival claims count once the simulator's ground truth agrees
+            obs.confirm = lambda m: self._confirm_arrival(obs, m)
         except BaseException:
             transport.close()
             self.stop_children()
@@ -1037,6 +1095,25 @@ class Launcher:
                 relay.restore()
                 self.blackout_log[b.agent_id]["restored_at_s"] = t_s
 
+    def _confirm_arrival(self, obs: Observer, m: wire.Telemetry) -> bool | None:
+        """Does the ground truth agree with ``m``'s ``arrived``: at ``m.t_s`` the vehicle within
+        the arrival tolerance of a destination its epoch's assignment gave it, and no faster
+        than the arrival speed (with :data:`ARRIVAL_POS_MARGIN_M`,
+        :data:`ARRIVAL_SPEED_MARGIN_MPS`)? None while the assignment or the tick is not known."""
+        if not 0 <= m.sender < self.n:
+            return False
+        dests = obs.destinations_of(m.sender, m.epoch)
+        if m.epoch == 0:
+            dests.append(initial_mission(self.scenario, m.sender).destination_m)
+        truth = self.sim.truth_at(m.t_s)
+        if not dests or truth is None:
+            return None
+        pos, vel = truth[0][m.sender], truth[1][m.sender]
+        goal = self.scenario.goal
+        near = min(float(np.hypot(*(pos - d))) for d in dests)
+        return bool(near <= goal.arrival_tolerance_m + ARRIVAL_POS_MARGIN_M
+                    and float(np.hypot(*vel)) <= goal.arrival_speed_mps + ARRIVAL_SPEED_MARGIN_MPS)
+
     def _close_relays(self) -> None:
         for relay in self.relays.values():
             relay.close()
@@ -1195,6 +1272,8 @@ class Launcher:
             "fitness_deg": math.fsum(m.fitness_deg for m in tel),
             "fitness_truth_deg": truth,
             "fitness_truth_missing": truth_missing,
+            # telemetry that said arrived where the simulator's ground truth did not agree
+            "arrival_claims_refuted": {str(i): c for i, c in sorted(obs.refuted.items())},
             "control_effort": float(sum(cut.control_effort)),
             "splits": sum(1 for e in events if e["kind"] == "split"),
             "merges": sum(1 for e in events if e["kind"] == "merge"),

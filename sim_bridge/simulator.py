@@ -27,6 +27,7 @@ The read-only views (``time_s``, ``started``, :meth:`snapshot`, ``referee``, ``l
 
 from __future__ import annotations
 
+import bisect
 import csv
 import json
 import logging
@@ -66,6 +67,26 @@ class VehicleSnapshot:
     acc_mps2: np.ndarray  # (2,)
     armed: bool
     mode: str
+
+
+TICK_MATCH_S = 1e-6  # a time this close to a tick's is that tick's
+
+
+def sample_at(times_s: Sequence[float], values: np.ndarray, t_s: float) -> np.ndarray | None:
+    """``values`` (one row per time of ``times_s``, ascending) at ``t_s``: the row of a time
+    within :data:`TICK_MATCH_S` of it, else linear between the rows of the two times around it;
+    None before the first time or after the last. Lockstep updates fall on ticks; real-time
+    ones (stamped with the position's time) between them."""
+    k = bisect.bisect_left(times_s, t_s - TICK_MATCH_S)
+    if k >= len(times_s):
+        return None
+    if abs(times_s[k] - t_s) <= TICK_MATCH_S:
+        return np.array(values[k], dtype=float)
+    if k == 0:
+        return None
+    t0, t1 = times_s[k - 1], times_s[k]
+    w = (t_s - t0) / (t1 - t0)
+    return (1.0 - w) * np.asarray(values[k - 1], dtype=float) + w * np.asarray(values[k], dtype=float)
 
 
 class Simulator:
@@ -149,6 +170,7 @@ class Simulator:
         self._tick_answer: dict[int, tuple[float, float]] = {}  # this tick's answers [m/s]
         self._ticks = 0
         self._counters: Counter[str] = Counter()
+        self._gt_times: list[float] = []  # the rows' times, for truth_at's search
         self._gt_rows: list[tuple[float, np.ndarray, np.ndarray, np.ndarray, list[bool], list[str],
                                   list[float]]] = []
         self._next_world_s = 0.0
@@ -312,6 +334,20 @@ class Simulator:
             "alt": np.array([a for r in rows for a in r[6]], dtype=float),
         }
 
+    def truth_at(self, t_s: float) -> tuple[np.ndarray, np.ndarray] | None:
+        """Every vehicle's true position (n, 2) [m] and velocity (n, 2) [m/s] at simulated time
+        ``t_s`` (:func:`sample_at`: a tick's own, or linear between the two around it); None
+        outside the ticks recorded so far."""
+        with self._lock:
+            k = bisect.bisect_left(self._gt_times, t_s - TICK_MATCH_S)
+            rows = self._gt_rows[max(0, k - 1):k + 1]
+        if not rows:
+            return None
+        times = [r[0] for r in rows]
+        pos = sample_at(times, np.stack([r[1] for r in rows]), t_s)
+        vel = sample_at(times, np.stack([r[2] for r in rows]), t_s)
+        return None if pos is None or vel is None else (pos, vel)
+
     # ------------------------------------------------------------ loop
 
     def _clock(self, wall_s: float) -> Clock:
@@ -391,6 +427,7 @@ class Simulator:
             self._referee.update(self._n_sub * dt, self._pos, self._acc, dt)
 
     def _record_tick(self) -> None:
+        self._gt_times.append(self._n_sub * self.dt_sub_s)
         self._gt_rows.append((
             self._n_sub * self.dt_sub_s,
             self._pos.copy(), self._vel.copy(), self._acc.copy(),

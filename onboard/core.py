@@ -209,6 +209,12 @@ RADIO_WINDOW_STEPS = 25  # samples of updates older than this are forgotten
 # two did, and at least as many as are left, the radio hold takes this vehicle's own link for the
 # likelier cause than as many processes dying together (see AgentCore._isolated)
 VANISH_WINDOW_S = 1.0
+# a silence (updates running without a fresh state from any live vehicle expected in reach)
+# holds once it spans planner.radio_silence_updates updates and this many (vehicle, update)
+# samples: at 50 % independent loss 16 samples all lost happen once in 65536 (three updates
+# with 11 vehicles in reach; eight with two)
+RADIO_SILENCE_SAMPLES = 16
+RADIO_HOLD_CAUSES = ("share", "isolated", "silence")
 
 
 class HeardShare:
@@ -347,6 +353,9 @@ class AgentCore:
         self.held = False  # hold (or land): brake and keep a hold point until resumed
         # the radio hold (see HeardShare): held for want of hearing the vehicles in reach
         self.radio_held = False
+        # radio holds started, by cause: "share" (too few heard), "isolated" (everyone gone at
+        # once), "silence" (no one heard for a few updates); in the telemetry's counters
+        self.radio_holds: dict[str, int] = dict.fromkeys(RADIO_HOLD_CAUSES, 0)
         self.heard_share = HeardShare()
         self._newest_state_t: dict[int, float] = {}  # the newest state's t_s of each vehicle
         # a radio dead from the start (see _unheard_at_start): the first update's time, the
@@ -357,6 +366,7 @@ class AgentCore:
         # vehicles gone at once (see _isolated): the live set of the update before, and
         # j -> t_s of the update that first missed it, for VANISH_WINDOW_S
         self._alive_before: set[int] = set()
+        self._silent_updates = self._silent_samples = 0  # of a silence (see _silent)
         self._vanished: dict[int, float] = {}
         self.landing = False  # land: the driver hands over to the autopilot's land mode
         self.hold_point_m: np.ndarray | None = None
@@ -507,7 +517,9 @@ class AgentCore:
         for j in used:
             self._newest_state_t[j] = max(float(states[j].t_s),
                                           self._newest_state_t.get(j, -np.inf))
-        self._judge_radio(u, len(expected), len(fresh), isolated=self._isolated(u))
+        live_expected = expected & u.alive_raw  # the never heard at the start left out
+        self._judge_radio(u, len(expected), len(fresh), isolated=self._isolated(u),
+                          silent=self._silent(len(live_expected), len(fresh & live_expected)))
         self.heard = {j for j in u.alive if j in self.heard_at and self._recent(self.heard_at[j])}
         # vehicles whose process died: keep clear of where their autopilot takes them from where
         # they were last heard (on at their last velocity until its offboard failsafe, then
@@ -671,7 +683,8 @@ class AgentCore:
 
     def finish(self, timings: UpdateTimings, counters: Mapping[str, int]) -> wire.Telemetry:
         """End the update: the telemetry to publish (with the driver's ``timings`` and the
-        bus's ``counters``), which lists the inputs the update used."""
+        bus's ``counters``, to which the radio holds started so far are added by cause,
+        ``radio_hold.<cause>``), which lists the inputs the update used."""
         self._advance(_Phase.FINISH, _Phase.IDLE)
         u = self._current()
         nb_pos = {j: self.last_positions[j] for j in self.neighbours if j in self.last_positions}
@@ -697,7 +710,8 @@ class AgentCore:
             primal_residual=float(primal), dual_residual=float(dual),
             fitness_deg=self.fitness_deg, solver_status=plan.status.name.lower(),
             slack=float(plan.slack_max), arrived=self.arrived,
-            counters={str(a): int(b) for a, b in counters.items()},
+            counters={**{str(a): int(b) for a, b in counters.items()},
+                      **{f"radio_hold.{c}": n for c, n in self.radio_holds.items() if n}},
             members=tuple(self.group_members), inputs=inputs,
             mission_members=tuple(self.mission.members),
         )
@@ -849,13 +863,26 @@ class AgentCore:
         self._alive_before = set(u.alive_raw)
         return len(self._vanished) >= max(2, len(u.alive_raw))
 
+    def _silent(self, expected: int, heard: int) -> bool:
+        """Count the updates running in which none of the ``expected`` live vehicles in reach
+        was heard anew, and their samples; True once they are ``radio_silence_updates`` updates
+        (never when that is 0) and RADIO_SILENCE_SAMPLES samples."""
+        if expected > 0 and heard == 0:
+            self._silent_updates += 1
+            self._silent_samples += expected
+        else:
+            self._silent_updates = self._silent_samples = 0
+        n = self.cfg.radio_silence_updates
+        return n > 0 and self._silent_updates >= n and self._silent_samples >= RADIO_SILENCE_SAMPLES
+
     def _judge_radio(self, u: _Update, expected: int, heard: int, *,
-                     isolated: bool = False) -> None:
+                     isolated: bool = False, silent: bool = False) -> None:
         """The radio hold: brake to a hold when the share of the expected vehicles heard falls
         below ``radio_hold_share`` (planning on knowledge seconds old flew vehicles into each
-        other), or when ``isolated`` (most vehicles gone at once, see :meth:`_isolated`); fly on
-        once the share is back at ``radio_resume_share`` (unless the operator holds), after an
-        isolation judged only on what is heard after it."""
+        other), when ``isolated`` (most vehicles gone at once, see :meth:`_isolated`), or when
+        ``silent`` (no one heard for a few updates, see :meth:`_silent`); fly on once the share
+        is back at ``radio_resume_share`` (unless the operator holds), after an isolation or a
+        silence judged only on what is heard after it."""
         self.heard_share.add(u.step, expected, heard)
         if self.cfg.radio_hold_share <= 0.0:
             return
@@ -865,7 +892,15 @@ class AgentCore:
                         "hears them again", self.id, u.step, len(self._vanished),
                         sorted(self._vanished), len(u.alive_raw))
             self.heard_share.clear()
-            self._start_radio_hold(u)
+            self._start_radio_hold(u, "isolated")
+            return
+        if silent:
+            if not self.radio_held:
+                log.warning("agent %d step %d: heard none of the vehicles in radio reach for %d "
+                            "updates (%d expected): braking to a hold until the radio is back",
+                            self.id, u.step, self._silent_updates, self._silent_samples)
+                self._start_radio_hold(u, "silence")
+            self.heard_share.clear()  # what the silence added does not delay the resume
             return
         share = self.heard_share.share()
         if share is None:
@@ -873,7 +908,7 @@ class AgentCore:
         if not self.radio_held and share < self.cfg.radio_hold_share:
             log.warning("agent %d step %d: heard %.0f %% of the vehicles in radio reach lately: "
                         "braking to a hold until the radio is back", self.id, u.step, 100 * share)
-            self._start_radio_hold(u)
+            self._start_radio_hold(u, "share")
         elif self.radio_held and share >= self.cfg.radio_resume_share:
             log.warning("agent %d step %d: heard %.0f %% of the vehicles in radio reach again: "
                         "flying on", self.id, u.step, 100 * share)
@@ -882,7 +917,8 @@ class AgentCore:
                 self._release_hold()
                 self.planner.set_goal(self._goal_m())
 
-    def _start_radio_hold(self, u: _Update) -> None:
+    def _start_radio_hold(self, u: _Update, cause: str) -> None:
+        self.radio_holds[cause] += 1
         self.radio_held = True
         self.health |= wire.HEALTH_RADIO_HOLD
         if not self.held:

@@ -183,6 +183,10 @@ class PlannerConfig:
     # 0 turns the hold off
     radio_hold_share: float = 0.15
     radio_resume_share: float = 0.3
+    # ... and one that heard none of the live vehicles in reach for this many updates running
+    # (and onboard.core.RADIO_SILENCE_SAMPLES samples) holds at once, without waiting for the
+    # share to fall or for the transport to drop the links at its lease's end; 0: off
+    radio_silence_updates: int = 3
 
 
 @dataclass(frozen=True)
@@ -460,6 +464,8 @@ def validate(s: Scenario) -> None:
          "a share in [0, 1) (0: no radio hold)")
     need(p.radio_hold_share < p.radio_resume_share <= 1.0, "planner.radio_resume_share",
          p.radio_resume_share, "a share above planner.radio_hold_share and at most 1")
+    need(0 <= p.radio_silence_updates <= 100, "planner.radio_silence_updates",
+         p.radio_silence_updates, "a number of updates in 0..100 (0: off)")
     need(0.0 <= p.stale_margin_max_m <= 10.0, "planner.stale_margin_max_m", p.stale_margin_max_m,
          "a distance in [0, 10] m")
     need(0 <= p.assignment_delay_steps <= 50, "planner.assignment_delay_steps",

@@ -48,6 +48,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from onboard.auth import write_key_file
+from onboard.core import RADIO_HOLD_CAUSES
 from onboard.errors import ConfigError
 from onboard.scenario import load_scenario
 from sim_bridge.hostile import ATTACK_CLASSES
@@ -422,6 +423,10 @@ def cell_row(cell: Cell, runs: Sequence[RunResult]) -> dict:
         "timeout_share": sum(int(w["timed_out"]) for w in waits) / updates if updates else None,
         # real time: control steps without an update, over the runs (the vehicles fell behind)
         "steps_skipped": sum(int((s.get("steps_skipped") or {}).get("total", 0)) for s in sums),
+        # radio holds started, by cause, over the runs (summaries before the count: none)
+        "radio_holds": {c: sum(int((s.get("radio_holds") or {}).get(c, 0)) for s in sums)
+                        for c in RADIO_HOLD_CAUSES}
+        if any("radio_holds" in s for s in sums) else None,
         "malformed": sum(int((s.get("messages") or {}).get("malformed", 0)) for s in sums),
         "rejected_auth": sum(int((s.get("messages") or {}).get("rejected_auth", 0)) for s in sums),
         "hostile_sent": hostile,
@@ -432,6 +437,11 @@ def cell_row(cell: Cell, runs: Sequence[RunResult]) -> dict:
 
 
 # ---------------------------------------------------------------- documents
+
+
+def _holds(h: Mapping[str, int] | None) -> str:
+    """``3 / 0 / 1``: the radio holds of a cell by cause; ``-`` for rows made before the count."""
+    return "-" if not h else " / ".join(str(int(h.get(c, 0))) for c in RADIO_HOLD_CAUSES)
 
 
 def _f(v: float | None, digits: int = 1, scale: float = 1.0) -> str:
@@ -472,9 +482,9 @@ def render_markdown(result: Mapping) -> str:
         "",
         "| cell | fault | success | collisions | min. separation [m] | min. clearance [m] | "
         "time to destination [s] | fitness [deg] | true fitness [deg] | splits / merges | "
-        "worst update [ms] | waits timed out [%] |"
+        "worst update [ms] | waits timed out [%] | radio holds (share / gone / silent) |"
         + (" baseline: success (collisions) |" if base else ""),
-        "|---|---|---|---|---|---|---|---|---|---|---|---|" + ("---|" if base else ""),
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|" + ("---|" if base else ""),
     ]
     for r in rows:
         t = r["time_to_destination_s"]
@@ -486,7 +496,8 @@ def render_markdown(result: Mapping) -> str:
             f"{_f(r['min_separation_m'], 2)} | {_f(r['min_obstacle_clearance_m'], 2)} | {arr} | "
             f"{_f(r['fitness_deg'], 0)} | {_f(r.get('fitness_truth_deg'), 0)} | "
             f"{_f(r['splits'])} / {_f(r['merges'])} | "
-            f"{_f(r['worst_update_ms'], 0)} | {_f(r['timeout_share'], 1, 100.0)} |"
+            f"{_f(r['worst_update_ms'], 0)} | {_f(r['timeout_share'], 1, 100.0)} | "
+            f"{_holds(r.get('radio_holds'))} |"
             + (f" {_base_cell(base, r['cell'])} |" if base else ""))
     notes = [
         "",
@@ -503,7 +514,10 @@ def render_markdown(result: Mapping) -> str:
         "vehicles' messages as long as one exchange timeout (lockstep: "
         "`planner.lockstep_exchange_timeout_s`; real time: the smaller of "
         "`planner.exchange_timeout_s` and the update's wait budget, "
-        "`planner.update_budget_fraction` x `planner.ts_s`), i.e. at least one wait ran out.",
+        "`planner.update_budget_fraction` x `planner.ts_s`), i.e. at least one wait ran out; "
+        "*radio holds* the holds the vehicles started over all runs, by cause: too small a share "
+        "of the vehicles in reach heard, most vehicles gone at once (the vehicle's own link "
+        "taken for dead), or none heard for a few updates (`planner.radio_silence_updates`).",
         "",
     ]
     if base:

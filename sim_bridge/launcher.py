@@ -51,7 +51,7 @@ from groundstation.foxglove_io import FOXGLOVE_FILE, export_recording
 from groundstation.report import render_report
 from onboard import wire
 from onboard.auth import INSECURE_FLAG, SwarmKey, write_key_file
-from onboard.core import initial_mission
+from onboard.core import RADIO_HOLD_CAUSES, initial_mission
 from onboard.cpu import median_per_update
 from onboard.cpu import read_report as read_cpu_report
 from onboard.errors import ConfigError
@@ -1286,6 +1286,8 @@ class Launcher:
                                   "max": max(update_ms, default=None)},
             "wait_timeouts": self._wait_timeouts(obs),
             "steps_skipped": self._steps_skipped(per_agent),
+            # radio holds started over the run, by cause (onboard.core.RADIO_HOLD_CAUSES)
+            "radio_holds": {c: counters.get(f"radio_hold.{c}", 0) for c in RADIO_HOLD_CAUSES},
             "blackouts": [dict(e, **{"relayed_bytes": self.relays[e["agent"]].counters["bytes"],
                                      "refused": self.relays[e["agent"]].counters["refused"]})
                           for e in self.blackout_log.values()],

@@ -5,12 +5,16 @@ in reach is still avoided. Three real cores (real planner) over the in-memory sw
 
 from __future__ import annotations
 
+import dataclasses
+import math
+
 import numpy as np
 import pytest
 
 from onboard import wire
-from onboard.core import RADIO_MIN_SAMPLES, HeardShare
+from onboard.core import RADIO_MIN_SAMPLES, RADIO_SILENCE_SAMPLES, AgentCore, HeardShare
 from onboard.replay import verify
+from onboard.scenario import load_scenario
 
 from .test_agent_core import SC, Swarm, _assert_plan_ok, _recording
 
@@ -47,6 +51,21 @@ def _deaf(first: int, end: int):
     return drop
 
 
+#: the share heard on its own (no verdict on a silence of a few updates)
+SC_SHARE = dataclasses.replace(SC, planner=dataclasses.replace(SC.planner, radio_silence_updates=0))
+
+
+def _first(sw: Swarm, steps: range, held: bool) -> int | None:
+    """Update ``sw`` over ``steps``; the first step after which vehicle 0's radio hold is
+    ``held`` (None: never)."""
+    found = None
+    for k in steps:
+        sw.update(k)
+        if found is None and sw.cores[0].radio_held == held:
+            found = k
+    return found
+
+
 def _flying(sw: Swarm) -> Swarm:
     for c in sw.cores:
         c.took_control()
@@ -54,14 +73,11 @@ def _flying(sw: Swarm) -> Swarm:
 
 
 def test_a_vehicle_that_hears_none_in_reach_brakes_to_a_hold_and_flies_on_when_it_hears_again():
+    """The share heard on its own (the silence rule off: it would hold sooner, see below)."""
     deaf_from, deaf_to = 2, 20
-    sw = _flying(Swarm(drop=_deaf(deaf_from, deaf_to)))
+    sw = _flying(Swarm(SC_SHARE, drop=_deaf(deaf_from, deaf_to)))
     # vehicle 0 expects 1 and 2 (two samples an update) and hears neither from step 2 on
-    hold_step = None
-    for k in range(deaf_to):
-        sw.update(k)
-        if hold_step is None and sw.cores[0].radio_held:
-            hold_step = k
+    hold_step = _first(sw, range(deaf_to), held=True)
     # the share falls below radio_hold_share once the window has its samples
     heard = 2 * deaf_from  # steps 0 .. deaf_from - 1 (at step 0 as not heard yet, at start)
     first = next(k for k in range(deaf_from, deaf_to)
@@ -78,11 +94,7 @@ def test_a_vehicle_that_hears_none_in_reach_brakes_to_a_hold_and_flies_on_when_i
     for i in (1, 2):
         assert not sw.cores[i].radio_held and sw.cores[i].mode == "flying"
     # the radio is back: it flies on once the share reaches radio_resume_share
-    resumed = None
-    for k in range(deaf_to, deaf_to + 40):
-        sw.update(k)
-        if resumed is None and not core.radio_held:
-            resumed = k
+    resumed = _first(sw, range(deaf_to, deaf_to + 40), held=False)
     assert resumed is not None and resumed > deaf_to
     assert not core.held and core.mode == "flying"
     assert not sw.states[deaf_to + 39][0].health & wire.HEALTH_RADIO_HOLD
@@ -90,19 +102,16 @@ def test_a_vehicle_that_hears_none_in_reach_brakes_to_a_hold_and_flies_on_when_i
         _assert_plan_ok(SC, sw.telemetry[deaf_to + 39][i])
     # the decisions follow from the recorded inputs: replay reproduces the updates (all but
     # the last, as in test_agent_core)
-    assert verify(SC, _recording(sw, 0), tol=0.0) == (deaf_to + 39, None)
+    assert verify(SC_SHARE, _recording(sw, 0), tol=0.0) == (deaf_to + 39, None)
 
 
 def test_a_vehicle_deaf_from_the_start_holds_and_the_others_fly_on():
     """Vehicle 0 hears no one from its first update: no vehicle was ever heard, yet it expects
     those whose start position is in reach, and holds as soon as the window has its samples
-    (before, it expected no one and flew blind). The others miss only vehicle 0: no hold."""
-    sw = _flying(Swarm(drop=_deaf(0, 60)))
-    hold_step = None
-    for k in range(20):
-        sw.update(k)
-        if hold_step is None and sw.cores[0].radio_held:
-            hold_step = k
+    (before, it expected no one and flew blind). The others miss only vehicle 0: no hold. The
+    share heard on its own (the silence rule off)."""
+    sw = _flying(Swarm(SC_SHARE, drop=_deaf(0, 60)))
+    hold_step = _first(sw, range(20), held=True)
     first = next(k for k in range(20) if 2 * (k + 1) >= RADIO_MIN_SAMPLES)
     assert hold_step == first
     core = sw.cores[0]
@@ -115,7 +124,7 @@ def test_a_vehicle_deaf_from_the_start_holds_and_the_others_fly_on():
     for k in range(20, 60):
         sw.update(k)
     assert core.radio_held and core.held
-    assert verify(SC, _recording(sw, 0), tol=0.0) == (59, None)
+    assert verify(SC_SHARE, _recording(sw, 0), tol=0.0) == (59, None)
 
 
 def test_a_silent_vehicle_that_should_be_in_reach_is_still_avoided_where_its_plan_goes():
@@ -164,11 +173,7 @@ def test_a_vehicle_that_sees_everyone_gone_at_once_holds_and_flies_on_when_they_
 
     sw = _flying(Swarm(drop=_deaf(cut_from, cut_to), alive=alive))
     core = sw.cores[0]
-    hold_step = None
-    for k in range(cut_to):
-        sw.update(k)
-        if hold_step is None and core.radio_held:
-            hold_step = k
+    hold_step = _first(sw, range(cut_to), held=True)
     assert hold_step == cut_from
     assert core.held and core.mode == "holding"
     assert sw.states[cut_to - 1][0].health & wire.HEALTH_RADIO_HOLD
@@ -176,16 +181,13 @@ def test_a_vehicle_that_sees_everyone_gone_at_once_holds_and_flies_on_when_they_
     for i in (1, 2):
         assert not sw.cores[i].radio_held and sw.cores[i].mode == "flying"
         assert 0 in sw.cores[i].lost_agents
-    resumed = None
-    for k in range(cut_to, cut_to + 30):
-        sw.update(k)
-        if resumed is None and not core.radio_held:
-            resumed = k
+    resumed = _first(sw, range(cut_to, cut_to + 30), held=False)
     # judged anew after the cut: the window's RADIO_MIN_SAMPLES (two samples an update)
     assert resumed is not None and cut_to < resumed <= cut_to + RADIO_MIN_SAMPLES // 2 + 1
     assert not core.held and core.mode == "flying"
     for i in range(3):
         _assert_plan_ok(SC, sw.telemetry[cut_to + 29][i])
+    assert sw.telemetry[cut_to + 29][0].counters["radio_hold.isolated"] == 1
     assert verify(SC, _recording(sw, 0), tol=0.0) == (cut_to + 29, None)
 
 
@@ -201,3 +203,53 @@ def test_a_few_vehicles_gone_is_not_taken_for_a_dead_link():
     for i in (0, 1):
         assert not sw.cores[i].radio_held and sw.cores[i].mode == "flying"
         assert 2 in sw.cores[i].lost_agents
+
+
+def test_a_silence_counts_its_updates_and_samples_and_anything_heard_ends_it() -> None:
+    core = AgentCore(0, SC)
+    n = SC.planner.radio_silence_updates
+    assert n == 3 and RADIO_SILENCE_SAMPLES == 16
+    # 11 vehicles in reach: the updates decide (3); 2 in reach: the samples (8 updates)
+    assert [core._silent(11, 0) for _ in range(4)] == [False, False, True, True]
+    assert not core._silent(11, 1)  # one heard: the silence is over
+    assert [core._silent(2, 0) for _ in range(8)] == [False] * 7 + [True]
+    assert not core._silent(0, 0)  # no one expected: no silence either
+    assert [core._silent(5, 0) for _ in range(4)] == [False, False, False, True]
+    off = AgentCore(0, dataclasses.replace(
+        SC, planner=dataclasses.replace(SC.planner, radio_silence_updates=0)))
+    assert not any(off._silent(11, 0) for _ in range(50))
+
+
+SC4 = load_scenario("tower", count=4)
+
+
+def test_a_vehicle_that_hears_no_one_for_a_few_updates_holds_long_before_the_share_falls():
+    """Four vehicles; vehicle 0 stops hearing the others at step 4 while their liveliness stays
+    (the transport has not dropped the links): three live vehicles in reach unheard, 16 samples
+    after six updates, so it holds at step 9. The share heard alone would still count the
+    first updates' samples and hold only about 18 updates into the silence. The others miss
+    only vehicle 0: no hold. The radio back, it flies on on what it hears after the silence."""
+    deaf_from, deaf_to = 4, 16
+    sw = _flying(Swarm(SC4, drop=_deaf(deaf_from, deaf_to)))
+    core = sw.cores[0]
+    hold_step = _first(sw, range(deaf_to), held=True)
+    assert hold_step == deaf_from + math.ceil(RADIO_SILENCE_SAMPLES / 3) - 1
+    assert core.held and core.mode == "holding"
+    assert np.linalg.norm(core.plan.velocities_mps[-1]) < 1e-6  # braking to rest
+    for i in (1, 2, 3):
+        assert not sw.cores[i].radio_held and sw.cores[i].mode == "flying"
+    resumed = _first(sw, range(deaf_to, deaf_to + 20), held=False)
+    # the silence's samples were dropped: RADIO_MIN_SAMPLES heard ones (three an update) do
+    assert resumed is not None and deaf_to < resumed <= deaf_to + math.ceil(RADIO_MIN_SAMPLES / 3)
+    assert not core.held and core.mode == "flying"
+    for i in range(4):
+        _assert_plan_ok(SC4, sw.telemetry[deaf_to + 19][i])
+    assert sw.telemetry[deaf_to + 19][0].counters["radio_hold.silence"] == 1
+    assert not any(k.startswith("radio_hold.") for k in sw.telemetry[deaf_to + 19][1].counters)
+    assert verify(SC4, _recording(sw, 0), tol=0.0) == (deaf_to + 19, None)
+    # the share alone: no hold yet where the silence rule held
+    alone = dataclasses.replace(SC4, planner=dataclasses.replace(SC4.planner,
+                                                                 radio_silence_updates=0))
+    sw = _flying(Swarm(alone, drop=_deaf(deaf_from, deaf_to)))
+    sw.run(deaf_to)
+    assert not sw.cores[0].radio_held

@@ -209,11 +209,15 @@ RADIO_WINDOW_STEPS = 25  # samples of updates older than this are forgotten
 # two did, and at least as many as are left, the radio hold takes this vehicle's own link for the
 # likelier cause than as many processes dying together (see AgentCore._isolated)
 VANISH_WINDOW_S = 1.0
-# a silence (updates running without a fresh state from any live vehicle expected in reach)
-# holds once it spans planner.radio_silence_updates updates and this many (vehicle, update)
-# samples: at 50 % independent loss 16 samples all lost happen once in 65536 (three updates
-# with 11 vehicles in reach; eight with two)
+# a silence (updates running without a fresh state from any vehicle expected in reach) holds
+# once it spans planner.radio_silence_updates updates and this many samples of live vehicles
+# heard within RADIO_SILENCE_RECENT_S: at 50 % independent loss 16 samples all lost happen once
+# in 65536 (three updates with 11 vehicles in reach, four with five, six with three). Only the
+# recently heard count: a vehicle heard seconds ago is "in reach" where its old plan ends, and
+# may have gone behind a radio blocker since (a vehicle alone behind a tower in real time held
+# for want of hearing three such vehicles, 2026-12-25)
 RADIO_SILENCE_SAMPLES = 16
+RADIO_SILENCE_RECENT_S = 1.5
 RADIO_HOLD_CAUSES = ("share", "isolated", "silence")
 
 
@@ -517,9 +521,12 @@ class AgentCore:
         for j in used:
             self._newest_state_t[j] = max(float(states[j].t_s),
                                           self._newest_state_t.get(j, -np.inf))
-        live_expected = expected & u.alive_raw  # the never heard at the start left out
+        # a silence counts the live vehicles expected that it was hearing until lately (see
+        # _silent), and ends with a state from any vehicle expected
+        recent = [j for j in expected & u.alive_raw
+                  if u.t_s - self.heard_at.get(j, -math.inf) <= RADIO_SILENCE_RECENT_S]
         self._judge_radio(u, len(expected), len(fresh), isolated=self._isolated(u),
-                          silent=self._silent(len(live_expected), len(fresh & live_expected)))
+                          silent=self._silent(len(recent), len(fresh)))
         self.heard = {j for j in u.alive if j in self.heard_at and self._recent(self.heard_at[j])}
         # vehicles whose process died: keep clear of where their autopilot takes them from where
         # they were last heard (on at their last velocity until its offboard failsafe, then
@@ -863,13 +870,14 @@ class AgentCore:
         self._alive_before = set(u.alive_raw)
         return len(self._vanished) >= max(2, len(u.alive_raw))
 
-    def _silent(self, expected: int, heard: int) -> bool:
-        """Count the updates running in which none of the ``expected`` live vehicles in reach
-        was heard anew, and their samples; True once they are ``radio_silence_updates`` updates
-        (never when that is 0) and RADIO_SILENCE_SAMPLES samples."""
-        if expected > 0 and heard == 0:
+    def _silent(self, recent: int, heard: int) -> bool:
+        """Count the updates running in which no vehicle expected in reach was heard anew
+        (``heard`` 0) while ``recent`` live ones of them had been heard within
+        RADIO_SILENCE_RECENT_S, and those samples; True once they are ``radio_silence_updates``
+        updates (never when that is 0) and RADIO_SILENCE_SAMPLES samples."""
+        if recent > 0 and heard == 0:
             self._silent_updates += 1
-            self._silent_samples += expected
+            self._silent_samples += recent
         else:
             self._silent_updates = self._silent_samples = 0
         n = self.cfg.radio_silence_updates

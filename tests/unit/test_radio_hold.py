@@ -253,3 +253,23 @@ def test_a_vehicle_that_hears_no_one_for_a_few_updates_holds_long_before_the_sha
     sw = _flying(Swarm(alone, drop=_deaf(deaf_from, deaf_to)))
     sw.run(deaf_to)
     assert not sw.cores[0].radio_held
+
+
+def test_a_silence_of_vehicles_not_heard_lately_is_left_to_the_share():
+    """Vehicle 0 stops hearing 1 and 2 at step 2 (as if they had gone behind a radio blocker:
+    alive, and in reach where their old plans end) and 3 at step 12. From step 12 no one is
+    heard, but only 3 was heard within RADIO_SILENCE_RECENT_S: one sample an update, which
+    the 1.5 s run out before 16. So the silence rule does not hold it; the share heard does,
+    later, having weighed the whole window. Counting 1 and 2 as well, the silence rule held
+    at step 17 (three samples an update)."""
+    def drop(_kind: str, s: int, r: int, k: int, _it: int) -> bool:
+        if wire.GROUND_ID in (s, r) or 0 not in (s, r):
+            return False
+        other = r if s == 0 else s
+        return k >= (2 if other in (1, 2) else 12)
+
+    sw = _flying(Swarm(SC4, drop=drop))
+    hold_step = _first(sw, range(30), held=True)
+    counters = sw.telemetry[29][0].counters
+    assert counters.get("radio_hold.share") == 1 and "radio_hold.silence" not in counters
+    assert hold_step is not None and hold_step > 12 + math.ceil(RADIO_SILENCE_SAMPLES / 3) - 1

@@ -905,8 +905,9 @@ class AgentCore:
         if silent:
             if not self.radio_held:
                 log.warning("agent %d step %d: heard none of the vehicles in radio reach for %d "
-                            "updates (%d expected): braking to a hold until the radio is back",
-                            self.id, u.step, self._silent_updates, self._silent_samples)
+                            "updates (%d samples of vehicles heard lately): braking to a hold "
+                            "until the radio is back", self.id, u.step, self._silent_updates,
+                            self._silent_samples)
                 self._start_radio_hold(u, "silence")
             self.heard_share.clear()  # what the silence added does not delay the resume
             return

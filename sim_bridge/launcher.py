@@ -602,6 +602,8 @@ class Observer:
             for i, v in series.items():
                 while idx[i] + 1 < len(v) and v[idx[i] + 1].t_s <= t:
                     idx[i] += 1
+            # the claims first, the ground truth only once every vehicle claims (so a claim is
+            # judged, and a refuted one counted, only where it could have ended the mission)
             if all(idx[i] >= 0 and series[i][idx[i]].arrived for i in live) and all(
                     self.claims_arrival(series[i][idx[i]]) for i in live):
                 return float(t)

@@ -524,21 +524,32 @@ def run_live(model: MonitorModel, *, rate_hz: float = 5.0, stop: threading.Event
 
 def wait_for_data(model: MonitorModel, *, expected: int, timeout_s: float,
                   stop: threading.Event | None = None,
-                  vehicles: Iterable[int] = ()) -> bool:
+                  vehicles: Iterable[int] = (), settle_s: float = 0.5) -> bool:
     """Wait (bounded) until ``expected`` vehicles, the ``vehicles`` named (those discovery
-    found) and every vehicle alive have a position and a group report (or at least one vehicle
-    when the timeout is reached). Vehicles alive are known once the model has heard the
-    liveliness tokens itself: discovery may have found the swarm from its first tokens on a busy
-    machine, so the snapshot also waits (bounded) for the model's own view of who is alive.
-    True if any vehicle was heard."""
+    found), every vehicle alive and every vehicle heard at all have a position and a group
+    report (or at least one vehicle when the timeout is reached). Vehicles alive are known once
+    the model has heard the liveliness tokens itself: discovery may have found the swarm from
+    its first tokens on a busy machine, so the snapshot also waits (bounded) for the model's own
+    view of who is alive, and for a vehicle whose messages came before its token (in one CI run
+    a swarm's vehicle 0 was missing from both discovery and the snapshot while 1 and 2 were
+    shown). The vehicles of one step come moments apart, so the set must also stay the same for
+    ``settle_s``. True if any vehicle was heard."""
     want = {int(i) for i in vehicles}
     deadline = time.monotonic() + timeout_s
+    stable: tuple[frozenset[int], float] | None = None  # (the complete set, since when)
     while time.monotonic() < deadline and not (stop and stop.is_set()):
         rows = model.rows()
         full = {r.vehicle_id for r in rows if r.pos_m is not None and r.group_id is not None}
         heard_alive, live = model.liveliness()
-        if len(full) >= expected and want <= full and heard_alive and live <= full:
-            return True
+        if (len(full) >= expected and want <= full and heard_alive and live <= full
+                and all(r.vehicle_id in full for r in rows)):
+            now = time.monotonic()
+            if stable is None or stable[0] != frozenset(full):
+                stable = (frozenset(full), now)
+            if now - stable[1] >= settle_s:
+                return True
+        else:
+            stable = None
         time.sleep(0.05)
     return any(r.pos_m is not None for r in model.rows())
 

@@ -72,13 +72,13 @@ def test_monitor_finds_the_swarm_or_asks_which(two_swarms, tmp_path) -> None:
     res = _monitor(tmp_path, "--swarm-id", "tower")
     assert res.returncode == 0, res.stderr
     assert res.stdout.startswith("# swarm tower scenario tower ")
-    assert _vehicle_lines(res.stdout) == list(range(tower.vehicles.count))
+    assert _vehicle_lines(res.stdout) == list(range(tower.vehicles.count)), res.stdout + res.stderr
     assert "drawn with the built-in scenario 'tower'" in res.stderr
 
     res = _monitor(tmp_path, "--swarm-id", "lab-2")
     assert res.returncode == 0, res.stderr
     assert res.stdout.startswith("# swarm lab-2 scenario unknown ")
-    assert _vehicle_lines(res.stdout) == list(range(lab.vehicles.count))
+    assert _vehicle_lines(res.stdout) == list(range(lab.vehicles.count)), res.stdout + res.stderr
     assert "showing the 3 vehicles heard" in res.stderr
 
     gone = _monitor(tmp_path, "--swarm-id", "nobody", "--wait", "2")

@@ -183,3 +183,23 @@ def test_the_snapshot_waits_for_its_own_view_of_who_is_alive(paper) -> None:
     t0 = time.monotonic()
     assert wait_for_data(model, expected=3, vehicles=(3, 4, 5), timeout_s=60.0)
     assert time.monotonic() - t0 < 30.0  # at once, not at the bound
+
+
+def test_the_snapshot_waits_for_a_vehicle_heard_before_its_token(paper) -> None:
+    """Discovery and the model's liveliness name vehicles 1 and 2 only, but vehicle 0's report
+    has come (its state not yet): the snapshot waits for its position too, within the bound, and
+    once everything is in, only for the settling time."""
+    model = MonitorModel(paper, scenario_known=True, clock=Clock())
+    feed(model, paper, [(1, 2)], t_s=1.0, step=5)
+    for i in (1, 2):
+        model.on_alive(i, True)
+    model.on_group_report(wire.GroupReport(sender=0, t_s=1.0, step=5, hclass=(), visible=(0,),
+                                           members=(0,), group_id=0, epoch=1))
+    t0 = time.monotonic()
+    assert wait_for_data(model, expected=2, vehicles=(1, 2), timeout_s=0.3, settle_s=0.05)
+    assert time.monotonic() - t0 >= 0.3  # to the bound: 0 has no position
+    feed(model, paper, [(0, 1, 2)], t_s=1.2, step=6)
+    t0 = time.monotonic()
+    assert wait_for_data(model, expected=2, vehicles=(1, 2), timeout_s=60.0, settle_s=0.2)
+    assert 0.2 <= time.monotonic() - t0 < 30.0  # settled, not at the bound
+    assert [r.vehicle_id for r in model.rows() if r.pos_m is not None] == [0, 1, 2]

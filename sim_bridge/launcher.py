@@ -489,7 +489,11 @@ class Observer:
     agrees, False: it refutes the claim, None: not known yet), a claim counts for
     :meth:`arrived` and :meth:`arrival_time` only once confirmed, and the refuted ones are
     counted per vehicle (``refuted``): on a swarm without a key anyone can send a vehicle's
-    telemetry, and a forged ``arrived`` once ended a campaign mission at 1 s."""
+    telemetry, and a forged ``arrived`` once ended a campaign mission at 1 s.
+
+    A vehicle sends one telemetry per control update; a further one of the same step (a copy
+    sent by someone else on an open swarm: the bus drops only exact repeats) is counted in
+    ``duplicates`` and kept out of every figure, so that copies cannot add to the sums."""
 
     n: int
     telemetry: dict[int, list[wire.Telemetry]] = field(default_factory=dict)
@@ -502,6 +506,8 @@ class Observer:
     destinations: dict[tuple[int, int], list[np.ndarray]] = field(default_factory=dict)
     confirm: Callable[[wire.Telemetry], bool | None] | None = None
     refuted: dict[int, int] = field(default_factory=dict)
+    duplicates: dict[int, int] = field(default_factory=dict)  # vehicle -> further telemetry of a step
+    _steps: set[tuple[int, int]] = field(default_factory=set)  # (vehicle, step) telemetry kept
     _verdicts: dict[int, bool] = field(default_factory=dict)  # id(telemetry) -> final verdict
     lock: threading.Lock = field(default_factory=threading.Lock)
 
@@ -536,6 +542,10 @@ class Observer:
 
     def on_telemetry(self, msg: wire.Telemetry) -> None:
         with self.lock:
+            if (msg.sender, msg.step) in self._steps:
+                self.duplicates[msg.sender] = self.duplicates.get(msg.sender, 0) + 1
+                return
+            self._steps.add((msg.sender, msg.step))
             self.telemetry.setdefault(msg.sender, []).append(msg)
             self.last_telemetry[msg.sender] = msg
 
@@ -1276,6 +1286,7 @@ class Launcher:
             "fitness_truth_missing": truth_missing,
             # telemetry that said arrived where the simulator's ground truth did not agree
             "arrival_claims_refuted": {str(i): c for i, c in sorted(obs.refuted.items())},
+            "telemetry_duplicates": {str(i): c for i, c in sorted(obs.duplicates.items())},
             "control_effort": float(sum(cut.control_effort)),
             "splits": sum(1 for e in events if e["kind"] == "split"),
             "merges": sum(1 for e in events if e["kind"] == "merge"),

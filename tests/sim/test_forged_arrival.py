@@ -1,8 +1,10 @@
 """A forged ``arrived`` does not end a mission: ``tower`` in lockstep on an open swarm
 (``--no-auth``) while a peer on the run's router sends, right after each real telemetry of the
-first seconds, a copy that says arrived (same position, same time: a forgery no position check
-could tell). The launcher counts a vehicle's arrival only where the simulator's ground truth
-agrees, so the mission flies to its real arrival, and summary.json counts the refuted claims."""
+first seconds, two copies that say arrived: one of the same step (same position, same time: a
+forgery no position check could tell) and one of the next step, ahead of the vehicle's own. The
+launcher keeps one telemetry per vehicle and step (the first; the others counted as duplicates)
+and counts a vehicle's arrival only where the simulator's ground truth agrees, so the mission
+flies to its real arrival, and summary.json counts the duplicates and the refuted claims."""
 
 from __future__ import annotations
 
@@ -25,6 +27,7 @@ pytestmark = [pytest.mark.sim, pytest.mark.timeout(900)]
 MAV_BASE, ZENOH_BASE = 14000, 14200  # this file's ports
 FORGE_UNTIL_S = 3.0  # simulated time: forge copies of the telemetry of updates before this
 SEQ_AHEAD = 1000  # the forgery's sequence number: ahead of the sender's, inside the bus's window
+TS_S = load_scenario("tower").planner.ts_s  # the control period [s]
 
 
 class _Forger:
@@ -60,9 +63,11 @@ class _Forger:
         if not isinstance(msg, wire.Telemetry) or msg.arrived or msg.t_s >= FORGE_UNTIL_S:
             return
         self.heard += 1
-        fake = dataclasses.replace(msg, arrived=True)
-        self.transport.publish(key, wire.encode(fake, seq=dec.seq + SEQ_AHEAD))
-        self.sent += 1
+        same = dataclasses.replace(msg, arrived=True)
+        ahead = dataclasses.replace(msg, arrived=True, step=msg.step + 1, t_s=msg.t_s + TS_S)
+        self.transport.publish(key, wire.encode(same, seq=dec.seq + SEQ_AHEAD))
+        self.transport.publish(key, wire.encode(ahead, seq=dec.seq + SEQ_AHEAD + 1))
+        self.sent += 2
 
     def close(self) -> None:
         self.stop.set()
@@ -101,4 +106,9 @@ def test_a_forged_arrival_neither_ends_the_mission_nor_counts(forged_flight) -> 
     assert s["collisions"] == []
     assert sorted(s["arrived"]) == list(range(6))
     refuted = {int(i): c for i, c in s["arrival_claims_refuted"].items()}
-    assert refuted and sum(refuted.values()) <= forger.sent
+    duplicates = {int(i): c for i, c in s["telemetry_duplicates"].items()}
+    # the copies of a step came after the vehicle's own; the real telemetry of a step the
+    # forger got ahead of came after the forgery: both are duplicates
+    assert duplicates and sum(duplicates.values()) <= forger.sent
+    # the copies ahead were judged (a claim of a step kept) and refuted by the ground truth
+    assert refuted and sum(refuted.values()) <= forger.sent // 2

@@ -140,3 +140,18 @@ def test_the_observer_keeps_each_vehicles_offsets_per_epoch() -> None:
     obs.on_assignment(a)  # a re-send changes nothing
     assert list(obs.offsets) == [(1, 4)]
     np.testing.assert_array_equal(obs.offsets[(1, 4)][0], [2.0, 0.0])
+
+
+def test_the_observer_keeps_one_telemetry_per_vehicle_and_step() -> None:
+    """A copy of a step's telemetry (another sender on an open swarm: the bus drops exact
+    repeats only) is counted and left out, so it cannot add to the run's sums."""
+    obs = Observer(2)
+    real = _tel(0, 0.2, (1,), 0, 10.0)
+    obs.on_telemetry(real)
+    obs.on_telemetry(dataclasses.replace(real, fitness_deg=1e6, arrived=True))
+    obs.on_telemetry(_tel(1, 0.2, (0,), 0, 10.0))  # another vehicle's of the same step
+    obs.on_telemetry(_tel(0, 0.4, (1,), 0, 10.0))
+    assert [m.step for m in obs.telemetry[0]] == [1, 2] and obs.telemetry[0][0] is real
+    assert obs.duplicates == {0: 1}
+    assert math.fsum(m.fitness_deg for v in obs.telemetry.values() for m in v) == 30.0
+    assert obs.arrived() == set()

@@ -429,11 +429,21 @@ def cell_row(cell: Cell, runs: Sequence[RunResult]) -> dict:
         if any("radio_holds" in s for s in sums) else None,
         "malformed": sum(int((s.get("messages") or {}).get("malformed", 0)) for s in sums),
         "rejected_auth": sum(int((s.get("messages") or {}).get("rejected_auth", 0)) for s in sums),
+        # what the launcher kept out of its figures (summaries before the counts: None)
+        "telemetry_duplicates": _count_sum(sums, "telemetry_duplicates"),
+        "arrival_claims_refuted": _count_sum(sums, "arrival_claims_refuted"),
         "hostile_sent": hostile,
         "wall_s_median": _median([r.wall_s for r in runs]),
         "failures": [{"seed": r.seed, "reason": r.reason} for r in sorted(runs, key=lambda r: r.seed)
                      if r.reason is not None],
     }
+
+
+def _count_sum(sums: Sequence[Mapping], key: str) -> int | None:
+    """The per-vehicle counts of ``key`` summed over the runs; None if no summary has it."""
+    if not any(key in s for s in sums):
+        return None
+    return sum(int(v) for s in sums for v in (s.get(key) or {}).values())
 
 
 # ---------------------------------------------------------------- documents
@@ -533,14 +543,19 @@ def render_markdown(result: Mapping) -> str:
                 "`swarm-bench hostile` beside the launch (rate "
                 f"{result['hostile']['rate_hz']:g}/s for {result['hostile']['duration_s']:g} s "
                 "after listening to the traffic; see `sim_bridge/hostile.py`). Messages it sent "
-                "per class over the cell's runs, and what the vehicles counted as malformed or "
-                "refused by authentication (their drop counters at the end of each run, summed):",
+                "per class over the cell's runs, what the vehicles counted as malformed or "
+                "refused by authentication (their drop counters at the end of each run, summed), "
+                "and what the launcher kept out of the run's figures: telemetry beyond the first "
+                "of a vehicle and step, and claims of arrival the ground truth refuted:",
                 "",
-                "| cell | " + " | ".join(ATTACK_CLASSES) + " | malformed | refused (auth) |",
-                "|---|" + "---|" * (len(ATTACK_CLASSES) + 2)]
+                "| cell | " + " | ".join(ATTACK_CLASSES)
+                + " | malformed | refused (auth) | telemetry duplicates | arrivals refuted |",
+                "|---|" + "---|" * (len(ATTACK_CLASSES) + 4)]
         host += [f"| `{r['cell']}` | " + " | ".join(str(r["hostile_sent"].get(c, 0))
                                                       for c in ATTACK_CLASSES)
-                 + f" | {r['malformed']} | {r['rejected_auth']} |" for r in hostile]
+                 + f" | {r['malformed']} | {r['rejected_auth']} | "
+                 + f"{_f(r.get('telemetry_duplicates'), 0)} | "
+                 + f"{_f(r.get('arrival_claims_refuted'), 0)} |" for r in hostile]
         host.append("")
     return "\n".join(head + notes + fail + host)
 

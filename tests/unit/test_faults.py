@@ -208,6 +208,13 @@ def test_cell_row_of_a_hostile_cell_sums_what_the_peer_sent():
     row = faults.cell_row(cell, runs)
     assert row["hostile_sent"] == dict.fromkeys(ATTACK_CLASSES, 20)
     assert row["rejected_auth"] == 80 and row["malformed"] == 40
+    assert row["telemetry_duplicates"] is None and row["arrival_claims_refuted"] is None
+    # the launcher's verdicts, per vehicle in each summary, summed over the runs
+    runs = [_run(cell.name, s, dict(_summary(), telemetry_duplicates={"0": 2, "3": s},
+                                    arrival_claims_refuted={} if s else {"1": 4}))
+            for s in range(2)]
+    row = faults.cell_row(cell, runs)
+    assert row["telemetry_duplicates"] == 5 and row["arrival_claims_refuted"] == 4
     # without the launcher's wait counter and update maximum: no share, the p95 instead
     bare = _summary()
     del bare["wait_timeouts"]
@@ -242,7 +249,7 @@ def test_documents_markdown_json_and_picture(tmp_path):
     assert "| `tower-loss0` | 0 % independent loss | 3/3 | 0 | 1.50 | 0.20 | 21.0 (max 21.0) |" in md
     assert "- `tower-lat200-rt` seed 0: not arrived (0/6 live vehicles at 90 s)" in md
     assert "vehicles.start_jitter_m=0.2" in md and "sim.disturbance_std_mps2=0.3" in md
-    assert "| `tower-hostile-open` | 7 | 7 | 7 | 7 | 7 | 7 | 5 | 0 |" in md
+    assert "| `tower-hostile-open` | 7 | 7 | 7 | 7 | 7 | 7 | 5 | 0 | - | - |" in md  # no counts
     png = (tmp_path / "docs" / "faults.png").read_bytes()
     assert png.startswith(b"\x89PNG")
 

@@ -122,7 +122,7 @@ def test_arrival_time_is_when_the_last_vehicle_reports_arrival():
     obs = Observer(2)
 
     def tel(i, t, arrived):
-        return wire.Telemetry(sender=i, t_s=t, step=int(t / TS), mode="flying", pos_m=np.zeros(2),
+        return wire.Telemetry(sender=i, t_s=t, step=round(t / TS), mode="flying", pos_m=np.zeros(2),
                               vel_mps=np.zeros(2), plan_m=np.zeros((3, 2)), neighbours=(),
                               group_id=0, epoch=0, prediction_ms=0, coordination_ms=0,
                               waiting_ms=0, update_ms=0, primal_residual=0, dual_residual=0,

@@ -78,7 +78,8 @@ class SetpointKeeper:
     ``answer(pos)`` turns a position into the setpoint to send (the plan in force, with position
     feedback). Used as a context manager around the update: the thread owns the autopilot link
     from ``__enter__`` to ``__exit__`` (which joins it), so the link is never used by two threads
-    at once. ``sent`` counts the setpoints it sent, over all the updates it kept."""
+    at once. ``sent`` counts the setpoints it sent, over all the updates it kept; ``last`` is the
+    newest position it answered during the latest update (None if none)."""
 
     def __init__(self, autopilot: AutopilotLink,
                  answer: Callable[[PositionSample], np.ndarray], *,
@@ -87,11 +88,13 @@ class SetpointKeeper:
         self.answer = answer
         self.poll_s = poll_s
         self.sent = 0
+        self.last: PositionSample | None = None
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
     def __enter__(self) -> SetpointKeeper:
         self._stop.clear()
+        self.last = None
         self._thread = threading.Thread(target=self._run, name="setpoint-keeper", daemon=True)
         self._thread.start()
         return self
@@ -111,6 +114,7 @@ class SetpointKeeper:
                     continue
                 self.autopilot.send_velocity(self.answer(pos), time_boot_ms=pos.time_boot_ms)
                 self.sent += 1
+                self.last = pos
         except Exception:  # the loop takes the link back after the update and sees the fault
             log.exception("setpoint keeper stopped")
 
@@ -471,6 +475,13 @@ class OnboardAgent:
                 else:
                     with self.keeper:
                         self.control_update(k, t_s, p, v)
+                    # the update's own position is as old as the update (200-400 ms on a
+                    # loaded machine): answer the newest one the keeper saw, with the new plan
+                    newer = self.keeper.last
+                    if newer is not None and newer.time_boot_ms > pos.time_boot_ms:
+                        pos, t_s = newer, self._time_s(newer)
+                        p = np.asarray(newer.pos_m, dtype=float)
+                        v = np.asarray(newer.vel_mps, dtype=float)
             elif t_s - self._last_state_pub >= self._state_period:
                 self._publish_state(self.core.state_message(k, t_s, p, v), between=True)
             self.cpu.measure("mavlink.setpoint", self._answer_position, t_s, p, pos.time_boot_ms)

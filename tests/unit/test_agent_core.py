@@ -804,3 +804,38 @@ def test_in_real_time_an_update_past_its_period_counts_the_skipped_steps(caplog)
     assert bus.telemetry[-1].counters["steps_skipped"] == agent.steps_skipped
     warned = [r.getMessage() for r in caplog.records if "control steps skipped" in r.getMessage()]
     assert warned and len(warned) < agent.steps_skipped  # at 1, 2, 4, ... skipped steps
+
+
+class _StampingAutopilot(_StreamingAutopilot):
+    """Also records the position stamp (``time_boot_ms``) each setpoint answers, with its
+    thread."""
+
+    def __init__(self, pos_m: np.ndarray) -> None:
+        super().__init__(pos_m)
+        self.stamps: list[tuple[str, int]] = []
+
+    def send_velocity(self, vel_mps: np.ndarray, *, time_boot_ms: int) -> np.ndarray:
+        self.stamps.append((threading.current_thread().name, int(time_boot_ms)))
+        return super().send_velocity(vel_mps, time_boot_ms=time_boot_ms)
+
+
+def test_in_real_time_the_answer_after_an_update_is_to_the_newest_position() -> None:
+    """An update that ran while the keeper answered newer positions ends with a setpoint to the
+    newest of them (with the new plan), not to the position the update began with: that one is
+    as old as the update (on a loaded machine 200-400 ms, which once made one setpoint in ten
+    answer a position over 100 ms old)."""
+    sc = load_scenario("tower", count=1)
+    ap = _StampingAutopilot(np.array(sc.start_positions()[0], dtype=float))
+    stop = threading.Event()
+    bus = _BusThatOverruns(ReplayTransport(samples=[]), sc.swarm_id, 0,
+                           autopilot=ap, stop=stop, updates=4, polls=3)
+    agent = OnboardAgent(0, sc, autopilot=ap, bus=bus, lockstep=False, stop_event=stop)
+    assert agent.run(connect_timeout_s=0.5) == 0
+    flying = [(who, ms) for who, ms in ap.stamps if ms > 0]
+    after = [i for i in range(1, len(flying))
+             if flying[i][0] == "MainThread" and flying[i - 1][0] == "setpoint-keeper"]
+    assert len(after) >= 3  # the loop's first answer after each kept update
+    for i in after:
+        assert flying[i][1] == flying[i - 1][1]  # the keeper's newest position, answered again
+    stamps = [ms for _, ms in flying]
+    assert stamps == sorted(stamps)  # never a setpoint to a position older than one answered

@@ -783,16 +783,22 @@ class _BusThatOverruns(SwarmBus):
         super().publish(msg, **kw)
 
 
+def _overrunning(autopilot_cls, *, updates: int, polls: int):
+    """A one-vehicle ``tower`` agent in real time whose every update lasts ``polls`` positions
+    answered by the keeper, stopping after ``updates`` updates: (autopilot, bus, agent)."""
+    sc = load_scenario("tower", count=1)
+    ap = autopilot_cls(np.array(sc.start_positions()[0], dtype=float))
+    stop = threading.Event()
+    bus = _BusThatOverruns(ReplayTransport(samples=[]), sc.swarm_id, 0,
+                           autopilot=ap, stop=stop, updates=updates, polls=polls)
+    return ap, bus, OnboardAgent(0, sc, autopilot=ap, bus=bus, lockstep=False, stop_event=stop)
+
+
 def test_in_real_time_an_update_past_its_period_counts_the_skipped_steps(caplog) -> None:
     """An update that runs past the next period's start (a computer too slow for the mission in
     real time) makes the loop skip control steps: they are counted, warned about and reported in
     the telemetry."""
-    sc = load_scenario("tower", count=1)
-    ap = _StreamingAutopilot(np.array(sc.start_positions()[0], dtype=float))
-    stop = threading.Event()
-    bus = _BusThatOverruns(ReplayTransport(samples=[]), sc.swarm_id, 0,
-                           autopilot=ap, stop=stop, updates=6, polls=12)
-    agent = OnboardAgent(0, sc, autopilot=ap, bus=bus, lockstep=False, stop_event=stop)
+    _ap, bus, agent = _overrunning(_StreamingAutopilot, updates=6, polls=12)
     with caplog.at_level(logging.WARNING, logger="onboard.agent"):
         assert agent.run(connect_timeout_s=0.5) == 0
     steps = bus.steps
@@ -824,12 +830,7 @@ def test_in_real_time_the_answer_after_an_update_is_to_the_newest_position() -> 
     newest of them (with the new plan), not to the position the update began with: that one is
     as old as the update (on a loaded machine 200-400 ms, which once made one setpoint in ten
     answer a position over 100 ms old)."""
-    sc = load_scenario("tower", count=1)
-    ap = _StampingAutopilot(np.array(sc.start_positions()[0], dtype=float))
-    stop = threading.Event()
-    bus = _BusThatOverruns(ReplayTransport(samples=[]), sc.swarm_id, 0,
-                           autopilot=ap, stop=stop, updates=4, polls=3)
-    agent = OnboardAgent(0, sc, autopilot=ap, bus=bus, lockstep=False, stop_event=stop)
+    ap, _bus, agent = _overrunning(_StampingAutopilot, updates=4, polls=3)
     assert agent.run(connect_timeout_s=0.5) == 0
     flying = [(who, ms) for who, ms in ap.stamps if ms > 0]
     after = [i for i in range(1, len(flying))

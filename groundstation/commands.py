@@ -228,6 +228,13 @@ class CommandIssuer:
             self._publish(it.command)
         return len(due)
 
+    def unanswered(self, step: int) -> dict[int, set[int]]:
+        """``{cmd_seq: vehicles that have not answered}`` of every command flown from a step
+        (``apply_step`` >= 0) not after ``step``: what a lockstep run waits for before it."""
+        with self._cv:
+            return {seq: it.missing for seq, it in self.issued.items()
+                    if 0 <= it.command.apply_step <= step and it.missing}
+
     def wait_acks(self, item: Issued, timeout_s: float) -> set[int]:
         """Wait until every vehicle of ``item.expect`` has answered (re-sending meanwhile), at
         most ``timeout_s``; returns the vehicles that did not answer."""

@@ -215,6 +215,9 @@ class SimConfig:
     # every vehicle starts on the ground, disarmed, and climbs to vehicles.altitude_m through the
     # autopilot's own takeoff when the operator commands `takeoff` (PX4 only)
     start_on_ground: bool = False
+    # swarm-sim launch --cmd: a scripted command is sent this long (simulated) before its time;
+    # in lockstep the clock then waits at the command's step for every live vehicle's answer
+    command_lead_s: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -488,6 +491,8 @@ def validate(s: Scenario) -> None:
     need(m.gcs_port == 0 or 1024 <= m.gcs_port <= 65535, "sim.gcs_port", m.gcs_port, "0 (off) or a UDP port")
     need(1.0 <= m.position_rate_hz <= 250.0, "sim.position_rate_hz", m.position_rate_hz, "a rate in [1, 250] Hz")
     need(m.lockstep_timeout_s > 0, "sim.lockstep_timeout_s", m.lockstep_timeout_s, "a timeout > 0 s")
+    need(0.0 <= m.command_lead_s <= 60.0, "sim.command_lead_s", m.command_lead_s,
+         "a lead in [0, 60] s")
     need(m.start_timeout_s > 0, "sim.start_timeout_s", m.start_timeout_s, "a timeout > 0 s")
     need(-90 <= m.home_lat_deg <= 90, "sim.home_lat_deg", m.home_lat_deg, "a latitude in [-90, 90]")
     need(-180 <= m.home_lon_deg <= 180, "sim.home_lon_deg", m.home_lon_deg, "a longitude in [-180, 180]")

@@ -155,7 +155,6 @@ def command_text(spec: CommandSpec) -> str:
     return " ".join(words)
 
 
-COMMAND_LEAD_S = 1.0  # a scripted command is sent this long (simulated) before its time
 
 
 _LOG_LEVELS = ("CRITICAL", "FATAL", "ERROR", "WARNING", "WARN", "INFO", "DEBUG", "NOTSET")
@@ -682,6 +681,8 @@ class Launcher:
         self.key_file: Path | None = None  # the run's swarm key file (None: --no-auth)
         self.mavlink_key_files: dict[int, Path] = {}  # vehicle -> its MAVLink signing key file
         self.pending_commands = sorted(options.commands, key=lambda c: c.t_s)
+        self._commands_given_up: set[int] = set()  # lockstep: cmd_seqs no longer waited for
+        self._gate_since: float | None = None  # lockstep: when the command gate began holding
         self.issuer: CommandIssuer | None = None
 
     def _default_timeout(self) -> float:
@@ -902,6 +903,10 @@ class Launcher:
                                  vehicle_alive=self._vehicle_alive,
                                  vehicle_hosts=self.net_vehicle_hosts(),
                                  mavlink_keys=self._mavlink_keys())
+            if self.issuer is not None and self.options.lockstep:
+                # scripted commands go out on the simulator's own ticks and hold the clock
+                # until answered: the same step in every run however loaded the machine
+                self.sim.tick_gate = self._command_gate
             # arrival claims count once the simulator's ground truth agrees
             obs.confirm = lambda m: self._confirm_arrival(obs, m)
         except BaseException:
@@ -1007,19 +1012,56 @@ class Launcher:
         return self.net.wrap(host if host in self.net.hosts else "sim", argv)
 
     def _scripted_commands(self, t_s: float, live: set[int]) -> None:
-        """``--cmd``: send each command ``COMMAND_LEAD_S`` before its time, to be flown from the
-        control step of its time (lockstep: the same step in every run); send again what some
-        vehicle has not answered yet."""
+        """``--cmd``: send each command ``sim.command_lead_s`` before its time, to be flown from
+        the control step of its time (lockstep: the same step in every run, see
+        :meth:`_command_gate`); send again what some vehicle has not answered yet."""
         if self.issuer is None:
             return
         ts = self.scenario.planner.ts_s
-        while self.pending_commands and t_s >= self.pending_commands[0].t_s - COMMAND_LEAD_S:
+        lead_s = self.scenario.sim.command_lead_s
+        while self.pending_commands and t_s >= self.pending_commands[0].t_s - lead_s - 1e-9:
             c = self.pending_commands.pop(0)
             step = math.ceil(c.t_s / ts - 1e-6)
             log.info("t=%.2f s: command %s for t=%.2f s (step %d)", t_s,
                      command_text(c.spec), c.t_s, step)
             self.issuer.issue(c.spec, live, apply_step=step, t_s=c.t_s)
         self.issuer.resend_due()
+
+    def _command_gate(self, t_s: float) -> bool:
+        """Lockstep, asked by the simulator before the tick of ``t_s``: send the scripted
+        commands due, and let the tick go only once every live vehicle has answered each
+        command flown from this step or before, so that every vehicle flies it from its
+        ``apply_step`` however late the machine let the command out. A vehicle killed, gone or
+        behind a cut link is not waited for; a command still unanswered after
+        ``sim.lockstep_timeout_s`` wall seconds is given up (and its ``missing`` reported)."""
+        if self.issuer is None:
+            return True
+        live = set(range(self.n)) - self.killed
+        self._scripted_commands(t_s, live)
+        step = math.floor(t_s / self.scenario.planner.ts_s + 1e-6)
+        unanswered = {seq: miss for seq, miss in self.issuer.unanswered(step).items()
+                      if seq not in self._commands_given_up}
+        if unanswered:
+            reachable = {i for i in live if self._vehicle_alive(i)
+                         and not (i in self.relays and self.relays[i].is_cut)}
+            unanswered = {seq: miss & reachable for seq, miss in unanswered.items()}
+        waiting = {seq: miss for seq, miss in unanswered.items() if miss}
+        if not waiting:
+            self._gate_since = None
+            return True
+        now = time.monotonic()
+        if self._gate_since is None:
+            self._gate_since = now
+            log.info("lockstep: t=%.2f s: holding the clock for the answers of %s to command(s) "
+                     "%s", t_s, sorted(set().union(*waiting.values())), sorted(waiting))
+        elif now - self._gate_since > self.scenario.sim.lockstep_timeout_s:
+            log.warning("lockstep: t=%.2f s: command(s) %s unanswered by %s after %.0f s; "
+                        "flying on without", t_s, sorted(waiting),
+                        sorted(set().union(*waiting.values())), now - self._gate_since)
+            self._commands_given_up.update(waiting)
+            self._gate_since = None
+            return True
+        return False
 
     def _commands_done(self, live: set[int]) -> bool:
         """Every scripted command sent, and after a ``land`` every live vehicle disarmed (on
@@ -1147,7 +1189,10 @@ class Launcher:
             self._blackouts(t)
             self._gs_fault(t)
             live = set(range(self.n)) - self.killed
-            self._scripted_commands(t, live)
+            if self.sim.tick_gate is None:  # real time (lockstep: the simulator's tick sends)
+                self._scripted_commands(t, live)
+            elif self.issuer is not None:
+                self.issuer.resend_due()
             for step in obs.steps_pending()[:-1]:
                 obs.close_step(step, live)
             arrived = obs.arrived() & live
@@ -1316,6 +1361,10 @@ class Launcher:
             "metrics_until_s": t_end,
             "messages": messages,
             "late_ticks": list(self.sim.late_counts),
+            # lockstep: ticks held until every live vehicle answered a scripted command due, and
+            # the commands given up after sim.lockstep_timeout_s (by cmd_seq)
+            "command_held_ticks": self.sim.gate_held_ticks,
+            "commands_given_up": sorted(self._commands_given_up),
             # MAVLink 2 signing: messages the simulated autopilots refused, by reason
             "mavlink_refused": {k[len("refused_"):]: v for k, v in sorted(self.sim.counters.items())
                                 if k.startswith("refused_")},

@@ -13,8 +13,11 @@ socket. Two clock modes:
   has answered with a setpoint stamped with that time (a vehicle whose process is known to be
   alive, however long it takes; one not known alive at most ``sim.lockstep_timeout_s`` wall
   seconds: it is then counted late and stops gating until it answers a tick
-  again: any tick from the missed one on; a gone one at once), applies the setpoints and integrates one tick in physics substeps. The result is
-  deterministic: the same scenario, seed and setpoints give the same ground truth.
+  again: any tick from the missed one on; a gone one at once), applies the setpoints and
+  integrates one tick in physics substeps. Before each tick it asks ``tick_gate`` (when set)
+  and waits while it says no: the launcher holds the clock there until every live vehicle has
+  answered a scripted command due at that step. The result is deterministic: the same
+  scenario, seed and setpoints give the same ground truth.
 
 Vehicles start at the scenario's nominal slots, each moved by up to ``vehicles.start_jitter_m``
 (uniform in a disc, drawn from ``sim.seed``): only the physical start changes, a vehicle learns
@@ -127,6 +130,9 @@ class Simulator:
         self._gone = vehicle_gone or (lambda _i: False)
         self._alive = vehicle_alive or (lambda _i: False)
         self._waited_live = 0  # lockstep: ticks that waited past the timeout for a live vehicle
+        # lockstep: asked before each tick with its time [s]; the tick waits while it says False
+        self.tick_gate: Callable[[float], bool] | None = None
+        self._gate_held_ticks = 0  # lockstep: ticks held back by tick_gate
         sim = scenario.sim
         self.base_port = sim.base_port if base_port is None else int(base_port)
         self.n = scenario.vehicles.count
@@ -288,6 +294,12 @@ class Simulator:
         """Lockstep ticks that waited longer than ``sim.lockstep_timeout_s`` for a live vehicle."""
         with self._lock:
             return self._waited_live
+
+    @property
+    def gate_held_ticks(self) -> int:
+        """Lockstep ticks that ``tick_gate`` held back (waiting for command answers)."""
+        with self._lock:
+            return self._gate_held_ticks
 
     @property
     def late_counts(self) -> tuple[int, ...]:
@@ -558,6 +570,8 @@ class Simulator:
         self._notify()
 
         while not self._stop.is_set():
+            if self.tick_gate is not None:
+                self._hold_for_gate()
             wall = time.monotonic()
             with self._lock:
                 clock = self._clock(wall)
@@ -634,6 +648,27 @@ class Simulator:
             if time.monotonic() - last_progress >= 5.0:
                 last_progress = time.monotonic()
                 self._log_progress()
+
+    def _hold_for_gate(self) -> None:
+        """Lockstep: before sending the next tick, wait until ``tick_gate`` lets its time go
+        (the launcher's scripted commands answered by every live vehicle before the step they
+        are flown from), keeping the heartbeats and the MAVLink links served meanwhile. The gate
+        bounds its own wait; it is called outside the lock."""
+        gate = self.tick_gate
+        t_s = self.time_s
+        if gate is None or gate(t_s):
+            return
+        with self._lock:
+            self._gate_held_ticks += 1
+        keepalive_wall = time.monotonic()
+        while not self._stop.is_set() and not gate(t_s):
+            self._poll(0.01)  # the tick was answered already: what comes now is streamed
+            if time.monotonic() - keepalive_wall >= 0.2:
+                keepalive_wall = time.monotonic()
+                with self._lock:
+                    c = self._clock(keepalive_wall)
+                    for i, ep in enumerate(self.endpoints):
+                        ep.send_due(c, self._kin(i), include_position=False)
 
     def _handle_answers(self, events: list[tuple[int, list]], tick_ms: int, answered: set[int]) -> None:
         """Mark who answered the current tick; a late vehicle gates again once it answers any

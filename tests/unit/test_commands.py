@@ -269,3 +269,33 @@ def test_launch_cmd_option_round_trips() -> None:
     for bad in ("hold", "hold@-1", "explode@3", "goto 1@2", "hold@x"):
         with pytest.raises(ConfigError):
             parse_command_at(bad)
+
+
+def test_issuer_names_the_unanswered_commands_due_by_a_step() -> None:
+    """What a lockstep launcher holds its clock for: the vehicles that have not answered a
+    command flown from a step not after the one about to come."""
+    from groundstation.commands import CommandIssuer
+    from onboard.recording import ReplayTransport
+
+    shared = ReplayTransport(samples=[])
+    issuer = CommandIssuer(shared, "swarm", key=KEY, seq_start=0)
+    issuer.start()
+    gates = {i: CommandGate(i, key=KEY) for i in range(3)}
+    deaf = {2}  # a vehicle whose answers do not come yet
+
+    def on_cmd(_key: str, payload: bytes) -> None:
+        for i, gate in gates.items():
+            _c, ack = gate.judge(payload, step=8, t_s=1.6)
+            if ack is not None and i not in deaf:
+                shared.publish(wire.key_command_ack("swarm", i), wire.encode(ack, seq=1, key=KEY))
+
+    shared.subscribe(wire.key_command("swarm"), on_cmd)
+    hold = issuer.issue(CommandSpec("hold"), {0, 1, 2}, apply_step=10, t_s=2.0)
+    now = issuer.issue(CommandSpec("resume"), {0, 1, 2}, apply_step=-1, t_s=2.0)
+    assert issuer.unanswered(9) == {}  # not due yet; one flown at once is never waited for
+    assert issuer.unanswered(10) == {hold.command.cmd_seq: {2}}
+    deaf.clear()
+    assert issuer.resend_due(now=1e12) == 2  # both re-sent: vehicle 2 answers now
+    assert issuer.unanswered(10) == {} and not now.missing
+    assert gates[2].due(10).cmd_seq == now.command.cmd_seq
+    issuer.close()

@@ -105,6 +105,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="re-send an unacknowledged assignment this often [s]")
     r.add_argument("--lossless", action="store_true",
                    help="block instead of dropping under congestion (lockstep simulation)")
+    r.add_argument("--swarm-clock", action="store_true",
+                   help="time staleness and re-sends by the swarm's control steps, not the wall "
+                        "clock (lockstep simulation: a stall changes nothing)")
     r.add_argument(INSECURE_FLAG, action="store_true",
                    help="run without a swarm key: send and accept messages unauthenticated")
 
@@ -238,7 +241,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     key = SwarmKey.load_for_publisher(args.key, insecure=args.insecure)
     stop = _stop_on_signals()
     bus, transport = _open_bus(args, scenario, "gs", key=key, lossless=args.lossless)
-    ctl = Controller(scenario, bus, resend_s=args.resend_s)
+    ctl = Controller(scenario, bus, resend_s=args.resend_s, swarm_clock=args.swarm_clock)
     ctl.start()
     bus.start()
     log.info("controller of swarm %s (%d vehicles) running", bus.swarm_id, scenario.vehicles.count)

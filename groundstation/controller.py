@@ -508,10 +508,16 @@ class Controller:
         resend_s: float = 0.5,
         views_from: str = "auto",
         inline: bool = False,
+        swarm_clock: bool = False,
     ) -> None:
+        """``swarm_clock``: the controller's clock (staleness, re-sends) is the swarm's own
+        time, the newest control step any vehicle reported times the control period, instead of
+        ``clock``: in a lockstep simulation a stall of any wall-clock length (a vehicle that
+        falls silent until Zenoh's lease drops it, a loaded machine) then changes nothing."""
         self.scenario = scenario
         self.bus = bus
-        self.clock = clock
+        self.clock = self._event_time if swarm_clock else clock
+        self.swarm_clock = bool(swarm_clock)
         self.inline = inline
         self.core = ControllerCore(scenario, resend_s=resend_s, views_from=views_from)
         self._lock = threading.RLock()
@@ -567,17 +573,20 @@ class Controller:
             self.core.on_world(msg)
 
     def _on_report(self, msg: wire.GroupReport) -> None:
-        self._on_view(lambda: self.core.on_group_report(msg))
+        self._on_view(lambda: self.core.on_group_report(msg), msg.t_s)
 
     def _on_telemetry(self, msg: wire.Telemetry) -> None:
-        self._on_view(lambda: self.core.on_telemetry(msg))
+        self._on_view(lambda: self.core.on_telemetry(msg), msg.t_s)
 
-    def _on_view(self, take: Callable[[], None]) -> None:
-        """``take`` a vehicle's view (group report or telemetry) into the core under the lock;
-        decide at once if inline."""
+    def _on_view(self, take: Callable[[], None], t_s: float) -> None:
+        """``take`` a vehicle's view (group report or telemetry, of time ``t_s``) into the core
+        under the lock; decide at once if inline."""
         out: list[wire.Assignment] = []
         with self._lock:
-            self.core.set_time(self.clock())
+            # on the swarm's clock the view is seen at its own time at the latest (the first
+            # view of a restarted controller included, which the steps heard do not date yet)
+            self.core.set_time(max(self.clock(), float(t_s)) if self.swarm_clock
+                               else self.clock())
             take()
             if self.inline:
                 out = self._decide()

@@ -621,6 +621,10 @@ class OnboardAgent:
         alive = bus.alive() - {self.id}
         (states, _), tm.waiting_ms = self._timed("wait.states", bus.wait_states, k, alive,
                                                  budget.wait_s())
+        # a vehicle whose token went during the wait is gone for this update, as one gone before
+        # it: a killed or cut-off peer's step is always waited for until its token goes, so
+        # where in that wait the loss was seen no longer changes the flight (lockstep repeats)
+        alive &= bus.alive()
         cpu.measure("core.states_arrived", core.states_arrived, states, alive, bus.latest_world())
         for it in range(core.iterations):
             out, ms = self._timed("core.predict", core.predict)

@@ -149,8 +149,10 @@ class PlannerConfig:
     stale_slack_weight: float = 1e3
     exchange_timeout_s: float = 0.1  # bounded wait for neighbours' messages (real time)
     # the same in lockstep simulation (wall clock): only the last resort against a frozen peer
-    # (a gone one is known from its liveliness), so long enough for a live one on a loaded machine
-    lockstep_exchange_timeout_s: float = 20.0
+    # (a gone one is known from its liveliness), so long enough for a live one on a loaded machine,
+    # and longer than the lossless Zenoh lease (20 s): a peer that falls silent is then always
+    # known gone before a wait gives up on it, and a lockstep flight through a silence repeats
+    lockstep_exchange_timeout_s: float = 30.0
     # lockstep: a vehicle still waiting this long [s, wall clock] after its last publish sends its
     # messages of the update again (then after twice as long, ...), against a message the transport lost
     # (onboard.transport.bus); simulated time waits meanwhile, so the flight is the same

@@ -662,6 +662,7 @@ class Launcher:
                 raise ConfigError(f"--kill {k.agent_id}@{k.t_s}: no vehicle {k.agent_id} "
                                   f"(scenario has {self.n})")
         self.killed: set[int] = set()
+        self.killed_at_s: dict[int, float] = {}  # vehicle -> simulated time of its SIGKILL
         for b in options.blackouts:
             if b.agent_id >= self.n:
                 raise ConfigError(f"--blackout {b}: no vehicle "
@@ -681,6 +682,11 @@ class Launcher:
         self.key_file: Path | None = None  # the run's swarm key file (None: --no-auth)
         self.mavlink_key_files: dict[int, Path] = {}  # vehicle -> its MAVLink signing key file
         self.pending_commands = sorted(options.commands, key=lambda c: c.t_s)
+        self._kills_pending = sorted(self.kills, key=lambda k: k.t_s)
+        self._bus: SwarmBus | None = None  # the launcher's own bus, once the run opened it
+        # lockstep: vehicle (-1: the ground station) -> wall s the clock began to hold for it
+        self._rejoin_wait_since: dict[int, float] = {}
+        self._gs_rejoined = False  # lockstep: the restarted ground station was heard
         self._commands_given_up: set[int] = set()  # lockstep: cmd_seqs no longer waited for
         self._gate_since: float | None = None  # lockstep: when the command gate began holding
         self.issuer: CommandIssuer | None = None
@@ -715,7 +721,7 @@ class Launcher:
         if opts.ground_station:
             out.append(("gs", [py, "-m", "groundstation.cli", "run", *common,
                                *zenoh, *auth,
-                               *(["--lossless"] if opts.lockstep else [])]))
+                               *(["--lossless", "--swarm-clock"] if opts.lockstep else [])]))
         for i in range(self.n):
             # a vehicle with a blackout reaches the router through the relay that can cut it
             own = zenoh_args(self.relays[i].endpoint) if i in self.relays else zenoh
@@ -804,6 +810,7 @@ class Launcher:
         c.expected_exit = True
         c.sample_cpu()
         c.signal(signal.SIGKILL)
+        self.killed_at_s.setdefault(i, float(self.sim.time_s))
         self.killed.add(i)
 
     gs_killed_at_s: float | None = None
@@ -891,6 +898,7 @@ class Launcher:
             if self.pending_commands:
                 self.issuer = CommandIssuer(transport, self.scenario.swarm_id, key=key)
                 self.issuer.start()
+            self._bus = bus
             obs = Observer(self.n)
             bus.on(wire.Telemetry, obs.on_telemetry)
             bus.on(wire.GroupReport, obs.on_group)
@@ -903,10 +911,10 @@ class Launcher:
                                  vehicle_alive=self._vehicle_alive,
                                  vehicle_hosts=self.net_vehicle_hosts(),
                                  mavlink_keys=self._mavlink_keys())
-            if self.issuer is not None and self.options.lockstep:
-                # scripted commands go out on the simulator's own ticks and hold the clock
-                # until answered: the same step in every run however loaded the machine
-                self.sim.tick_gate = self._command_gate
+            if self.options.lockstep:
+                # faults and scripted commands on the simulator's own ticks, a command holding
+                # the clock until answered: the same tick in every run however loaded the machine
+                self.sim.tick_gate = self._lockstep_tick
             # arrival claims count once the simulator's ground truth agrees
             obs.confirm = lambda m: self._confirm_arrival(obs, m)
         except BaseException:
@@ -1027,6 +1035,64 @@ class Launcher:
             self.issuer.issue(c.spec, live, apply_step=step, t_s=c.t_s)
         self.issuer.resend_due()
 
+    def _timed_faults(self, t_s: float) -> None:
+        """The faults due at simulated time ``t_s``: ``--kill``, ``--blackout``, ``--kill-gs``."""
+        while self._kills_pending and t_s >= self._kills_pending[0].t_s - 1e-9:
+            self.kill_agent(self._kills_pending.pop(0).agent_id)
+        self._blackouts(t_s)
+        self._gs_fault(t_s)
+
+    def _lockstep_tick(self, t_s: float) -> bool:
+        """Lockstep, asked by the simulator before the tick of ``t_s`` (``Simulator.tick_gate``):
+        inject the faults due and send the scripted commands due at that simulated time, so
+        that they act at the same tick in every run however loaded the machine; False holds the
+        tick (see :meth:`_command_gate`)."""
+        self._timed_faults(t_s)
+        return self._links_back(t_s) and self._gs_back(t_s) and self._command_gate(t_s)
+
+    def _gs_back(self, t_s: float) -> bool:
+        """Lockstep: after ``--kill-gs T:R`` restarted the ground station, hold the clock until
+        the new one is up (its liveliness token, declared once it listens), so that it takes
+        over at the same tick in every run instead of after a start-up of wall-clock length
+        (bounded by ``sim.lockstep_timeout_s``)."""
+        if self.gs_restarted_at_s is None or self._gs_rejoined or self._bus is None:
+            return True
+        parsed = wire.parse_key(wire.key_alive(self.scenario.swarm_id, wire.GROUND_ID))
+        ident = parsed.agent_id if parsed.agent_id is not None else parsed.name
+        now = time.monotonic()
+        since = self._rejoin_wait_since.setdefault(-1, now)
+        if ident in self._bus.alive_all():
+            self._gs_rejoined = True
+            return True
+        if now - since > self.scenario.sim.lockstep_timeout_s:
+            log.warning("lockstep: t=%.2f s: the restarted ground station is not up after %.0f s;"
+                        " flying on", t_s, now - since)
+            self._gs_rejoined = True
+            return True
+        return False
+
+    def _links_back(self, t_s: float) -> bool:
+        """Lockstep: after a blackout's end, hold the clock until the vehicle's session is
+        heard again (its liveliness token back in the launcher's session), so that it rejoins at
+        the same tick in every run instead of after a reconnection of wall-clock length; a
+        vehicle not back after ``sim.lockstep_timeout_s`` is flown on without (warned)."""
+        bus = self._bus
+        for agent, entry in self.blackout_log.items():
+            if entry["restored_at_s"] is None or entry.get("rejoined_at_s") is not None:
+                continue
+            if bus is None or agent in bus.alive() or not self._vehicle_alive(agent):
+                entry["rejoined_at_s"] = t_s
+                continue
+            now = time.monotonic()
+            since = self._rejoin_wait_since.setdefault(agent, now)
+            if now - since > self.scenario.sim.lockstep_timeout_s:
+                log.warning("lockstep: t=%.2f s: vehicle %d not heard %.0f s after its link came "
+                            "back; flying on", t_s, agent, now - since)
+                entry["rejoined_at_s"] = t_s
+                continue
+            return False
+        return True
+
     def _command_gate(self, t_s: float) -> bool:
         """Lockstep, asked by the simulator before the tick of ``t_s``: send the scripted
         commands due, and let the tick go only once every live vehicle has answered each
@@ -1143,7 +1209,9 @@ class Launcher:
                 else:
                     relay.cut()
                 self.blackout_log[b.agent_id] = {"agent": b.agent_id, "silent": b.silent,
-                                                 "cut_at_s": t_s, "restored_at_s": None}
+                                                 "cut_at_s": t_s, "restored_at_s": None,
+                                                 # lockstep: heard again (the clock held)
+                                                 "rejoined_at_s": None}
             elif not cut and relay.is_cut:
                 log.info("blackout: vehicle %d's link restored at %.2f s", b.agent_id, t_s)
                 relay.restore()
@@ -1175,7 +1243,6 @@ class Launcher:
     def _supervise(self, obs: Observer, wall0: float) -> list[str]:
         problems: list[str] = []
         last_progress = 0.0
-        kills = list(self.kills)
         while not self.stop_requested.is_set():
             self.sim.wait_until(lambda: False, timeout_s=0.1)
             t = self.sim.time_s
@@ -1184,12 +1251,9 @@ class Launcher:
                 for c in self.children:  # start-up and arming apart from the flight's CPU
                     c.sample_cpu()
                     c.cpu_at_clock_s = c.cpu_s
-            while kills and t >= kills[0].t_s:
-                self.kill_agent(kills.pop(0).agent_id)
-            self._blackouts(t)
-            self._gs_fault(t)
             live = set(range(self.n)) - self.killed
-            if self.sim.tick_gate is None:  # real time (lockstep: the simulator's tick sends)
+            if self.sim.tick_gate is None:  # real time (lockstep: on the simulator's ticks)
+                self._timed_faults(t)
                 self._scripted_commands(t, live)
             elif self.issuer is not None:
                 self.issuer.resend_due()
@@ -1322,6 +1386,8 @@ class Launcher:
             "success": success,
             "arrived": arrived,
             "killed": sorted(self.killed),
+            # lockstep: at the tick of the --kill time in every run; real time: when polled
+            "killed_at_s": {str(i): t for i, t in sorted(self.killed_at_s.items())},
             "collisions": collisions,
             "min_separation_m": _finite_or_none(cut.min_separation_m),
             "min_obstacle_clearance_m": _finite_or_none(cut.min_obstacle_clearance_m),

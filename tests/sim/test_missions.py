@@ -118,9 +118,26 @@ def test_kill_one_vehicle_mid_flight(tmp_path):
     m = fly(tmp_path / "run", "tower", "--kill", "3@12", "--no-report")
     s = m.summary
     assert s["killed"] == [3]
+    assert s["killed_at_s"] == {"3": pytest.approx(12.0)}  # lockstep: at the tick of its time
     assert s["collisions"] == [], s["collisions"]
     assert sorted(s["arrived"]) == [0, 1, 2, 4, 5], f"{s['arrived']}\n{m.log_tail()}"
     assert s["success"] is True and m.exit_code == 0
+
+
+def test_a_ground_station_killed_and_restarted_in_lockstep_changes_nothing(tower_mission,
+                                                                           tmp_path):
+    """``--kill-gs 8:3``: the ground station is killed at the tick of 8 s and a new one started
+    at 11 s; lockstep holds the clock until the new one is up, and its clock is the swarm's
+    steps (not the wall clock), so it rebuilds the picture from every vehicle's view and the
+    flight is the one without the fault, to the last digit, however long its start-up took."""
+    m = fly(tmp_path / "run", "tower", "--kill-gs", "8:3", "--no-report")
+    _check_flown(m)
+    s = m.summary
+    assert s["ground_station_fault"] == {"killed_at_s": pytest.approx(8.0),
+                                         "restarted_at_s": pytest.approx(11.0)}
+    assert (m.out / "logs" / "gs-restart.log").is_file()
+    assert s["fitness_deg"] == tower_mission.summary["fitness_deg"]
+    assert s["time_to_destination_s"] == tower_mission.summary["time_to_destination_s"]
 
 
 def test_a_vehicle_whose_link_is_cut_holds_and_flies_on_when_it_is_back(tmp_path):
@@ -132,7 +149,9 @@ def test_a_vehicle_whose_link_is_cut_holds_and_flies_on_when_it_is_back(tmp_path
     s = m.summary
     assert [b["agent"] for b in s["blackouts"]] == [3]
     b = s["blackouts"][0]
-    assert 10.0 <= b["cut_at_s"] < 10.5 and 15.0 <= b["restored_at_s"] < 15.5
+    # lockstep: cut and restored at the ticks of their times, whatever the machine's load
+    assert b["cut_at_s"] == pytest.approx(10.0) and b["restored_at_s"] == pytest.approx(15.0)
+    assert b["rejoined_at_s"] == pytest.approx(15.0)  # the clock held until it was heard again
     log3 = (m.out / "logs" / "onboard3.log").read_text()
     held = re.search(r"step (\d+): 5 vehicles gone at once", log3)
     back = re.search(r"step (\d+): heard \d+ % of the vehicles in radio reach again", log3)

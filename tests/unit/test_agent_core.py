@@ -840,3 +840,43 @@ def test_in_real_time_the_answer_after_an_update_is_to_the_newest_position() -> 
         assert flying[i][1] == flying[i - 1][1]  # the keeper's newest position, answered again
     stamps = [ms for _, ms in flying]
     assert stamps == sorted(stamps)  # never a setpoint to a position older than one answered
+
+
+class _BusWhosePeerGoesDuringTheWait(SwarmBus):
+    """A bus on which vehicle 1's liveliness token is withdrawn while vehicle 0 waits for the
+    states of its first update (a peer killed, or its link cut, after the step began)."""
+
+    def __init__(self, *args, token, stop: threading.Event, **kw) -> None:
+        super().__init__(*args, **kw)
+        self.token, self.stop = token, stop
+        self.peers_waited: list[set[int]] = []
+        self.telemetry: list[wire.Telemetry] = []
+
+    def wait_states(self, step, peers, timeout_s):
+        self.peers_waited.append(set(peers))
+        if self.token is not None:
+            self.token.close()
+            self.token = None
+        return super().wait_states(step, peers, 0.0)
+
+    def publish(self, msg, **kw) -> None:
+        if isinstance(msg, wire.Telemetry):
+            self.telemetry.append(msg)
+            self.stop.set()
+        super().publish(msg, **kw)
+
+
+def test_a_peer_gone_during_the_wait_for_states_is_gone_for_the_update() -> None:
+    """Vehicle 1 was alive when vehicle 0's update began and its token went during the wait for
+    the states: the update treats it as gone (as if it had gone before the step), so where in
+    the wait a loss is seen does not change a lockstep flight."""
+    sc = load_scenario("tower", count=2)
+    shared = ReplayTransport(samples=[])
+    token = shared.declare_liveliness(wire.key_alive(sc.swarm_id, 1))
+    ap = _StreamingAutopilot(np.array(sc.start_positions()[0], dtype=float))
+    stop = threading.Event()
+    bus = _BusWhosePeerGoesDuringTheWait(shared, sc.swarm_id, 0, token=token, stop=stop)
+    agent = OnboardAgent(0, sc, autopilot=ap, bus=bus, lockstep=True, stop_event=stop)
+    assert agent.run(connect_timeout_s=0.5) == 0
+    assert bus.peers_waited[0] == {1}  # alive when the update began
+    assert bus.telemetry and bus.telemetry[0].inputs.alive == ()  # gone for the update

@@ -330,3 +330,28 @@ def test_a_confirmation_keeps_every_vehicle_in_its_slot(tower) -> None:
     assert core.epoch == 4 and core.partition == ((0, 1, 2, 3, 4, 5),)
     whole = allocate(core.partition, moved, core.goal_scenario)
     assert all(np.allclose(merged[i].destination_m, whole[i].destination_m) for i in range(6))
+
+
+@pytest.mark.parametrize("swarm_clock", [True, False])
+def test_a_controller_restarted_late_on_the_swarm_clock_waits_for_every_view(
+        tower, swarm_clock: bool) -> None:
+    """A ground station restarted at 11 s of a lockstep flight, whose vehicles' telemetry comes
+    one by one: on the swarm's clock the first view is dated by its own time, so every vehicle
+    is still live and the picture is rebuilt from all six views (not from the first alone, as
+    when the first view was dated 0 and the five others 11 s stale)."""
+    from groundstation.controller import Controller
+    from onboard.recording import ReplayTransport
+    from onboard.transport.bus import SwarmBus
+
+    wall = [1000.0]  # the wall clock stands still: the views come faster than stale_s
+    bus = SwarmBus(ReplayTransport(samples=[]), tower.swarm_id, wire.GROUND_ID)
+    ctl = Controller(tower, bus, clock=lambda: wall[0], swarm_clock=swarm_clock, inline=True)
+    pos = _positions(tower, 20.0)
+    split = [(0, 1, 2, 3), (4, 5)]
+    for i in range(6):
+        g = next(g for g in split if i in g)
+        ctl._on_telemetry(_telemetry(i, 55, pos[i], g, g, epoch=1))
+        if i == 0:
+            assert not ctl.core.rebuilt  # one view of six: nothing decided yet
+    assert ctl.core.rebuilt and ctl.epoch == 1 and ctl.partition == tuple(split)
+    assert ctl.core.now_s == (pytest.approx(11.0) if swarm_clock else wall[0])

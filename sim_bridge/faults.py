@@ -152,7 +152,7 @@ def cells() -> tuple[Cell, ...]:
              blackouts=(BlackoutSpec(5, 12.0, 5.0),)),
         Cell("paper-blackout-silent", "blackout", "paper",
              "vehicle 5's link to the router silent at 12 s for 5 s (nothing carried, nothing "
-             "closed; its first wait, 20 s of wall time, outlasts the lockstep lease)",
+             "closed; in lockstep Zenoh's 20 s lease drops it before a 30 s wait gives up)",
              blackouts=(BlackoutSpec(5, 12.0, 5.0, silent=True),)),
         Cell("tower-blackout-silent-rt", "blackout", "tower",
              "vehicle 3's link to the router silent at 10 s for 5 s (Zenoh's 1 s lease drops "

@@ -687,6 +687,7 @@ class Launcher:
         # lockstep: vehicle (-1: the ground station) -> wall s the clock began to hold for it
         self._rejoin_wait_since: dict[int, float] = {}
         self._gs_rejoined = False  # lockstep: the restarted ground station was heard
+        self._gs_seen_gone = False  # lockstep: the killed ground station's token seen gone
         self._commands_given_up: set[int] = set()  # lockstep: cmd_seqs no longer waited for
         self._gate_since: float | None = None  # lockstep: when the command gate began holding
         self.issuer: CommandIssuer | None = None
@@ -1061,7 +1062,9 @@ class Launcher:
         ident = parsed.agent_id if parsed.agent_id is not None else parsed.name
         now = time.monotonic()
         since = self._rejoin_wait_since.setdefault(-1, now)
-        if ident in self._bus.alive_all():
+        if ident not in self._bus.alive_all():
+            self._gs_seen_gone = True  # the killed one's token went (a later one is the new one)
+        elif self._gs_seen_gone:
             self._gs_rejoined = True
             return True
         if now - since > self.scenario.sim.lockstep_timeout_s:

@@ -155,8 +155,6 @@ def command_text(spec: CommandSpec) -> str:
     return " ".join(words)
 
 
-
-
 _LOG_LEVELS = ("CRITICAL", "FATAL", "ERROR", "WARNING", "WARN", "INFO", "DEBUG", "NOTSET")
 
 
@@ -682,14 +680,13 @@ class Launcher:
         self.key_file: Path | None = None  # the run's swarm key file (None: --no-auth)
         self.mavlink_key_files: dict[int, Path] = {}  # vehicle -> its MAVLink signing key file
         self.pending_commands = sorted(options.commands, key=lambda c: c.t_s)
-        self._kills_pending = sorted(self.kills, key=lambda k: k.t_s)
+        self._kills_pending = list(self.kills)  # sorted by time
         self._bus: SwarmBus | None = None  # the launcher's own bus, once the run opened it
-        # lockstep: vehicle (-1: the ground station) -> wall s the clock began to hold for it
-        self._rejoin_wait_since: dict[int, float] = {}
+        # lockstep: what the clock holds for (a vehicle id, "gs", "commands") -> since [wall s]
+        self._held_since: dict[int | str, float] = {}
         self._gs_rejoined = False  # lockstep: the restarted ground station was heard
         self._gs_seen_gone = False  # lockstep: the killed ground station's token seen gone
         self._commands_given_up: set[int] = set()  # lockstep: cmd_seqs no longer waited for
-        self._gate_since: float | None = None  # lockstep: when the command gate began holding
         self.issuer: CommandIssuer | None = None
 
     def _default_timeout(self) -> float:
@@ -1051,6 +1048,18 @@ class Launcher:
         self._timed_faults(t_s)
         return self._links_back(t_s) and self._gs_back(t_s) and self._command_gate(t_s)
 
+    def _held_too_long(self, what: int | str, t_s: float, why: str) -> bool:
+        """Lockstep: True (warned, and the hold for ``what`` forgotten) once the clock has held
+        for ``what`` longer than ``sim.lockstep_timeout_s`` of wall time; the first call starts
+        the count."""
+        now = time.monotonic()
+        since = self._held_since.setdefault(what, now)
+        if now - since <= self.scenario.sim.lockstep_timeout_s:
+            return False
+        log.warning("lockstep: t=%.2f s: %s after %.0f s; flying on", t_s, why, now - since)
+        del self._held_since[what]
+        return True
+
     def _gs_back(self, t_s: float) -> bool:
         """Lockstep: after ``--kill-gs T:R`` restarted the ground station, hold the clock until
         the new one is up (its liveliness token, declared once it listens), so that it takes
@@ -1059,17 +1068,13 @@ class Launcher:
         if self.gs_restarted_at_s is None or self._gs_rejoined or self._bus is None:
             return True
         parsed = wire.parse_key(wire.key_alive(self.scenario.swarm_id, wire.GROUND_ID))
-        ident = parsed.agent_id if parsed.agent_id is not None else parsed.name
-        now = time.monotonic()
-        since = self._rejoin_wait_since.setdefault(-1, now)
+        ident = parsed.agent_id if parsed.agent_id is not None else parsed.name  # as the bus's
         if ident not in self._bus.alive_all():
             self._gs_seen_gone = True  # the killed one's token went (a later one is the new one)
         elif self._gs_seen_gone:
             self._gs_rejoined = True
             return True
-        if now - since > self.scenario.sim.lockstep_timeout_s:
-            log.warning("lockstep: t=%.2f s: the restarted ground station is not up after %.0f s;"
-                        " flying on", t_s, now - since)
+        if self._held_too_long("gs", t_s, "the restarted ground station is not up"):
             self._gs_rejoined = True
             return True
         return False
@@ -1083,14 +1088,9 @@ class Launcher:
         for agent, entry in self.blackout_log.items():
             if entry["restored_at_s"] is None or entry.get("rejoined_at_s") is not None:
                 continue
-            if bus is None or agent in bus.alive() or not self._vehicle_alive(agent):
-                entry["rejoined_at_s"] = t_s
-                continue
-            now = time.monotonic()
-            since = self._rejoin_wait_since.setdefault(agent, now)
-            if now - since > self.scenario.sim.lockstep_timeout_s:
-                log.warning("lockstep: t=%.2f s: vehicle %d not heard %.0f s after its link came "
-                            "back; flying on", t_s, agent, now - since)
+            if (bus is None or agent in bus.alive() or not self._vehicle_alive(agent)
+                    or self._held_too_long(agent, t_s,
+                                           f"vehicle {agent} not heard since its link came back")):
                 entry["rejoined_at_s"] = t_s
                 continue
             return False
@@ -1116,19 +1116,14 @@ class Launcher:
             unanswered = {seq: miss & reachable for seq, miss in unanswered.items()}
         waiting = {seq: miss for seq, miss in unanswered.items() if miss}
         if not waiting:
-            self._gate_since = None
+            self._held_since.pop("commands", None)
             return True
-        now = time.monotonic()
-        if self._gate_since is None:
-            self._gate_since = now
+        who = sorted(set().union(*waiting.values()))
+        if "commands" not in self._held_since:
             log.info("lockstep: t=%.2f s: holding the clock for the answers of %s to command(s) "
-                     "%s", t_s, sorted(set().union(*waiting.values())), sorted(waiting))
-        elif now - self._gate_since > self.scenario.sim.lockstep_timeout_s:
-            log.warning("lockstep: t=%.2f s: command(s) %s unanswered by %s after %.0f s; "
-                        "flying on without", t_s, sorted(waiting),
-                        sorted(set().union(*waiting.values())), now - self._gate_since)
+                     "%s", t_s, who, sorted(waiting))
+        if self._held_too_long("commands", t_s, f"command(s) {sorted(waiting)} unanswered by {who}"):
             self._commands_given_up.update(waiting)
-            self._gate_since = None
             return True
         return False
 
@@ -1258,8 +1253,6 @@ class Launcher:
             if self.sim.tick_gate is None:  # real time (lockstep: on the simulator's ticks)
                 self._timed_faults(t)
                 self._scripted_commands(t, live)
-            elif self.issuer is not None:
-                self.issuer.resend_due()
             for step in obs.steps_pending()[:-1]:
                 obs.close_step(step, live)
             arrived = obs.arrived() & live
@@ -1430,8 +1423,9 @@ class Launcher:
             "metrics_until_s": t_end,
             "messages": messages,
             "late_ticks": list(self.sim.late_counts),
-            # lockstep: ticks held until every live vehicle answered a scripted command due, and
-            # the commands given up after sim.lockstep_timeout_s (by cmd_seq)
+            # lockstep: ticks the launcher held (a scripted command due and unanswered, a cut
+            # vehicle or a restarted ground station not heard yet), and the commands given up
+            # after sim.lockstep_timeout_s (by cmd_seq)
             "command_held_ticks": self.sim.gate_held_ticks,
             "commands_given_up": sorted(self._commands_given_up),
             # MAVLink 2 signing: messages the simulated autopilots refused, by reason

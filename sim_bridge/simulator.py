@@ -16,7 +16,8 @@ socket. Two clock modes:
   again: any tick from the missed one on; a gone one at once), applies the setpoints and
   integrates one tick in physics substeps. Before each tick it asks ``tick_gate`` (when set)
   and waits while it says no: the launcher holds the clock there until every live vehicle has
-  answered a scripted command due at that step. The result is deterministic: the same
+  answered a scripted command due at that step, and after a blackout or a ground-station
+  restart until the process is heard again. The result is deterministic: the same
   scenario, seed and setpoints give the same ground truth.
 
 Vehicles start at the scenario's nominal slots, each moved by up to ``vehicles.start_jitter_m``
@@ -297,7 +298,7 @@ class Simulator:
 
     @property
     def gate_held_ticks(self) -> int:
-        """Lockstep ticks that ``tick_gate`` held back (waiting for command answers)."""
+        """Lockstep ticks that ``tick_gate`` held back."""
         with self._lock:
             return self._gate_held_ticks
 
@@ -627,12 +628,7 @@ class Simulator:
                     continue
                 remaining = sim.lockstep_timeout_s - (now - warn_wall)
                 self._handle_answers(self._poll(min(remaining, 0.25)), tick_ms, answered)
-                if time.monotonic() - keepalive_wall >= 0.2:
-                    keepalive_wall = time.monotonic()
-                    with self._lock:  # keep heartbeats alive while waiting
-                        c = self._clock(keepalive_wall)
-                        for i, ep in enumerate(self.endpoints):
-                            ep.send_due(c, self._kin(i), include_position=False)
+                keepalive_wall = self._keepalive(keepalive_wall)
             if self._stop.is_set():
                 break
             with self._lock:
@@ -651,8 +647,8 @@ class Simulator:
 
     def _hold_for_gate(self) -> None:
         """Lockstep: before sending the next tick, wait until ``tick_gate`` lets its time go
-        (the launcher's scripted commands answered by every live vehicle before the step they
-        are flown from), keeping the heartbeats and the MAVLink links served meanwhile. The gate
+        (the launcher's: a scripted command answered by every live vehicle before the step it
+        is flown from, a cut vehicle or a restarted ground station heard again), keeping the heartbeats and the MAVLink links served meanwhile. The gate
         bounds its own wait; it is called outside the lock."""
         gate = self.tick_gate
         t_s = self.time_s
@@ -663,12 +659,19 @@ class Simulator:
         keepalive_wall = time.monotonic()
         while not self._stop.is_set() and not gate(t_s):
             self._poll(0.01)  # the tick was answered already: what comes now is streamed
-            if time.monotonic() - keepalive_wall >= 0.2:
-                keepalive_wall = time.monotonic()
-                with self._lock:
-                    c = self._clock(keepalive_wall)
-                    for i, ep in enumerate(self.endpoints):
-                        ep.send_due(c, self._kin(i), include_position=False)
+            keepalive_wall = self._keepalive(keepalive_wall)
+
+    def _keepalive(self, last_wall: float) -> float:
+        """While the clock waits: every 0.2 s of wall time send what is due but the position
+        (heartbeats), so that the links stay up; returns the time of the latest send."""
+        now = time.monotonic()
+        if now - last_wall < 0.2:
+            return last_wall
+        with self._lock:
+            c = self._clock(now)
+            for i, ep in enumerate(self.endpoints):
+                ep.send_due(c, self._kin(i), include_position=False)
+        return now
 
     def _handle_answers(self, events: list[tuple[int, list]], tick_ms: int, answered: set[int]) -> None:
         """Mark who answered the current tick; a late vehicle gates again once it answers any
